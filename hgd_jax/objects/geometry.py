@@ -1,0 +1,209 @@
+"""Numpy geometry of :class:`hgd_jax.shapes.CompoundObject`: signed distances, bounds, meshes.
+
+All coordinates are metres in the object frame unless a docstring says otherwise.  A
+primitive's local frame is given by its ``pos`` and ``quat`` (wxyz): ``x_object =
+R(quat) @ x_local + pos``.  Signed distances are negative inside.  The distance of a
+convex hull is the largest signed distance to its face planes: exact inside and on the
+surface, a lower bound outside, so ray marching with it never steps through a surface.
+"""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull
+
+from hgd_jax.shapes import CompoundObject, Primitive
+
+# --------------------------------------------------------------------------- quaternions
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Unit quaternion wxyz (4,) -> rotation matrix (3, 3)."""
+    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quat_axis_angle(axis, angle: float) -> tuple[float, float, float, float]:
+    """Quaternion wxyz of a rotation by `angle` (rad) about `axis` (3,)."""
+    a = np.asarray(axis, float)
+    a = a / np.linalg.norm(a)
+    s = np.sin(angle / 2)
+    return (float(np.cos(angle / 2)), float(a[0] * s), float(a[1] * s), float(a[2] * s))
+
+
+def quat_z_to(direction) -> tuple[float, float, float, float]:
+    """Quaternion wxyz of the shortest rotation taking the local +z axis onto `direction`."""
+    d = np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(np.dot(z, d))
+    if c > 1 - 1e-12:
+        return (1.0, 0.0, 0.0, 0.0)
+    if c < -1 + 1e-12:
+        return (0.0, 1.0, 0.0, 0.0)
+    axis = np.cross(z, d)
+    return quat_axis_angle(axis, float(np.arccos(np.clip(c, -1, 1))))
+
+
+def quat_multiply(q1, q2) -> tuple[float, float, float, float]:
+    """Hamilton product q1 * q2 (wxyz): rotate by q2 first, then q1."""
+    w1, x1, y1, z1 = q1
+    w2, x2, y2, z2 = q2
+    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+
+
+# --------------------------------------------------------------------------- bounds
+
+
+def primitive_points(p: Primitive) -> np.ndarray:
+    """Points (M, 3) in the object frame whose bounding box is the primitive's exact one
+    for boxes and hulls; spheres and capsules need :func:`primitive_bounds`."""
+    rot, pos = quat_to_matrix(p.quat), np.asarray(p.pos, float)
+    if p.kind == "box":
+        corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
+        local = corners * np.asarray(p.size)
+    elif p.kind == "convex":
+        local = np.asarray(p.vertices, float)
+    elif p.kind == "sphere":
+        local = np.zeros((1, 3))
+    else:  # capsule: the two segment ends
+        local = np.array([[0, 0, -p.size[1]], [0, 0, p.size[1]]])
+    return local @ rot.T + pos
+
+
+def primitive_bounds(p: Primitive) -> np.ndarray:
+    """Exact axis-aligned bounds (2, 3) [min, max] of one primitive, object frame, metres."""
+    pts = primitive_points(p)
+    r = p.size[0] if p.kind in ("sphere", "capsule") else 0.0
+    return np.stack([pts.min(0) - r, pts.max(0) + r])
+
+
+def object_bounds(obj: CompoundObject) -> np.ndarray:
+    """Exact axis-aligned bounds (2, 3) of the whole object, object frame, metres."""
+    b = np.stack([primitive_bounds(p) for p in obj.primitives])
+    return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+def primitive_mesh(p: Primitive, sphere_subdivisions: int = 2, capsule_count: int = 16) -> trimesh.Trimesh:
+    """Triangle mesh of one primitive in the object frame (convex, watertight)."""
+    if p.kind == "box":
+        m = trimesh.creation.box(extents=2 * np.asarray(p.size))
+    elif p.kind == "sphere":
+        m = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=p.size[0])
+    elif p.kind == "capsule":
+        m = trimesh.creation.capsule(height=2 * p.size[1], radius=p.size[0], count=[capsule_count, capsule_count])
+    else:
+        m = trimesh.convex.convex_hull(np.asarray(p.vertices, float))
+    tf = np.eye(4)
+    tf[:3, :3] = quat_to_matrix(p.quat)
+    tf[:3, 3] = p.pos
+    m.apply_transform(tf)
+    return m
+
+
+def to_trimesh(obj: CompoundObject) -> trimesh.Trimesh:
+    """One triangle mesh of the object (object frame, metres) with per-face part labels.
+
+    The mesh concatenates the primitives' surfaces (no boolean union, so faces inside
+    other primitives remain).  Per-face labels: ``mesh.metadata['face_parts']`` (F,) int
+    indices into ``mesh.metadata['part_names']`` (= ``obj.parts``), also stored as
+    ``mesh.face_attributes['part']``.
+    """
+    names = obj.parts
+    meshes, labels = [], []
+    for p in obj.primitives:
+        m = primitive_mesh(p)
+        meshes.append(m)
+        labels.append(np.full(len(m.faces), names.index(p.part), np.int32))
+    verts, faces, off = [], [], 0
+    for m in meshes:
+        verts.append(m.vertices)
+        faces.append(m.faces + off)
+        off += len(m.vertices)
+    face_parts = np.concatenate(labels)
+    mesh = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False,
+                           face_attributes={"part": face_parts})
+    mesh.metadata["part_names"] = names
+    mesh.metadata["face_parts"] = face_parts
+    mesh.metadata["name"] = obj.name
+    return mesh
+
+
+# --------------------------------------------------------------------------- distances
+
+
+class ObjectSDF:
+    """Vectorised signed distance of a :class:`CompoundObject` (object frame, metres).
+
+    ``per_primitive(x)`` -> (N, P); ``__call__(x)`` -> (N,) union distance (min over
+    primitives); ``normal(x)`` -> (N, 3) unit gradient by central differences.
+    """
+
+    def __init__(self, obj: CompoundObject):
+        self.obj = obj
+        self.rots = np.stack([quat_to_matrix(p.quat) for p in obj.primitives])  # (P, 3, 3)
+        self.pos = np.stack([np.asarray(p.pos, float) for p in obj.primitives])  # (P, 3)
+        self.kinds = [p.kind for p in obj.primitives]
+        self.sizes = [np.asarray(p.size, float) for p in obj.primitives]
+        self.planes = []
+        for p in obj.primitives:
+            if p.kind == "convex":
+                hull = ConvexHull(np.asarray(p.vertices, float))
+                self.planes.append(hull.equations)  # (F, 4): n . x + d <= 0 inside, |n| = 1
+            else:
+                self.planes.append(None)
+        names = obj.parts
+        self.part_of_primitive = np.array([names.index(p.part) for p in obj.primitives])
+
+    def _local(self, x: np.ndarray, i: int) -> np.ndarray:
+        return (x - self.pos[i]) @ self.rots[i]
+
+    def primitive(self, x: np.ndarray, i: int) -> np.ndarray:
+        """Signed distance (N,) of points x (N, 3) to primitive i."""
+        q = self._local(np.asarray(x, float), i)
+        kind, s = self.kinds[i], self.sizes[i]
+        if kind == "box":
+            d = np.abs(q) - s
+            return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
+        if kind == "sphere":
+            return np.linalg.norm(q, axis=-1) - s[0]
+        if kind == "capsule":
+            z = np.clip(q[:, 2], -s[1], s[1])
+            return np.linalg.norm(q - np.stack([0 * z, 0 * z, z], -1), axis=-1) - s[0]
+        eq = self.planes[i]
+        return (q @ eq[:, :3].T + eq[:, 3]).max(-1)
+
+    def per_primitive(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, float).reshape(-1, 3)
+        return np.stack([self.primitive(x, i) for i in range(len(self.kinds))], -1)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.per_primitive(x).min(-1)
+
+    def normal(self, x: np.ndarray, h: float = 1e-5) -> np.ndarray:
+        x = np.asarray(x, float).reshape(-1, 3)
+        g = np.stack([self(x + h * e) - self(x - h * e) for e in np.eye(3)], -1)
+        return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
+
+    def project(self, x: np.ndarray, i: int) -> np.ndarray:
+        """Project points onto the exact surface of sphere/capsule primitive i (others unchanged)."""
+        kind, s = self.kinds[i], self.sizes[i]
+        if kind not in ("sphere", "capsule"):
+            return x
+        q = self._local(x, i)
+        if kind == "sphere":
+            c = np.zeros_like(q)
+        else:
+            c = np.zeros_like(q)
+            c[:, 2] = np.clip(q[:, 2], -s[1], s[1])
+        d = q - c
+        d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+        return (c + s[0] * d) @ self.rots[i].T + self.pos[i]
