@@ -1,0 +1,109 @@
+"""Portable parameter files: one ``.npz`` (numpy-readable) with a config record.
+
+Layout of a parameter file (format version 1):
+- one array per leaf, named by its path in the params dict joined with '/'
+  (e.g. ``params/blocks/b0/attn/qkv/w``);
+- ``__format__``: the string ``"hgd-jax-params"``; ``__version__``: int format version;
+- ``__config__``: JSON of the :class:`ModelConfig` (and anything in ``meta``).
+
+Writes are atomic (temp file in the same folder, then ``os.replace``), so a crash never
+leaves a half-written file under the final name.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+
+import jax
+import numpy as np
+
+from hgd_jax import model as model_lib
+
+FORMAT_NAME = "hgd-jax-params"
+FORMAT_VERSION = 1
+
+
+def _named_leaves(tree, prefix: str) -> list[tuple[str, object]]:
+    out = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        keys = [str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path]
+        out.append(("/".join([prefix, *keys]), leaf))
+    return out
+
+
+def flatten(tree, prefix: str) -> dict[str, np.ndarray]:
+    """Nested dicts of arrays -> {'prefix/a/b': array}."""
+    return {k: np.asarray(v) for k, v in _named_leaves(tree, prefix)}
+
+
+def unflatten_like(template, arrays: dict[str, np.ndarray], prefix: str, source: str = "file"):
+    """Rebuild a pytree with ``template``'s structure from flat arrays; clear errors if they differ."""
+    flat_t = dict(_named_leaves(template, prefix))
+    want, have = set(flat_t), {k for k in arrays if k.startswith(prefix + "/")}
+    if want != have:
+        missing, extra = sorted(want - have), sorted(have - want)
+        raise ValueError(
+            f"{source}: parameter structure does not match the model config: "
+            f"{len(missing)} missing (e.g. {missing[:3]}), {len(extra)} unexpected (e.g. {extra[:3]})")
+    for k, v in flat_t.items():
+        if tuple(arrays[k].shape) != tuple(v.shape):
+            raise ValueError(f"{source}: {k} has shape {arrays[k].shape}, the model expects {v.shape}")
+    leaves = [arrays[k] for k in flat_t]  # same order as tree_flatten
+    treedef = jax.tree_util.tree_structure(template)
+    return jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+
+
+def atomic_write_bytes(path: str, data: bytes) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_npz(path: str, arrays: dict[str, np.ndarray]) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def save_params(path: str, params, cfg: model_lib.ModelConfig, meta: dict | None = None) -> None:
+    """Write params + config to one portable .npz file, atomically."""
+    record = {"model": cfg.to_dict(), "meta": meta or {}}
+    arrays = flatten(params, "params")
+    arrays["__format__"] = np.array(FORMAT_NAME)
+    arrays["__version__"] = np.array(FORMAT_VERSION)
+    arrays["__config__"] = np.array(json.dumps(record))
+    save_npz(path, arrays)
+
+
+def read_npz(path: str) -> dict[str, np.ndarray]:
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no parameter file at {path}")
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def load_params(path: str):
+    """Read a file written by :func:`save_params` -> (params, ModelConfig, meta)."""
+    arrays = read_npz(path)
+    if str(arrays.get("__format__", "")) != FORMAT_NAME:
+        raise ValueError(f"{path} is not an hgd-jax parameter file (no '__format__' = {FORMAT_NAME!r})")
+    version = int(arrays["__version__"])
+    if version > FORMAT_VERSION:
+        raise ValueError(f"{path} has format version {version}; this hgd-jax reads up to {FORMAT_VERSION}")
+    record = json.loads(str(arrays["__config__"]))
+    cfg = model_lib.ModelConfig.from_dict(record["model"])
+    template = jax.eval_shape(lambda: model_lib.init(jax.random.PRNGKey(0), cfg))
+    params = unflatten_like(template, arrays, "params", source=path)
+    return params, cfg, record.get("meta", {})

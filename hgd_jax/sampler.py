@@ -1,0 +1,133 @@
+"""Annealed Langevin dynamics on SE(3), built from a score function (score_sde style).
+
+A *score function* is ``score(rot (B,3,3), trans (B,3), t ()) -> (B, 6)``: translation
+part first (network units), rotation part last, both world-frame (left) tangent
+coordinates.  Guidance composes with it: :func:`guided_score` returns
+``score - alpha * grad L`` where the gradient of a per-grasp loss is taken by
+``jax.grad`` in the same tangent coordinates.
+
+The schedule (authors' code): ``num_levels`` diffusion times evenly spaced from t_max
+to t_min, ``steps_per_level`` Langevin steps each, then ``refine_steps`` noise-free
+steps at t_min.  At level k the step is ``c_k = step_size * (sigma_k / sigma_min)^2``
+and
+
+    v = c_k / 2 * s(H, t_k) + noise_scale * sqrt(c_k) * z,   z ~ N(0, I_6)
+    t' <- t' + v_trans,   R <- Exp(v_rot) R        (updates stay on SE(3))
+
+Static sizes live in :class:`SamplerConfig`; step size, noise scale and guidance scale
+are traced (:class:`SamplerKnobs`), so changing them does not recompile.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from hgd_jax import diffusion, se3
+
+ScoreFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerConfig:
+    num_levels: int = 70
+    steps_per_level: int = 2
+    refine_steps: int = 50
+    t_max: float = 1.0
+    t_min: float = diffusion.T_MIN_SAMPLE
+
+    def __post_init__(self):
+        if self.num_levels < 1 or self.steps_per_level < 1 or self.refine_steps < 0:
+            raise ValueError(f"bad sampler sizes: {self}")
+        if not 0 < self.t_min < self.t_max <= 1.0:
+            raise ValueError(f"need 0 < t_min < t_max <= 1, got {self.t_min}, {self.t_max}")
+
+    @property
+    def num_steps(self) -> int:
+        return self.num_levels * self.steps_per_level + self.refine_steps
+
+
+def small_sampler_config() -> SamplerConfig:
+    return SamplerConfig(num_levels=20, steps_per_level=2, refine_steps=10)
+
+
+class SamplerKnobs(NamedTuple):
+    step_size: jax.Array  # c at sigma_min (authors: 1e-3)
+    noise_scale: jax.Array  # multiplies sqrt(c) z (authors: 0.5)
+    guidance_scale: jax.Array  # alpha (authors' code: 20)
+
+
+def default_knobs(step_size: float = 1e-3, noise_scale: float = 0.5, guidance_scale: float = 20.0) -> SamplerKnobs:
+    return SamplerKnobs(jnp.float32(step_size), jnp.float32(noise_scale), jnp.float32(guidance_scale))
+
+
+def tangent_grad(loss_fn: Callable[[jax.Array, jax.Array], jax.Array]):
+    """Gradient of a per-grasp loss(rot (3,3), trans (3,)) in left tangent coordinates.
+
+    Returns ``g(rot (B,3,3), trans (B,3)) -> (B, 6)`` = d/dxi loss(Exp(xi_rot) R, t + xi_trans) at xi = 0.
+    """
+
+    def at_zero(xi, rot, trans):
+        return loss_fn(se3.so3_exp(xi[3:]) @ rot, trans + xi[:3])
+
+    grad = jax.grad(at_zero)
+    return jax.vmap(lambda r, t: grad(jnp.zeros((6,), r.dtype), r, t))
+
+
+def guided_score(score_fn: ScoreFn, loss_fn, guidance_scale) -> ScoreFn:
+    """Compose a score with guidance: s(H, t) - alpha * grad L(H)."""
+    g = tangent_grad(loss_fn)
+
+    def score(rot, trans, t):
+        return score_fn(rot, trans, t) - guidance_scale * g(rot, trans)
+
+    return score
+
+
+def zero_score(rot, trans, t):
+    """The score of a flat prior: lets guidance act alone (tests, ablations)."""
+    return jnp.zeros(trans.shape[:-1] + (6,), trans.dtype)
+
+
+class LangevinState(NamedTuple):
+    rot: jax.Array  # (B, 3, 3)
+    trans: jax.Array  # (B, 3) network units
+    key: jax.Array
+
+
+def make_langevin_sampler(cfg: SamplerConfig):
+    """Factory: returns ``run(score_fn, rot0, trans0, key, knobs) -> (rot, trans)``."""
+    t_levels = jnp.linspace(cfg.t_max, cfg.t_min, cfg.num_levels)  # (K,)
+    sig_min = diffusion.sigma(cfg.t_min)
+
+    def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs):
+        def step(state: LangevinState, t, noise):
+            key, sub = jax.random.split(state.key)
+            c = knobs.step_size * jnp.square(diffusion.sigma(t) / sig_min)
+            s = score_fn(state.rot, state.trans, t)  # (B, 6)
+            z = jax.random.normal(sub, s.shape, s.dtype)  # (B, 6)
+            v = 0.5 * c * s + noise * knobs.noise_scale * jnp.sqrt(c) * z  # (B, 6)
+            return LangevinState(se3.so3_exp(v[:, 3:]) @ state.rot, state.trans + v[:, :3], key)
+
+        def level(state, t):
+            state = jax.lax.fori_loop(0, cfg.steps_per_level, lambda _, s: step(s, t, 1.0), state)
+            return state, None
+
+        state = LangevinState(rot0, trans0, key)
+        state, _ = jax.lax.scan(level, state, t_levels)
+        if cfg.refine_steps:
+            def refine(s, _):
+                return step(s, jnp.float32(cfg.t_min), 0.0), None
+            state, _ = jax.lax.scan(refine, state, None, length=cfg.refine_steps)
+        return state.rot, state.trans
+
+    return run
+
+
+def prior_init(key: jax.Array, num: int, trans_std: float = 1.0):
+    """Initial grasps from the noise prior: uniform rotations, Gaussian translations
+    (std ``trans_std`` network units, i.e. trans_std / 8 m around the cloud mean)."""
+    kr, kt = jax.random.split(key)
+    return se3.random_rotation(kr, (num,)), trans_std * jax.random.normal(kt, (num, 3))

@@ -1,0 +1,84 @@
+"""Grasp generation for one object: encode the cloud, run (guided) annealed Langevin.
+
+:func:`make_grasp_sampler` returns a pure function (jit it once, vmap it over objects);
+:func:`sample_grasps` is a cached, jitted convenience around it.  Inputs and outputs
+are metres in the object frame; poses map gripper-frame points to object-frame points.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hgd_jax import diffusion, guidance, model as model_lib, se3, sampler as sampler_lib, validation
+
+
+def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_lib.SamplerConfig,
+                       num_grasps: int, *, guided: bool = True, init: str = "prior",
+                       prior_trans_std: float = 1.0):
+    """Build ``fn(params, cloud, key, knobs, target, gknobs, init_pose) -> poses (num_grasps, 4, 4)``.
+
+    cloud (N, 3) metres; knobs: :class:`SamplerKnobs`; target: :class:`GraspTarget`
+    (ignored when not guided); gknobs: :class:`GuidanceKnobs`; init_pose: (4, 4) metres,
+    used when ``init == "pose"`` (every chain starts there, as the authors' code starts at
+    the hand-derived pose) and ignored for ``init == "prior"``.
+    """
+    if init not in ("prior", "pose"):
+        raise ValueError(f"init must be 'prior' or 'pose', got {init!r}")
+    langevin = sampler_lib.make_langevin_sampler(sampler_cfg)
+
+    def fn(params, cloud, key, knobs, target, gknobs, init_pose):
+        norm = diffusion.normalize_cloud(cloud, model_cfg.trans_scale)
+        feat = model_lib.encode_object(params, norm.cloud, model_cfg)  # (D,)
+        score = diffusion.make_score_fn(params, feat, model_cfg)
+        if guided:
+            def loss(rot, trans_n):
+                return guidance.constraint_loss(rot, diffusion.from_network(trans_n, norm), target, gknobs)
+            score = sampler_lib.guided_score(score, loss, knobs.guidance_scale)
+        key, k_init = jax.random.split(key)
+        if init == "prior":
+            rot0, trans0 = sampler_lib.prior_init(k_init, num_grasps, prior_trans_std)
+        else:
+            rot0 = jnp.broadcast_to(se3.pose_rot(init_pose), (num_grasps, 3, 3))
+            trans0 = jnp.broadcast_to(diffusion.to_network(se3.pose_trans(init_pose), norm), (num_grasps, 3))
+        rot, trans_n = langevin(score, rot0, trans0, key, knobs)
+        # re-orthonormalise against float drift after hundreds of left-multiplications
+        rot = se3.quat_to_matrix(se3.matrix_to_quat(rot))
+        return se3.make_pose(rot, diffusion.from_network(trans_n, norm))  # (B, 4, 4)
+
+    return fn
+
+
+@functools.lru_cache(maxsize=64)
+def _jitted(model_cfg, sampler_cfg, num_grasps, guided, init):
+    return jax.jit(make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=guided, init=init))
+
+
+def identity_target() -> guidance.GraspTarget:
+    return guidance.GraspTarget(jnp.zeros(3), jnp.eye(3))
+
+
+def sample_grasps(params, cloud, key, *, model_cfg, sampler_cfg=sampler_lib.SamplerConfig(),
+                  num_grasps: int = 1, knobs=None, target=None, guidance_knobs=None,
+                  init_pose=None):
+    """Jitted, cached sampling for one object. Unguided when ``target is None``."""
+    validation.check_cloud(cloud)
+    if int(num_grasps) < 1:
+        raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
+    if init_pose is not None:
+        validation.check_poses(init_pose, "init_pose")
+        if tuple(np.shape(init_pose)) != (4, 4):
+            raise ValueError(f"init_pose must be one (4, 4) pose, got {np.shape(init_pose)}")
+    if target is not None:
+        validation.check_finite_array(target.point, (3,), "target.point")
+        validation.check_poses(se3.make_pose(jnp.asarray(target.rot, jnp.float32), jnp.zeros(3)), "target.rot")
+    knobs = sampler_lib.default_knobs() if knobs is None else knobs
+    gknobs = guidance.default_knobs() if guidance_knobs is None else guidance_knobs
+    guided = target is not None
+    init = "prior" if init_pose is None else "pose"
+    fn = _jitted(model_cfg, sampler_cfg, int(num_grasps), guided, init)
+    return fn(params, jnp.asarray(cloud, jnp.float32), key, knobs,
+              identity_target() if target is None else target, gknobs,
+              jnp.eye(4) if init_pose is None else jnp.asarray(init_pose, jnp.float32))

@@ -1,0 +1,121 @@
+"""Score network: VN equivariance, adaLN-Zero identity at init, shapes, no NaN under jit."""
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hgd_jax import gripper, layers, model, se3, vn_pointnet
+
+CFG = model.small_config()
+
+
+def _cloud(key, n=128):
+    """A skewed, centred cloud (VN features of a centrally symmetric cloud vanish by design)."""
+    x = jax.random.exponential(key, (n, 3)) * 0.4
+    return x - x.mean(0)
+
+
+@pytest.mark.parametrize("knn", [0, 8])
+def test_vn_encoder_equivariant_and_invariant(knn):
+    cfg = vn_pointnet.VNConfig(hidden=16, latent=12, knn=knn)
+    key = jax.random.PRNGKey(0)
+    p = vn_pointnet.init(key, cfg)
+    x = _cloud(jax.random.PRNGKey(1))
+    rot = jnp.asarray(Rotation.random(random_state=2).as_matrix(), jnp.float32)
+    enc = jax.jit(lambda c: vn_pointnet.apply(p, c, cfg))
+    f, fr = enc(x), enc(x @ rot.T)
+    chex.assert_shape(f["equivariant"], (12, 3))
+    chex.assert_shape(f["invariant"], (36,))
+    chex.assert_tree_all_finite(f)
+    np.testing.assert_allclose(fr["equivariant"], f["equivariant"] @ rot.T, atol=1e-4)
+    np.testing.assert_allclose(fr["invariant"], f["invariant"], atol=1e-4)
+    # and the features are not trivially zero / constant
+    assert float(jnp.std(f["invariant"])) > 1e-3
+
+
+def test_vn_features_depend_on_the_shape():
+    cfg = vn_pointnet.VNConfig(hidden=16, latent=12, knn=8)
+    p = vn_pointnet.init(jax.random.PRNGKey(0), cfg)
+    a = vn_pointnet.apply(p, _cloud(jax.random.PRNGKey(1)), cfg)["invariant"]
+    stretched = _cloud(jax.random.PRNGKey(1)) * jnp.array([2.0, 0.5, 1.0])
+    b = vn_pointnet.apply(p, stretched, cfg)["invariant"]
+    assert float(jnp.max(jnp.abs(a - b))) > 1e-3
+
+
+@pytest.mark.parametrize("backbone", ["dit", "mlp"])
+def test_fresh_model_outputs_exactly_zero(backbone):
+    cfg = model.small_config(backbone=backbone)
+    p = model.init(jax.random.PRNGKey(0), cfg)
+    feat = model.encode_object(p, _cloud(jax.random.PRNGKey(1)), cfg)
+    rot = se3.random_rotation(jax.random.PRNGKey(2), (5,))
+    out = jax.jit(lambda r, t: model.apply(p, feat, r, t, jnp.full((5,), 0.3), cfg))(rot, jnp.ones((5, 3)))
+    chex.assert_shape(out, (5, 6))
+    assert np.all(np.asarray(out) == 0.0)
+
+
+def test_fresh_dit_block_is_identity_and_trained_one_is_not():
+    d = 32
+    p = model._dit_block_init(jax.random.PRNGKey(0), d, 4)
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 7, d))
+    c = jax.random.normal(jax.random.PRNGKey(2), (3, d))
+    y = model.dit_block(p, x, c, num_heads=4)
+    assert np.array_equal(np.asarray(y), np.asarray(x))
+    p["ada"]["w"] = 0.1 * jax.random.normal(jax.random.PRNGKey(3), p["ada"]["w"].shape)
+    y2 = model.dit_block(p, x, c, num_heads=4)
+    assert float(jnp.max(jnp.abs(y2 - x))) > 1e-3
+
+
+def test_model_output_depends_on_grasp_object_and_noise_level_once_trained():
+    cfg = CFG
+    p = model.init(jax.random.PRNGKey(0), cfg)
+    # perturb every zero-initialised weight so the network is generic
+    leaves, tree = jax.tree_util.tree_flatten(p)
+    keys = jax.random.split(jax.random.PRNGKey(9), len(leaves))
+    p = jax.tree_util.tree_unflatten(tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
+    f1 = model.encode_object(p, _cloud(jax.random.PRNGKey(1)), cfg)
+    f2 = model.encode_object(p, _cloud(jax.random.PRNGKey(5)) * 0.5, cfg)
+    rot = se3.random_rotation(jax.random.PRNGKey(2), (4,))
+    tr = jnp.zeros((4, 3))
+    base = model.apply(p, f1, rot, tr, 0.5, cfg)
+    chex.assert_tree_all_finite(base)
+    for other in [model.apply(p, f2, rot, tr, 0.5, cfg), model.apply(p, f1, rot, tr + 0.3, 0.5, cfg),
+                  model.apply(p, f1, rot, tr, 0.05, cfg)]:
+        assert float(jnp.max(jnp.abs(other - base))) > 1e-4
+    # grasps are processed independently: the batch order does not matter
+    perm = jnp.array([2, 0, 3, 1])
+    np.testing.assert_allclose(model.apply(p, f1, rot[perm], tr, 0.5, cfg), base[perm], atol=1e-5)
+
+
+def test_gripper_points_are_fixed_and_in_the_box():
+    a, b = gripper.gripper_points(30), gripper.gripper_points(30)
+    assert a.shape == (30, 3) and np.array_equal(a, b)
+    lo = gripper.POINTS_BOX_CENTER - gripper.POINTS_BOX_SIZE / 2
+    hi = gripper.POINTS_BOX_CENTER + gripper.POINTS_BOX_SIZE / 2
+    assert np.all(a >= lo) and np.all(a <= hi)
+    assert len(np.unique(a.round(6), axis=0)) == 30
+    pose = se3.make_pose(se3.so3_exp(jnp.array([0.0, 0.0, 0.7])), jnp.array([0.1, 0.2, 0.3]))
+    np.testing.assert_allclose(gripper.grasp_points(pose, a), a @ np.asarray(pose[:3, :3]).T + pose[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(gripper.grasp_center(pose), pose[:3, :3] @ gripper.GRASP_CENTER + pose[:3, 3], atol=1e-6)
+
+
+def test_attention_is_permutation_equivariant():
+    p = layers.attention_init(jax.random.PRNGKey(0), 16)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 5, 16))
+    perm = jnp.array([4, 2, 0, 1, 3])
+    np.testing.assert_allclose(layers.attention(p, x[:, perm], 4), layers.attention(p, x, 4)[:, perm], atol=1e-5)
+
+
+def test_sinusoidal_embedding_shape_and_range():
+    e = layers.sinusoidal_embedding(jnp.array([0.0, 10.0, 999.0]), 33)
+    chex.assert_shape(e, (3, 33))
+    assert float(jnp.max(jnp.abs(e))) <= 1.0
+    np.testing.assert_allclose(e[0, :16], 1.0)  # cos(0)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="backbone"):
+        model.ModelConfig(backbone="cnn")
+    with pytest.raises(ValueError, match="divisible"):
+        model.ModelConfig(width=30, num_heads=8)
