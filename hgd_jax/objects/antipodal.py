@@ -1,0 +1,206 @@
+"""Antipodal grasp candidates for the Franka hand, sampled as ACRONYM did.
+
+A surface point p with outward normal n is picked uniformly on the exposed surface; a
+ray from p along -n finds where it leaves the object (q, normal n_q).  The pair is kept
+when the jaw width |q - p| fits the open hand and n_q lies within `cone_angle` of the
+closing axis (both contacts inside a friction-cone-like tolerance).  The gripper's
+closing axis x is q - p (randomly flipped: the hand is symmetric under a half turn
+about its approach axis), its approach axis z is a random direction perpendicular to
+x, and the contact midpoint sits at the grasp centre (0, 0, 0.1034) shifted by a random
+depth offset along z.  Candidates whose open hand would contain object surface points
+are dropped (an approximate pre-filter; the simulator has the final word).
+
+Poses are (K, 4, 4) gripper-to-object transforms (object frame, metres).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from hgd_jax import gripper
+from hgd_jax.objects.geometry import ObjectSDF
+from hgd_jax.objects.pointcloud import _as_rng, _Surface
+from hgd_jax.shapes import CompoundObject
+
+# Open Franka hand as boxes (centre, half extents) in the gripper frame, metres: the palm,
+# and per finger the pad (inner face at |x| = 0.04) and the knuckle.  Same numbers as the
+# simulator's primitive hand (hgd_jax.sim.mjcf), used only to pre-filter candidates.
+GRIPPER_BOXES = np.array([
+    [[0.0, 0.0, 0.030], [0.102, 0.024, 0.026]],
+    [[0.0476, 0.0, 0.10365], [0.0076, 0.00875, 0.00825]],
+    [[-0.0476, 0.0, 0.10365], [0.0076, 0.00875, 0.00825]],
+    [[0.0575, 0.0, 0.0764], [0.0085, 0.011, 0.018]],
+    [[-0.0575, 0.0, 0.0764], [0.0085, 0.011, 0.018]],
+])
+
+
+@dataclasses.dataclass(frozen=True)
+class AntipodalConfig:
+    """Settings of antipodal sampling (metres, radians).
+
+    min_width / max_width: accepted jaw widths |q - p| (the hand opens to 0.08 m).
+    cone_angle: largest angle between the closing axis and the exit normal n_q.
+    depth_range: offset of the contact midpoint along the approach axis relative to the
+      grasp centre z = 0.1034 (positive: towards the finger tips); the pads span z
+      0.0954..0.1119.
+    reject_collisions: drop candidates whose open hand contains object surface points
+      (`collision_points` of them, with `collision_margin` metres of slack).
+    batch: surface points tried per round; max_rounds bounds the work.
+    """
+
+    min_width: float = 0.002
+    max_width: float = gripper.MAX_OPENING - 0.002
+    cone_angle: float = float(np.deg2rad(30.0))
+    depth_range: tuple[float, float] = (-0.006, 0.006)
+    reject_collisions: bool = True
+    collision_points: int = 1024
+    collision_margin: float = 0.0
+    batch: int = 2048
+    max_rounds: int = 40
+    min_step: float = 2e-4
+
+
+def default_config(**overrides) -> AntipodalConfig:
+    """AntipodalConfig with keyword overrides."""
+    return AntipodalConfig(**overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspCandidates:
+    """K candidates: poses (K, 4, 4) float64 gripper->object; contacts (K, 2, 3) [p, q] and
+    normals (K, 2, 3) outward, object frame, metres; widths (K,) = |q - p|; depth (K,) offset
+    along approach; parts (K, 2) int32 indices into part_names of the two contacts."""
+
+    poses: np.ndarray
+    contacts: np.ndarray
+    normals: np.ndarray
+    widths: np.ndarray
+    depth: np.ndarray
+    parts: np.ndarray
+    part_names: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def exit_points(sdf: ObjectSDF, points, directions, max_dist: float, min_step: float = 2e-4,
+                bisect: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Where rays from surface points along inward `directions` leave the object.
+
+    Returns (distance (N,), ok (N,)): ok is False when the ray is still inside after
+    `max_dist` metres.  Inside the object the ray advances by the depth |sdf| (a lower
+    bound of the distance to the surface), at least `min_step`; the exit is bisected.
+    """
+    p, d = np.asarray(points, float), np.asarray(directions, float)
+    n = len(p)
+    t = np.full(n, 1e-5)
+    lo = np.zeros(n)
+    ok = np.zeros(n, bool)
+    active = np.arange(n)
+    while len(active):
+        s = sdf(p[active] + t[active, None] * d[active])
+        out = s >= 0
+        ok[active[out]] = True
+        step = np.maximum(-s, min_step)
+        lo[active[~out]] = t[active[~out]]
+        t[active[~out]] += step[~out]
+        active = active[~out]
+        active = active[t[active] <= max_dist + min_step]
+    hi = t.copy()
+    for _ in range(bisect):
+        mid = 0.5 * (lo + hi)
+        inside = sdf(p + mid[:, None] * d) < 0
+        lo = np.where(inside, mid, lo)
+        hi = np.where(inside, hi, mid)
+    return hi, ok & (hi <= max_dist)
+
+
+def _perpendicular(x: np.ndarray) -> np.ndarray:
+    a = np.where(np.abs(x[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    u = np.cross(x, a)
+    return u / np.linalg.norm(u, axis=-1, keepdims=True)
+
+
+def grasp_poses(p, q, angle, depth, flip) -> np.ndarray:
+    """Poses (K, 4, 4) closing along q - p, approach rotated by `angle` (rad) about that axis,
+    contact midpoint at the grasp centre + `depth` along the approach; `flip` (K,) bool
+    applies the half turn about z (x, y -> -x, -y)."""
+    axis = q - p
+    x = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    u = _perpendicular(x)
+    v = np.cross(x, u)
+    z = np.cos(angle)[:, None] * u + np.sin(angle)[:, None] * v
+    sgn = np.where(flip, -1.0, 1.0)[:, None]
+    x = sgn * x
+    y = np.cross(z, x)
+    poses = np.tile(np.eye(4), (len(p), 1, 1))
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = x, y, z
+    poses[:, :3, 3] = 0.5 * (p + q) - (gripper.GRASP_CENTER[2] + depth)[:, None] * z
+    return poses
+
+
+def hand_contains(poses, points, margin: float = 0.0) -> np.ndarray:
+    """(K,) bool: some of `points` (M, 3, object frame) lie inside the open hand's boxes
+    (:data:`GRIPPER_BOXES` grown by `margin` metres) at each pose (K, 4, 4)."""
+    poses = np.asarray(poses, float)
+    pts = np.asarray(points, float)
+    local = np.einsum("kji,kmj->kmi", poses[:, :3, :3], pts[None] - poses[:, None, :3, 3])  # R^T (x - t)
+    hit = np.zeros(len(poses), bool)
+    for c, h in GRIPPER_BOXES:
+        hit |= np.all(np.abs(local - c) < h + margin, axis=-1).any(-1)
+    return hit
+
+
+def sample_antipodal(obj: CompoundObject, num_grasps: int = 2000, seed=0,
+                     config: AntipodalConfig | None = None) -> GraspCandidates:
+    """Up to `num_grasps` antipodal candidates on `obj` (fewer if the object has few
+    graspable places within `config.max_rounds` rounds)."""
+    cfg = config or default_config()
+    if num_grasps < 1:
+        raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
+    rng = _as_rng(seed)
+    surf = _Surface(obj)
+    sdf = surf.sdf
+    coll_pts = surf.sample(cfg.collision_points, rng)[0] if cfg.reject_collisions else None
+    cos_cone = np.cos(cfg.cone_angle)
+    out = {k: [] for k in ("poses", "contacts", "normals", "widths", "depth", "parts")}
+    have = 0
+    for _ in range(cfg.max_rounds):
+        if have >= num_grasps:
+            break
+        p, n, idx = surf.sample(cfg.batch, rng)
+        if len(p) == 0:
+            continue
+        dist, ok = exit_points(sdf, p, -n, cfg.max_width, cfg.min_step)
+        q = p - dist[:, None] * n
+        nq = sdf.normal(q)
+        ok &= (dist >= cfg.min_width) & (np.einsum("ij,ij->i", nq, -n) >= cos_cone)
+        if not ok.any():
+            continue
+        p, q, n, nq, idx = p[ok], q[ok], n[ok], nq[ok], idx[ok]
+        k = len(p)
+        angle = rng.uniform(0, 2 * np.pi, k)
+        depth = rng.uniform(*cfg.depth_range, k)
+        flip = rng.random(k) < 0.5
+        poses = grasp_poses(p, q, angle, depth, flip)
+        keep = np.ones(k, bool)
+        if cfg.reject_collisions:
+            keep = ~hand_contains(poses, coll_pts, cfg.collision_margin)
+        if not keep.any():
+            continue
+        # part of the exit point: the primitive whose surface it lies on
+        q_part = sdf.part_of_primitive[np.abs(sdf.per_primitive(q[keep])).argmin(-1)]
+        out["poses"].append(poses[keep])
+        out["contacts"].append(np.stack([p[keep], q[keep]], 1))
+        out["normals"].append(np.stack([n[keep], nq[keep]], 1))
+        out["widths"].append(np.linalg.norm(q[keep] - p[keep], axis=-1))
+        out["depth"].append(depth[keep])
+        out["parts"].append(np.stack([sdf.part_of_primitive[idx[keep]], q_part], 1))
+        have += int(keep.sum())
+    if have == 0:
+        return GraspCandidates(np.zeros((0, 4, 4)), np.zeros((0, 2, 3)), np.zeros((0, 2, 3)), np.zeros(0),
+                               np.zeros(0), np.zeros((0, 2), np.int32), obj.parts)
+    cat = {k: np.concatenate(v)[:num_grasps] for k, v in out.items()}
+    return GraspCandidates(cat["poses"], cat["contacts"], cat["normals"], cat["widths"], cat["depth"],
+                           cat["parts"].astype(np.int32), obj.parts)
