@@ -1,0 +1,3 @@
+"""Baselines that turn a human demonstration into gripper grasps without guided diffusion."""
+from hgd_jax.baselines.demograsp import DemoGraspResult, demograsp_detail  # noqa: F401
+from hgd_jax.baselines.demograsp import demograsp  # noqa: F401  (shadows the submodule name)
