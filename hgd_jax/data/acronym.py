@@ -1,0 +1,157 @@
+"""Reader for ACRONYM grasp files (``<Category>_<id>_<scale>.h5``) and their meshes.
+
+ACRONYM layout (h5): ``grasps/transforms`` (N, 4, 4) gripper poses in the frame of the
+*scaled* mesh file (metres); ``grasps/qualities/flex/object_in_gripper`` (N,) 0/1
+success; ``object/file`` mesh path relative to the mesh root; ``object/scale``,
+``object/mass``, ``object/com``, ``object/density``, ``object/friction``;
+``gripper/type`` ('panda').  The gripper frame is the one of :mod:`hgd_jax.gripper`.
+
+:func:`load_acronym_record` moves everything into this project's object frame: the
+mesh is scaled by ``object/scale`` and centred on its bounding-box centre (OakInk), and
+the grasps are translated with it.  h5py is an optional dependency (``pip install
+'hgd-jax[acronym]'``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import glob
+import os
+from typing import Sequence
+
+import numpy as np
+
+from hgd_jax.data.dataset import GraspDataset, ObjectRecord
+from hgd_jax.objects.mesh_io import load_mesh
+from hgd_jax.objects.pointcloud import sample_mesh_surface
+
+SUCCESS_KEY = "grasps/qualities/flex/object_in_gripper"
+
+
+def _h5py():
+    try:
+        import h5py
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError("reading ACRONYM files needs h5py: pip install 'hgd-jax[acronym]'") from e
+    return h5py
+
+
+@dataclasses.dataclass(frozen=True)
+class AcronymFile:
+    """Contents of one ACRONYM .h5 file (grasps in the scaled mesh file's frame, metres)."""
+
+    path: str
+    category: str
+    object_id: str
+    transforms: np.ndarray  # (N, 4, 4) float64
+    success: np.ndarray  # (N,) bool
+    mesh_file: str
+    scale: float
+    mass: float | None = None
+    com: np.ndarray | None = None
+    density: float = 150.0
+    friction: float = 1.0
+    gripper_type: str = "panda"
+    qualities: dict = dataclasses.field(default_factory=dict)
+
+
+def parse_acronym_name(path) -> tuple[str, str, float | None]:
+    """('Mug', '10f6e0...', 0.0109) from '.../Mug_10f6e0..._0.0109.h5' (scale None if absent)."""
+    stem = os.path.splitext(os.path.basename(os.fspath(path)))[0]
+    parts = stem.rsplit("_", 2)
+    if len(parts) == 3:
+        try:
+            return parts[0], parts[1], float(parts[2])
+        except ValueError:
+            pass
+    cat, _, rest = stem.partition("_")
+    return cat, rest, None
+
+
+def _str(v) -> str:
+    v = v[()] if hasattr(v, "shape") else v
+    if isinstance(v, np.ndarray):
+        v = v.reshape(-1)[0] if v.size else b""
+    return v.decode() if isinstance(v, (bytes, np.bytes_)) else str(v)
+
+
+def read_acronym(path) -> AcronymFile:
+    """Read one ACRONYM grasp file (FileNotFoundError if missing, ValueError if not ACRONYM)."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"ACRONYM file not found: {path}")
+    h5py = _h5py()
+    cat, oid, _ = parse_acronym_name(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path} is not an HDF5 file: {e}") from e
+    with f:
+        for key in ("grasps/transforms", SUCCESS_KEY, "object/file", "object/scale"):
+            if key not in f:
+                raise ValueError(f"{path} is not an ACRONYM grasp file: missing '{key}'")
+        tf = np.asarray(f["grasps/transforms"], np.float64)
+        if tf.ndim != 3 or tf.shape[1:] != (4, 4):
+            raise ValueError(f"{path}: grasps/transforms must be (N, 4, 4), got {tf.shape}")
+        ok = np.asarray(f[SUCCESS_KEY]).reshape(-1)
+        if ok.shape != (len(tf),):
+            raise ValueError(f"{path}: {SUCCESS_KEY} has {ok.shape[0]} entries for {len(tf)} grasps")
+        qual = {}
+        if "grasps/qualities/flex" in f:
+            for k, v in f["grasps/qualities/flex"].items():
+                qual[k] = np.asarray(v)
+        get = lambda k, d=None: f[k][()] if k in f else d  # noqa: E731
+        return AcronymFile(
+            path=path, category=cat, object_id=oid, transforms=tf, success=ok > 0.5,
+            mesh_file=_str(f["object/file"]), scale=float(np.asarray(get("object/scale")).reshape(-1)[0]),
+            mass=None if get("object/mass") is None else float(get("object/mass")),
+            com=None if get("object/com") is None else np.asarray(get("object/com"), float),
+            density=float(get("object/density", 150.0)), friction=float(get("object/friction", 1.0)),
+            gripper_type=_str(f["gripper/type"]) if "gripper/type" in f else "panda", qualities=qual)
+
+
+def resolve_mesh(mesh_file: str, mesh_root) -> str:
+    """Path of an ACRONYM mesh: mesh_root / object/file (also tried without its leading folder)."""
+    root = os.fspath(mesh_root)
+    cands = [os.path.join(root, mesh_file), os.path.join(root, mesh_file.split("/", 1)[-1]),
+             os.path.join(root, os.path.basename(mesh_file))]
+    for c in cands:
+        if os.path.isfile(c):
+            return c
+    raise FileNotFoundError(f"mesh {mesh_file!r} not found under {root} (tried {', '.join(cands)})")
+
+
+def load_acronym_record(h5_path, mesh_root, cloud_points: int = 2048, seed=0, split: str = "train"):
+    """(ObjectRecord, centred mesh) of one ACRONYM object in the bounding-box-centred frame."""
+    a = read_acronym(h5_path)
+    mesh, T = load_mesh(resolve_mesh(a.mesh_file, mesh_root), scale=a.scale)
+    grasps = a.transforms.copy()
+    grasps[:, :3, 3] += T[:3, 3]  # grasps are in the scaled file frame: only the centring shift remains
+    pc = sample_mesh_surface(mesh, cloud_points, seed=seed)
+    name = os.path.splitext(os.path.basename(a.path))[0]
+    rec = ObjectRecord(name=name, category=a.category, cloud=pc.points, grasps=grasps.astype(np.float32),
+                       success=a.success, cloud_normals=pc.normals, cloud_parts=pc.parts, part_names=pc.part_names,
+                       outcome=np.where(a.success, 0, 1).astype(np.int8), outcome_names=("success", "failure"),
+                       source="acronym", split=split, scale=a.scale, density=a.density, friction=a.friction)
+    return rec, mesh
+
+
+def acronym_files(path) -> list[str]:
+    """Sorted .h5 files of a directory (or the single file given)."""
+    path = os.fspath(path)
+    if os.path.isfile(path):
+        return [path]
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"ACRONYM grasp directory not found: {path}")
+    return sorted(glob.glob(os.path.join(path, "*.h5")))
+
+
+def load_acronym(h5_paths, mesh_root, cloud_points: int = 2048, seed: int = 0,
+                 split: str = "train") -> GraspDataset:
+    """GraspDataset of ACRONYM objects (a directory, one file, or a list of .h5 files)."""
+    paths: Sequence[str] = (acronym_files(h5_paths) if isinstance(h5_paths, (str, os.PathLike))
+                            else [os.fspath(p) for p in h5_paths])
+    if not paths:
+        raise ValueError(f"no .h5 files in {h5_paths}")
+    recs = [load_acronym_record(p, mesh_root, cloud_points, seed=[seed, i], split=split)[0]
+            for i, p in enumerate(paths)]
+    return GraspDataset(recs)
