@@ -80,7 +80,9 @@ def dsm_loss(params, batch: dict, key: jax.Array, cfg: model_lib.ModelConfig):
     """
     cloud, grasps = batch["cloud"], batch["grasps"]
     o, k = grasps.shape[:2]
-    mask = batch.get("mask", jnp.ones((o, k), bool)).astype(jnp.float32)
+    mask = batch.get("mask", jnp.ones((o, k), bool)).astype(bool)
+    # padded slots may hold anything (even NaN): replace them before they reach the network
+    grasps = jnp.where(mask[..., None, None], grasps, jnp.eye(4, dtype=grasps.dtype))
     kt, ke = jax.random.split(key)
     t = jax.random.uniform(kt, (o, k), minval=T_MIN_TRAIN, maxval=1.0)  # (O, K)
     eps = jax.random.normal(ke, (o, k, 6))  # (O, K, 6)
@@ -94,6 +96,6 @@ def dsm_loss(params, batch: dict, key: jax.Array, cfg: model_lib.ModelConfig):
         return jnp.sum(jnp.square(out + eps_o), -1)  # (K,)
 
     err = jax.vmap(per_object)(cloud, grasps, t, eps)  # (O, K)
-    denom = jnp.maximum(jnp.sum(mask), 1.0)
-    loss = jnp.sum(err * mask) / denom / 6.0
+    denom = jnp.maximum(jnp.sum(mask), 1)
+    loss = jnp.sum(jnp.where(mask, err, 0.0)) / denom / 6.0
     return loss, {"loss": loss}

@@ -57,7 +57,7 @@ def make_train_step(model_cfg: model_lib.ModelConfig, optimizer, cfg: TrainConfi
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         ema = optax.incremental_update(params, state.ema_params, 1.0 - cfg.ema_decay)
-        metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, grad_norm=optax.tree.norm(grads))
         return TrainState(params, ema, opt_state, state.step + 1), metrics
 
     return train_step
