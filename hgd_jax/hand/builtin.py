@@ -220,6 +220,19 @@ def segment_slices() -> list[slice]:
     return [slice(int(starts[k]), int(starts[k + 1])) for k in range(16)]
 
 
+def _buried(verts, part, segments, margin=0.9):
+    """(V,) True for vertices inside another bone's surface (cannot touch anything)."""
+    _, seg = _geometry(np.zeros(mano.NUM_BETAS))
+    inside = np.zeros(len(verts), bool)
+    for s in segments:
+        origin, centre, half = seg[s.joint]
+        e1, e2 = (_PALM_EPS if s.joint == 0 else _FINGER_EPS)
+        u = np.abs(((verts - origin) @ s.frame - centre) / half)  # (V, 3) unit-shape coordinates
+        f = (u[:, 1] ** (2 / e2) + u[:, 2] ** (2 / e2)) ** (e2 / e1) + u[:, 0] ** (2 / e1)
+        inside |= (f < margin) & (part != s.joint)
+    return inside
+
+
 @functools.lru_cache(maxsize=4)
 def _build(dtype_name: str) -> mano.HandModel:
     segments = _segments()
@@ -252,7 +265,7 @@ def _build(dtype_name: str) -> mano.HandModel:
     weights = np.eye(16)[part]
     normals = np.asarray(mano.vertex_normals(jnp.asarray(v0), jnp.asarray(faces)))
     palm_n = np.asarray(mano.MANO_PALM_NORMAL, np.float64)
-    mask = mano.palm_side_mask(normals, part, j0, palm_n)
+    mask = mano.palm_side_mask(normals, part, j0, palm_n) & ~_buried(v0, part, segments)
     dt = jnp.dtype(dtype_name)
     return mano.HandModel(
         v_template=jnp.asarray(v0, dt), shapedirs=jnp.asarray(shapedirs, dt),

@@ -264,13 +264,16 @@ def thumb_palmar_direction(rest_joints16: np.ndarray, palm_normal: np.ndarray) -
 def palm_side_mask(rest_normals: np.ndarray, part: np.ndarray, rest_joints16: np.ndarray,
                    palm_normal: np.ndarray, cos_min: float = PALM_SIDE_COS) -> np.ndarray:
     """Palm-side vertices (V,) bool from the rest pose: the vertex normal is within
-    ``arccos(cos_min)`` of the palm normal (thumb vertices: of the thumb pad direction)."""
+    ``arccos(cos_min)`` of the palm normal (thumb vertices: of the thumb pad direction,
+    and not facing the back of the hand)."""
     n = np.asarray(rest_normals, np.float64)
     pn = np.asarray(palm_normal, np.float64)
     thumb_dir = thumb_palmar_direction(rest_joints16, pn)
     is_thumb = np.isin(np.asarray(part), THUMB_JOINTS)
     target = np.where(is_thumb[:, None], thumb_dir[None], pn[None])  # (V, 3)
-    return np.sum(n * target, -1) > cos_min
+    # thumb vertices must not face the back of the hand either
+    not_dorsal = ~is_thumb | (n @ pn > -0.1)
+    return (np.sum(n * target, -1) > cos_min) & not_dorsal
 
 
 def _unit(v):
