@@ -29,9 +29,10 @@ contacts           (K, 2, 3) f32   the two antipodal contact points (NaN if unkn
 contact_parts      (K, 2) int16    part index of each contact (-1 if unknown)
 =================  ==============  ==========================================================
 
-The manifest lists every finished object with its shard's sha256; ``content_hash`` is
-the sha256 of the sorted ``name:sha256`` lines, so two datasets with equal content hash
-hold identical shards.  Shards and the manifest are written atomically (temp file +
+The manifest lists every finished object with the sha256 of its shard's arrays (names,
+dtypes, shapes, bytes - not the zip container, whose timestamps vary); ``content_hash``
+is the sha256 of the sorted ``name:sha256`` lines, so two datasets with equal content
+hash hold identical data.  Shards and the manifest are written atomically (temp file +
 ``os.replace``), so an interrupted run leaves a valid dataset that a re-run resumes.
 """
 from __future__ import annotations
@@ -120,8 +121,24 @@ def file_sha256(path) -> str:
     return h.hexdigest()
 
 
+def arrays_sha256(arrays: dict) -> str:
+    """sha256 of named arrays (sorted by name; dtype, shape and bytes), independent of zip metadata."""
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def shard_sha256(path) -> str:
+    """Content hash (:func:`arrays_sha256`) of a shard file's arrays."""
+    with np.load(os.fspath(path), allow_pickle=False) as z:
+        return arrays_sha256({k: z[k] for k in z.files})
+
+
 def save_shard(path, rec: ObjectRecord) -> str:
-    """Write `rec` to `path` (.npz, compressed, atomic); returns the file's sha256."""
+    """Write `rec` to `path` (.npz, compressed, atomic); returns its content hash (:func:`shard_sha256`)."""
     k = len(rec.grasps)
     nan = lambda shape: np.full(shape, np.nan, np.float32)  # noqa: E731
     arrays = dict(
@@ -145,7 +162,7 @@ def save_shard(path, rec: ObjectRecord) -> str:
                                  np.int16).reshape(k, 2),
     )
     _atomic_write(os.fspath(path), lambda f: np.savez_compressed(f, **arrays))
-    return file_sha256(path)
+    return arrays_sha256(arrays)
 
 
 def load_shard(path) -> ObjectRecord:
@@ -235,7 +252,7 @@ class DatasetWriter:
         path = os.path.join(self.root, e["shard"])
         if not os.path.isfile(path):
             return False
-        return (not self.verify) or file_sha256(path) == e["sha256"]
+        return (not self.verify) or shard_sha256(path) == e["sha256"]
 
     def add(self, rec: ObjectRecord) -> dict:
         rel = f"shards/{rec.name}.npz"
@@ -286,7 +303,7 @@ def load_dataset(root, split: str | None = None, categories: Sequence[str] | Non
         if categories is not None and e["category"] not in categories:
             continue
         path = os.path.join(root, e["shard"])
-        if verify and file_sha256(path) != e["sha256"]:
+        if verify and shard_sha256(path) != e["sha256"]:
             raise ValueError(f"shard {path} does not match its manifest hash")
         recs.append(load_shard(path))
     return GraspDataset(recs, m, root)

@@ -45,7 +45,8 @@ class AntipodalConfig:
       grasp centre z = 0.1034 (positive: towards the finger tips); the pads span z
       0.0954..0.1119.
     reject_collisions: drop candidates whose open hand contains object surface points
-      (`collision_points` of them, with `collision_margin` metres of slack).
+      (`collision_points` of them, with `collision_margin` metres of slack) or whose
+      hand surface points (5 mm grid) lie inside the object.
     batch: surface points tried per round; max_rounds bounds the work.
     """
 
@@ -54,7 +55,7 @@ class AntipodalConfig:
     cone_angle: float = float(np.deg2rad(30.0))
     depth_range: tuple[float, float] = (-0.006, 0.006)
     reject_collisions: bool = True
-    collision_points: int = 1024
+    collision_points: int = 768
     collision_margin: float = 0.0
     batch: int = 2048
     max_rounds: int = 40
@@ -145,11 +146,52 @@ def hand_contains(poses, points, margin: float = 0.0) -> np.ndarray:
     (:data:`GRIPPER_BOXES` grown by `margin` metres) at each pose (K, 4, 4)."""
     poses = np.asarray(poses, float)
     pts = np.asarray(points, float)
-    local = np.einsum("kji,kmj->kmi", poses[:, :3, :3], pts[None] - poses[:, None, :3, 3])  # R^T (x - t)
     hit = np.zeros(len(poses), bool)
-    for c, h in GRIPPER_BOXES:
-        hit |= np.all(np.abs(local - c) < h + margin, axis=-1).any(-1)
+    for s in range(0, len(poses), 256):
+        P = poses[s:s + 256]
+        local = np.matmul(pts[None] - P[:, None, :3, 3], P[:, :3, :3])  # rows: R^T (x - t)
+        near = np.all(np.abs(local - [0.0, 0.0, 0.06]) < [0.11, 0.035, 0.06 + margin], -1)  # hull of all boxes
+        k, m = np.nonzero(near)
+        if len(k) == 0:
+            continue
+        x = local[k, m]
+        inside = np.zeros(len(k), bool)
+        for c, h in GRIPPER_BOXES:
+            inside |= np.all(np.abs(x - c) < h + margin, axis=-1)
+        hit[s + np.unique(k[inside])] = True
     return hit
+
+
+def hand_surface_points(spacing: float = 0.005) -> np.ndarray:
+    """Grid points (M, 3) on the open hand's boxes (gripper frame, metres): all faces of the
+    finger boxes and the object-facing (+z) face of the palm."""
+    pts = []
+    for b, (c, h) in enumerate(GRIPPER_BOXES):
+        axes = [np.linspace(-hh, hh, max(2, int(np.ceil(2 * hh / spacing)) + 1)) for hh in h]
+        for ax in range(3):
+            for sgn in (-1.0, 1.0):
+                if b == 0 and not (ax == 2 and sgn > 0):
+                    continue
+                o = [axes[i] for i in range(3) if i != ax]
+                g = np.stack(np.meshgrid(*o, indexing="ij"), -1).reshape(-1, 2)
+                full = np.insert(g, ax, sgn * h[ax], axis=1)
+                pts.append(full + c)
+    return np.concatenate(pts)
+
+
+_HAND_POINTS = hand_surface_points()
+
+
+def hand_penetrates(sdf: ObjectSDF, poses, bounds_margin: float = 0.0) -> np.ndarray:
+    """(K,) bool: some point of :func:`hand_surface_points` lies inside the object at each pose."""
+    poses = np.asarray(poses, float)
+    x = np.matmul(_HAND_POINTS, np.swapaxes(poses[:, :3, :3], 1, 2)) + poses[:, None, :3, 3]  # (K, M, 3)
+    flat = x.reshape(-1, 3)
+    near = np.all((flat > sdf.bounds[0] - bounds_margin) & (flat < sdf.bounds[1] + bounds_margin), -1)
+    inside = np.zeros(len(flat), bool)
+    if near.any():
+        inside[near] = sdf(flat[near]) < 0
+    return inside.reshape(len(poses), -1).any(-1)
 
 
 def sample_antipodal(obj: CompoundObject, num_grasps: int = 2000, seed=0,
@@ -187,6 +229,8 @@ def sample_antipodal(obj: CompoundObject, num_grasps: int = 2000, seed=0,
         keep = np.ones(k, bool)
         if cfg.reject_collisions:
             keep = ~hand_contains(poses, coll_pts, cfg.collision_margin)
+            if keep.any():
+                keep[keep] = ~hand_penetrates(sdf, poses[keep])
         if not keep.any():
             continue
         # part of the exit point: the primitive whose surface it lies on

@@ -162,6 +162,7 @@ class ObjectSDF:
                 self.planes.append(None)
         names = obj.parts
         self.part_of_primitive = np.array([names.index(p.part) for p in obj.primitives])
+        self.bounds = object_bounds(obj)  # (2, 3) exact axis-aligned bounds
 
     def _local(self, x: np.ndarray, i: int) -> np.ndarray:
         return (x - self.pos[i]) @ self.rots[i]

@@ -1,0 +1,129 @@
+"""Build the grasp dataset: procedural objects -> antipodal candidates -> MJX labels -> npz shards.
+
+CPU smoke size (the default)::
+
+    python -m experiments.make_dataset --out data/grasps_cpu
+
+Full size on the GPU (see docs/data.md)::
+
+    python -m experiments.make_dataset --out data/grasps_full --split all \
+        --objects-per-category 100 --grasps-per-object 2000 --objects-per-chunk 16 --sim-chunk-size 4096 --workers 12
+
+Resumable: re-running with the same settings skips objects already in the manifest.
+``--acronym DIR --mesh-root DIR`` converts ACRONYM .h5 files into the same shard format.
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import dataclasses
+import functools
+import multiprocessing
+import os
+import sys
+
+from tqdm import tqdm
+
+from hgd_jax.data.dataset import DatasetWriter
+from hgd_jax.data.generate import GeometricLabeller, SimLabeller, label_procedural, prepare_procedural
+from hgd_jax.objects.antipodal import default_config as antipodal_config
+from hgd_jax.objects.procedural import SPLITS, categories, object_name, object_split
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="data/grasps_cpu", help="dataset directory (created; resumed if it exists)")
+    p.add_argument("--split", default="train", choices=(*SPLITS, "all"))
+    p.add_argument("--objects-per-category", type=int, default=1)
+    p.add_argument("--categories", default="all", help="comma-separated category names, or 'all'")
+    p.add_argument("--grasps-per-object", type=int, default=32, help="antipodal candidates per object")
+    p.add_argument("--cloud-points", type=int, default=2048, help="surface points stored per object")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--labeller", default="mjx", choices=("mjx", "geometric"),
+                   help="mjx: simulated check (hgd_jax.sim); geometric: physics-free heuristic for smoke tests")
+    p.add_argument("--objects-per-chunk", type=int, default=4, help="objects labelled by one compiled checker")
+    p.add_argument("--sim-chunk-size", type=int, default=None, help="grasps per vmapped simulator call")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes preparing candidates and clouds (ahead of the simulator); 1 = in-process")
+    p.add_argument("--overwrite", action="store_true", help="discard an existing manifest with other settings")
+    p.add_argument("--verify", action="store_true", help="re-hash finished shards before skipping them")
+    p.add_argument("--acronym", default=None, help="directory of ACRONYM .h5 files to convert instead")
+    p.add_argument("--mesh-root", default=None, help="ACRONYM mesh root (with --acronym)")
+    return p.parse_args(argv)
+
+
+def make_labeller(args):
+    if args.labeller == "geometric":
+        return GeometricLabeller()
+    import hgd_jax.sim as sim
+
+    over = {} if args.sim_chunk_size is None else {"chunk_size": args.sim_chunk_size}
+    return SimLabeller(sim.default_config(**over))
+
+
+def run_acronym(args) -> dict:
+    from hgd_jax.data.acronym import acronym_files, load_acronym_record
+
+    if args.mesh_root is None:
+        raise SystemExit("--acronym needs --mesh-root")
+    files = acronym_files(args.acronym)
+    cfg = {"source": "acronym", "cloud_points": args.cloud_points, "seed": args.seed}
+    w = DatasetWriter(args.out, cfg, overwrite=args.overwrite, verify=args.verify)
+    todo = [f for f in files if not w.done(os.path.splitext(os.path.basename(f))[0])]
+    for i, f in enumerate(tqdm(todo, desc="acronym", unit="obj")):
+        w.add(load_acronym_record(f, args.mesh_root, args.cloud_points, seed=[args.seed, i])[0])
+    return w.manifest
+
+
+def run(args) -> dict:
+    """Generate (or resume) the dataset described by `args`; returns the manifest."""
+    if args.acronym is not None:
+        return run_acronym(args)
+    cats = categories() if args.categories == "all" else tuple(c.strip() for c in args.categories.split(","))
+    splits = SPLITS if args.split == "all" else (args.split,)
+    instances = [cs for s in splits for cs in object_split(s, args.objects_per_category, cats)]
+    labeller = make_labeller(args)
+    anti = antipodal_config()
+    cfg = {"source": "procedural", "grasps_per_object": args.grasps_per_object, "cloud_points": args.cloud_points,
+           "seed": args.seed, "antipodal": dataclasses.asdict(anti), **labeller.settings()}
+    w = DatasetWriter(args.out, cfg, overwrite=args.overwrite, verify=args.verify)
+    todo = [(c, s) for c, s in instances if not w.done(object_name(c, s))]
+    skipped = len(instances) - len(todo)
+    bar = tqdm(total=len(instances), initial=skipped, desc="objects", unit="obj")
+    n = max(1, args.objects_per_chunk)
+    chunks = [todo[i:i + n] for i in range(0, len(todo), n)]
+    prep = functools.partial(prepare_procedural, grasps_per_object=args.grasps_per_object,
+                             cloud_points=args.cloud_points, seed=args.seed, antipodal=anti)
+    pool = (concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"))
+            if args.workers > 1 and len(todo) > 1 else None)
+    try:
+        ahead = [pool.submit(prep, cs) for cs in chunks[0]] if pool and chunks else None
+        for k, chunk in enumerate(chunks):
+            prepared = None
+            if pool:
+                prepared = [f.result() for f in ahead]
+                if k + 1 < len(chunks):  # prepare the next chunk while this one is simulated
+                    ahead = [pool.submit(prep, cs) for cs in chunks[k + 1]]
+            for rec in label_procedural(chunk, labeller, args.grasps_per_object, args.cloud_points, args.seed,
+                                        anti, prepared=prepared):
+                w.add(rec)
+                bar.update(1)
+            m = w.manifest
+            bar.set_postfix(grasps=m["num_grasps"], success=f"{m['num_success'] / max(1, m['num_grasps']):.2f}")
+    finally:
+        if pool:
+            pool.shutdown(cancel_futures=True)
+        bar.close()
+    return w.manifest
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    m = run(args)
+    print(f"{args.out}: {m['num_objects']} objects, {m['num_grasps']} grasps, {m['num_success']} successful; "
+          f"content hash {m['content_hash'][:16]}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
