@@ -59,7 +59,8 @@ def test_without_finger_contacts_uses_fingertip_midpoint(model):
     out = forward(model, p)
     g = np.linspace(-0.01, 0.01, 5)
     X, Z = np.meshgrid(g, g)
-    cloud = np.stack([X.ravel() - 0.046, np.full(X.size, -0.0125), Z.ravel() - 0.004], 1).astype(np.float32)
+    cloud = np.stack([X.ravel() - builtin._PALM_CENTRE[0], np.full(X.size, 0.001 - builtin._PALM_HALF[1]),
+                      Z.ravel() + builtin._PALM_CENTRE[2]], 1).astype(np.float32)
     r = _detail(cloud, p, model)  # the palm touches, thumb and index do not
     assert int(r.source) == SOURCE_FINGERTIPS and int(r.num_thumb) == 0
     j = np.asarray(out.joints)

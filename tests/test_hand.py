@@ -201,7 +201,8 @@ def test_builtin_zero_pose_is_flat_hand_with_fingertips_at_finger_ends(hand):
         assert np.linalg.norm(chain[3] - chain[2]) > 0.015  # beyond the last joint
     # fingers point along -x (MANO right-hand rest frame), thumb on +z, palm faces -y
     for name in ("index", "middle", "ring", "pinky"):
-        assert j[mano.TIP21[name], 0] < -0.14
+        d = j[mano.TIP21[name]] - j[mano.TIP21[name] - 3]
+        assert j[mano.TIP21[name], 0] < -0.12 and d[0] < -0.85 * np.linalg.norm(d)
     assert j[mano.TIP21["thumb"], 2] > 0.07
     palm = np.asarray(out.palm_mask)[slices[0]]
     assert np.all(np.asarray(out.normals)[slices[0]][palm] @ np.array([0, -1.0, 0]) > mano.PALM_SIDE_COS)

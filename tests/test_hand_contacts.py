@@ -15,8 +15,8 @@ from hgd_jax.hand.mano import forward, mano_params
 from hgd_jax.hand.targets import (HAND_TO_GRIPPER, SOURCE_CONTACTS, SOURCE_FALLBACK, demo_to_target,
                                   wrist_orientation)
 
-PALM_Y = -0.0135  # palmar face of the built-in palm in the rest pose (y)
-CX, CZ = -0.046, -0.004  # palm centre (x, z) of the built-in hand
+PALM_Y = -builtin._PALM_HALF[1]  # palmar face of the built-in palm in the rest pose (y)
+CX, CZ = -builtin._PALM_CENTRE[0], builtin._PALM_CENTRE[2]  # palm centre (x, z)
 HALF = 0.01  # half size of the box's top face (m)
 
 _target = jax.jit(demo_to_target)

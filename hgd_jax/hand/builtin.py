@@ -10,10 +10,13 @@ wrist joint at the origin, fingers along -x, palm facing -y, thumb on the +z sid
 Geometry: one closed surface per bone, a superellipsoid (tube with rounded ends) meshed in
 rings with roughly even vertex spacing (~5-6 mm, like MANO's palm), rigidly skinned to its
 joint (one-hot weights, no pose blend shapes).  The palm is a flat rounded box (about
-10 x 8.6 x 2.7 cm); fingers and thumb are tubes of 1.2-2.8 cm diameter whose ends overlap
-the neighbouring bones by 12 % of the bone length.  Bone lengths and finger spacing are
-those of an adult right hand (hand length ~18.5 cm, middle finger 9.5 cm, palm breadth
-8.6 cm); they are our own round numbers, not MANO's.
+9.1 x 8 x 2.7 cm); fingers and thumb are tubes of 1.2-2.8 cm diameter whose ends overlap
+the neighbouring bones by 12 % of the bone length.  Bone lengths are round numbers of a
+medium adult right hand (hand length ~18 cm, middle finger 8.7 cm from its MCP joint,
+palm breadth 8 cm); the knuckle positions and finger splay of the rest pose were chosen
+close (within ~1 cm) to the MANO mean hand's published rest joint layout, fingers fanned
+out from +4 deg (index) to -30 deg (little finger), so OakInk finger poses bend similar
+fingers in similar directions.
 
 Shape (10,) approximates MANO's first betas loosely by named, linear blend shapes (one unit
 ~ one standard deviation of adult hands):
@@ -38,22 +41,22 @@ OVERLAP = 0.12  # fraction of a bone's length by which its tube reaches past eac
 # finger: (MCP joint, MCP position (m), splay angle towards +z (deg), bone lengths (m),
 #          (thickness, width) half-sizes per bone (m))
 _FINGERS = {
-    "index": (1, (-0.086, 0.000, 0.024), 6.0, (0.040, 0.023, 0.021),
+    "index": (1, (-0.088, -0.003, 0.020), 4.0, (0.036, 0.022, 0.021),
               ((0.0088, 0.0098), (0.0078, 0.0088), (0.0068, 0.0078))),
-    "middle": (4, (-0.090, 0.000, 0.003), 0.0, (0.045, 0.027, 0.023),
+    "middle": (4, (-0.093, -0.002, -0.003), -9.0, (0.040, 0.025, 0.022),
                ((0.0091, 0.0101), (0.0081, 0.0091), (0.0071, 0.0081))),
-    "pinky": (7, (-0.076, -0.003, -0.033), -13.0, (0.033, 0.020, 0.020),
+    "pinky": (7, (-0.074, -0.007, -0.040), -30.0, (0.029, 0.018, 0.018),
               ((0.0076, 0.0084), (0.0068, 0.0076), (0.0061, 0.0069))),
-    "ring": (10, (-0.084, -0.001, -0.016), -6.0, (0.042, 0.026, 0.022),
+    "ring": (10, (-0.085, -0.004, -0.024), -16.0, (0.037, 0.024, 0.021),
              ((0.0086, 0.0096), (0.0076, 0.0086), (0.0067, 0.0077))),
-    "thumb": (13, (-0.020, -0.008, 0.022), None, (0.042, 0.032, 0.029),
+    "thumb": (13, (-0.024, -0.014, 0.025), None, (0.031, 0.027, 0.033),
               ((0.0125, 0.0140), (0.0105, 0.0112), (0.0092, 0.0098))),
 }
-_THUMB_DIR = np.array([-0.70, -0.15, 0.70])
+_THUMB_DIR = np.array([-0.75, -0.10, 0.65])
 # palm: centre offset from the wrist in the palm frame (along fingers, palmar, radial),
 # half-sizes (length, thickness, breadth), exponents (lengthwise, cross-section)
-_PALM_CENTRE = (0.046, 0.0, -0.004)
-_PALM_HALF = (0.049, 0.0135, 0.043)
+_PALM_CENTRE = (0.0425, 0.0, -0.010)
+_PALM_HALF = (0.0455, 0.0135, 0.040)
 _PALM_EPS = (0.35, 0.5)
 _FINGER_EPS = (0.6, 1.0)
 # mesh resolution: (rings, vertices per ring)
