@@ -61,12 +61,29 @@ def perturb(rot: jax.Array, trans: jax.Array, eps: jax.Array, sig: jax.Array):
     return se3.so3_exp(d[..., 3:]) @ rot, trans + d[..., :3]
 
 
-def make_score_fn(params, obj_feat, cfg: model_lib.ModelConfig):
-    """Score s(rot, trans, t) -> (B, 6) for one encoded object (score_sde style closure)."""
+class NoiseLevel(NamedTuple):
+    """A noise level as the sampler passes it: time t and its row in a precomputed table."""
 
-    def score(rot, trans, t):
-        out = model_lib.apply(params, obj_feat, rot, trans, t, cfg)  # (B, 6)
-        return out / sigma(t)[..., None]
+    t: jax.Array  # () diffusion time
+    index: jax.Array  # () int32 row of ``t_table`` (ignored without a table)
+
+
+def make_score_fn(params, obj_feat, cfg: model_lib.ModelConfig, t_table=None):
+    """Score ``s(rot, trans, level: NoiseLevel) -> (B, 6)`` for one encoded object.
+
+    With ``t_table`` (K,) the conditioning (time embedding, adaLN modulations) is computed
+    for every listed time once, here, and looked up by ``level.index`` in the loop.
+    """
+    p_c = model_lib.cast_params(params, cfg)
+    table = None if t_table is None else model_lib.condition(params, obj_feat, t_table, cfg)
+
+    def score(rot, trans, level: NoiseLevel):
+        if table is None:
+            cond = model_lib.condition(params, obj_feat, level.t, cfg)
+        else:
+            cond = jax.tree_util.tree_map(lambda a: a[level.index], table)
+        out = model_lib.apply_conditioned(p_c, cond, rot, trans, cfg)  # (B, 6)
+        return out / sigma(level.t)
 
     return score
 

@@ -43,6 +43,7 @@ class ModelConfig:
     mlp_layers: int = 6  # MLP backbone hidden layers
     time_freq_dim: int = 256  # sinusoidal embedding size before its MLP
     trans_scale: float = 8.0  # metres -> network units
+    compute_dtype: str = "float32"  # "bfloat16": token path in bf16 (params cast once)
     vn: vn_pointnet.VNConfig = vn_pointnet.VNConfig()
 
     def __post_init__(self):
@@ -82,15 +83,19 @@ def _modulate(x, shift, scale):
     return x * (1.0 + scale[..., None, :]) + shift[..., None, :]
 
 
-def dit_block(p: Params, x: jax.Array, c: jax.Array, num_heads: int) -> jax.Array:
-    """One adaLN-Zero block. x: (B, G, D) tokens, c: (B, D) or (D,) condition."""
-    mod = layers.dense(p["ada"], jax.nn.silu(c))  # (B, 6D)
+def dit_block_modulated(p: Params, x: jax.Array, mod: jax.Array, num_heads: int) -> jax.Array:
+    """One adaLN-Zero block given its modulation ``mod`` (B, 6D) or (6D,). x: (B, G, D)."""
     sh1, sc1, g1, sh2, sc2, g2 = jnp.split(mod, 6, axis=-1)  # 6 x (B, D)
     h = _modulate(layers.layer_norm(None, x), sh1, sc1)  # (B, G, D)
     x = x + g1[..., None, :] * layers.attention(p["attn"], h, num_heads)  # (B, G, D)
     h = _modulate(layers.layer_norm(None, x), sh2, sc2)  # (B, G, D)
     x = x + g2[..., None, :] * layers.mlp(p["mlp"], h, act=lambda z: jax.nn.gelu(z, approximate=True))
     return x  # (B, G, D)
+
+
+def dit_block(p: Params, x: jax.Array, c: jax.Array, num_heads: int) -> jax.Array:
+    """One adaLN-Zero block. x: (B, G, D) tokens, c: (B, D) or (D,) condition."""
+    return dit_block_modulated(p, x, layers.dense(p["ada"], jax.nn.silu(c)), num_heads)
 
 
 def init(key: jax.Array, cfg: ModelConfig) -> Params:
@@ -129,6 +134,41 @@ def embed_time(p: Params, t: jax.Array, cfg: ModelConfig) -> jax.Array:
     return layers.mlp(p["time"], e, act=jax.nn.silu)  # (..., D)
 
 
+def condition(p: Params, obj_feat: jax.Array, t: jax.Array, cfg: ModelConfig) -> dict:
+    """Everything that depends only on (object, noise level): c = f_o + f_t and, for the
+    DiT, every block's adaLN modulation.  Leaves have t's leading shape.  The sampler
+    computes this once per noise level, outside its loop."""
+    c = obj_feat + embed_time(p, t, cfg)  # (..., D)
+    if cfg.backbone == "mlp":
+        return {"c": c}
+    sc = jax.nn.silu(c)
+    return {"mods": {f"b{i}": layers.dense(p["blocks"][f"b{i}"]["ada"], sc) for i in range(cfg.depth)},  # (..., 6D)
+            "final": layers.dense(p["final"]["ada"], sc)}  # (..., 2D)
+
+
+def apply_conditioned(p: Params, cond: dict, rot: jax.Array, trans: jax.Array, cfg: ModelConfig) -> jax.Array:
+    """Raw output (B, 6) from precomputed :func:`condition` (leaves (B, .) or unbatched)."""
+    dt = jnp.dtype(cfg.compute_dtype)
+    pts = jnp.asarray(gripper.gripper_points(cfg.num_points) * cfg.trans_scale, rot.dtype)  # (G, 3)
+    xg = jnp.einsum("bij,gj->bgi", rot, pts) + trans[:, None, :]  # (B, G, 3) gripper points
+    if cfg.backbone == "mlp":
+        c = jnp.broadcast_to(cond["c"], (xg.shape[0], cond["c"].shape[-1]))  # (B, D)
+        x = jnp.concatenate([xg.reshape(xg.shape[0], -1), c], -1).astype(dt)  # (B, 3G + D)
+        return layers.mlp(p["mlp"], x, act=jax.nn.silu).astype(jnp.float32)  # (B, 6)
+    x = layers.mlp(p["token"], xg.astype(dt), act=jax.nn.silu) + p["pos"]  # (B, G, D)
+    for i in range(cfg.depth):
+        x = dit_block_modulated(p["blocks"][f"b{i}"], x, cond["mods"][f"b{i}"].astype(dt), cfg.num_heads)
+    sh, sc = jnp.split(cond["final"].astype(dt), 2, -1)  # (B, D) x2
+    x = _modulate(layers.layer_norm(None, x), sh, sc)  # (B, G, D)
+    return layers.dense(p["final"]["out"], jnp.mean(x, axis=-2)).astype(jnp.float32)  # (B, 6)
+
+
+def cast_params(p: Params, cfg: ModelConfig) -> Params:
+    """Parameters in the compute dtype (do it once, outside loops)."""
+    dt = jnp.dtype(cfg.compute_dtype)
+    return p if dt == jnp.float32 else jax.tree_util.tree_map(lambda a: a.astype(dt), p)
+
+
 def apply(p: Params, obj_feat: jax.Array, rot: jax.Array, trans: jax.Array, t: jax.Array,
           cfg: ModelConfig) -> jax.Array:
     """Raw network output (B, 6) for B grasps of one object.
@@ -136,18 +176,8 @@ def apply(p: Params, obj_feat: jax.Array, rot: jax.Array, trans: jax.Array, t: j
     obj_feat (D,) from :func:`encode_object`; rot (B, 3, 3); trans (B, 3) network units;
     t (B,) or () diffusion time.
     """
-    pts = jnp.asarray(gripper.gripper_points(cfg.num_points) * cfg.trans_scale, rot.dtype)  # (G, 3)
-    xg = jnp.einsum("bij,gj->bgi", rot, pts) + trans[:, None, :]  # (B, G, 3) gripper points
-    c = obj_feat + embed_time(p, jnp.broadcast_to(t, trans.shape[:1]), cfg)  # (B, D)
-    if cfg.backbone == "mlp":
-        x = jnp.concatenate([xg.reshape(xg.shape[0], -1), c], -1)  # (B, 3G + D)
-        return layers.mlp(p["mlp"], x, act=jax.nn.silu)  # (B, 6)
-    x = layers.mlp(p["token"], xg, act=jax.nn.silu) + p["pos"]  # (B, G, D)
-    for i in range(cfg.depth):
-        x = dit_block(p["blocks"][f"b{i}"], x, c, cfg.num_heads)  # (B, G, D)
-    sh, sc = jnp.split(layers.dense(p["final"]["ada"], jax.nn.silu(c)), 2, -1)  # (B, D) x2
-    x = _modulate(layers.layer_norm(None, x), sh, sc)  # (B, G, D)
-    return layers.dense(p["final"]["out"], jnp.mean(x, axis=-2))  # (B, 6)
+    cond = condition(p, obj_feat, jnp.broadcast_to(t, trans.shape[:1]), cfg)
+    return apply_conditioned(cast_params(p, cfg), cond, rot, trans, cfg)
 
 
 def num_params(p: Params) -> int:

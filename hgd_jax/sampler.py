@@ -1,6 +1,8 @@
 """Annealed Langevin dynamics on SE(3), built from a score function (score_sde style).
 
-A *score function* is ``score(rot (B,3,3), trans (B,3), t ()) -> (B, 6)``: translation
+A *score function* is ``score(rot (B,3,3), trans (B,3), level) -> (B, 6)``, with
+``level`` a :class:`hgd_jax.diffusion.NoiseLevel` (time t and its row in
+:func:`level_times`, so a network can precompute its per-level conditioning): translation
 part first (network units), rotation part last, both world-frame (left) tangent
 coordinates.  Guidance composes with it: :func:`guided_score` returns
 ``score - alpha * grad L`` where the gradient of a per-grasp loss is taken by
@@ -37,6 +39,7 @@ class SamplerConfig:
     refine_steps: int = 50
     t_max: float = 1.0
     t_min: float = diffusion.T_MIN_SAMPLE
+    unroll: int = 1  # lax.scan unroll of the level loop (fewer loop iterations on GPU)
 
     def __post_init__(self):
         if self.num_levels < 1 or self.steps_per_level < 1 or self.refine_steps < 0:
@@ -47,6 +50,11 @@ class SamplerConfig:
     @property
     def num_steps(self) -> int:
         return self.num_levels * self.steps_per_level + self.refine_steps
+
+
+def level_times(cfg: SamplerConfig) -> jax.Array:
+    """Diffusion times of the levels, then t_min for the refinement steps: (num_levels + 1,)."""
+    return jnp.concatenate([jnp.linspace(cfg.t_max, cfg.t_min, cfg.num_levels), jnp.array([cfg.t_min])])
 
 
 def small_sampler_config() -> SamplerConfig:
@@ -80,13 +88,13 @@ def guided_score(score_fn: ScoreFn, loss_fn, guidance_scale) -> ScoreFn:
     """Compose a score with guidance: s(H, t) - alpha * grad L(H)."""
     g = tangent_grad(loss_fn)
 
-    def score(rot, trans, t):
-        return score_fn(rot, trans, t) - guidance_scale * g(rot, trans)
+    def score(rot, trans, level):
+        return score_fn(rot, trans, level) - guidance_scale * g(rot, trans)
 
     return score
 
 
-def zero_score(rot, trans, t):
+def zero_score(rot, trans, level):
     """The score of a flat prior: lets guidance act alone (tests, ablations)."""
     return jnp.zeros(trans.shape[:-1] + (6,), trans.dtype)
 
@@ -99,28 +107,33 @@ class LangevinState(NamedTuple):
 
 def make_langevin_sampler(cfg: SamplerConfig):
     """Factory: returns ``run(score_fn, rot0, trans0, key, knobs) -> (rot, trans)``."""
-    t_levels = jnp.linspace(cfg.t_max, cfg.t_min, cfg.num_levels)  # (K,)
+    times = level_times(cfg)  # (K + 1,)
     sig_min = diffusion.sigma(cfg.t_min)
 
     def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs):
-        def step(state: LangevinState, t, noise):
+        def step(state: LangevinState, level: diffusion.NoiseLevel, noise):
             key, sub = jax.random.split(state.key)
-            c = knobs.step_size * jnp.square(diffusion.sigma(t) / sig_min)
-            s = score_fn(state.rot, state.trans, t)  # (B, 6)
+            c = knobs.step_size * jnp.square(diffusion.sigma(level.t) / sig_min)
+            s = score_fn(state.rot, state.trans, level)  # (B, 6)
             z = jax.random.normal(sub, s.shape, s.dtype)  # (B, 6)
             v = 0.5 * c * s + noise * knobs.noise_scale * jnp.sqrt(c) * z  # (B, 6)
             return LangevinState(se3.so3_exp(v[:, 3:]) @ state.rot, state.trans + v[:, :3], key)
 
-        def level(state, t):
-            state = jax.lax.fori_loop(0, cfg.steps_per_level, lambda _, s: step(s, t, 1.0), state)
+        def level(state, xs):
+            lv = diffusion.NoiseLevel(*xs)
+            state = jax.lax.fori_loop(0, cfg.steps_per_level, lambda _, s: step(s, lv, 1.0), state,
+                                      unroll=True)
             return state, None
 
         state = LangevinState(rot0, trans0, key)
-        state, _ = jax.lax.scan(level, state, t_levels)
+        idx = jnp.arange(cfg.num_levels, dtype=jnp.int32)
+        state, _ = jax.lax.scan(level, state, (times[:-1], idx), unroll=cfg.unroll)
         if cfg.refine_steps:
+            last = diffusion.NoiseLevel(times[-1], jnp.int32(cfg.num_levels))
+
             def refine(s, _):
-                return step(s, jnp.float32(cfg.t_min), 0.0), None
-            state, _ = jax.lax.scan(refine, state, None, length=cfg.refine_steps)
+                return step(s, last, 0.0), None
+            state, _ = jax.lax.scan(refine, state, None, length=cfg.refine_steps, unroll=cfg.unroll)
         return state.rot, state.trans
 
     return run

@@ -32,7 +32,7 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_li
     def fn(params, cloud, key, knobs, target, gknobs, init_pose):
         norm = diffusion.normalize_cloud(cloud, model_cfg.trans_scale)
         feat = model_lib.encode_object(params, norm.cloud, model_cfg)  # (D,)
-        score = diffusion.make_score_fn(params, feat, model_cfg)
+        score = diffusion.make_score_fn(params, feat, model_cfg, sampler_lib.level_times(sampler_cfg))
         if guided:
             def loss(rot, trans_n):
                 return guidance.constraint_loss(rot, diffusion.from_network(trans_n, norm), target, gknobs)

@@ -1,4 +1,6 @@
 """Score network: VN equivariance, adaLN-Zero identity at init, shapes, no NaN under jit."""
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -119,3 +121,29 @@ def test_config_validation():
         model.ModelConfig(backbone="cnn")
     with pytest.raises(ValueError, match="divisible"):
         model.ModelConfig(width=30, num_heads=8)
+
+
+def _generic_params(cfg, seed=9):
+    p = model.init(jax.random.PRNGKey(0), cfg)
+    leaves, tree = jax.tree_util.tree_flatten(p)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
+
+
+@pytest.mark.parametrize("backbone", ["dit", "mlp"])
+def test_precomputed_conditioning_and_bf16_match_float32(backbone):
+    from hgd_jax import diffusion
+    cfg = model.small_config(backbone=backbone)
+    p = _generic_params(cfg)
+    feat = model.encode_object(p, _cloud(jax.random.PRNGKey(1)), cfg)
+    rot, tr = se3.random_rotation(jax.random.PRNGKey(2), (6,)), 0.3 * jnp.ones((6, 3))
+    table = jnp.array([0.9, 0.4, 0.01])
+    lv = diffusion.NoiseLevel(table[1], jnp.int32(1))
+    direct = diffusion.make_score_fn(p, feat, cfg)(rot, tr, lv)
+    tabled = diffusion.make_score_fn(p, feat, cfg, table)(rot, tr, lv)
+    np.testing.assert_allclose(tabled, direct, rtol=1e-5, atol=1e-5)
+    cfg16 = dataclasses.replace(cfg, compute_dtype="bfloat16")
+    low = diffusion.make_score_fn(p, feat, cfg16, table)(rot, tr, lv)
+    assert low.dtype == jnp.float32
+    rel = float(jnp.linalg.norm(low - direct) / jnp.linalg.norm(direct))
+    assert 0 < rel < 3e-2, rel

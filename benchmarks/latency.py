@@ -1,0 +1,188 @@
+"""End-to-end latency of guided grasp sampling (object encoding + all Langevin steps + guidance).
+
+    python -m benchmarks.latency                      # defaults for the device found
+    python -m benchmarks.latency --model paper --out benchmarks/results/latency-h100.json
+
+Cases: 1, 10, 100, 1000 grasps on one object and 32 objects x 100 grasps (vmap over
+objects).  For each: compile time, median / p10 / p90 / min of >= 20 timed runs after a
+warm-up (``block_until_ready``; a fresh key each run), FLOPs per call and the achieved
+rate, and the paper's times (RTX 3090, PyTorch: 0.191 s for 1 grasp, 0.716 s for 100)
+divided by ours.  On the CPU it also divides the authors' PyTorch sampler timed on this
+project's 2-core CPU machine (FACTS.md) by ours.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hgd_jax import guidance, model as model_lib, sampler as sampler_lib, sampling, se3
+
+PAPER_GPU_S = {1: 0.191, 100: 0.716}  # HGDiffuser, RTX 3090, PyTorch
+AUTHORS_CPU_S = {"dit": {1: 4.03, 10: 6.66, 100: 36.4}, "mlp": {1: 4.32, 10: 9.41, 100: 24.9}}
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return getattr(d, "device_kind", d.platform) if d.platform != "cpu" else f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+def _flops(compiled) -> float | None:
+    try:
+        ca = compiled.cost_analysis()
+        if isinstance(ca, (list, tuple)):
+            ca = ca[0]
+        return float(ca.get("flops", float("nan")))
+    except Exception:  # cost analysis is best effort
+        return None
+
+
+def _cloud(key, n):
+    x = jax.random.normal(key, (n, 3)) * jnp.array([0.04, 0.03, 0.08])
+    return x
+
+
+def _targets(key, n_obj):
+    k1, k2 = jax.random.split(key)
+    return guidance.GraspTarget(0.02 * jax.random.normal(k1, (n_obj, 3)), se3.random_rotation(k2, (n_obj,)))
+
+
+def per_step_flops(params, model_cfg, num_grasps, cloud) -> float | None:
+    """FLOPs of one guided Langevin step + of the encoder, from XLA's cost analysis.
+
+    XLA counts a while-loop body once, not times its trip count, so the whole-call number
+    under-counts; this one is multiplied by the number of steps instead.
+    """
+    from hgd_jax import diffusion
+    norm = diffusion.normalize_cloud(cloud, model_cfg.trans_scale)
+    tgt = guidance.GraspTarget(jnp.zeros(3), jnp.eye(3))
+    gk, kn = guidance.default_knobs(), sampler_lib.default_knobs()
+
+    def one_step(p, feat, rot, trans, t):
+        score = diffusion.make_score_fn(p, feat, model_cfg)
+        loss = lambda r, tr: guidance.constraint_loss(r, diffusion.from_network(tr, norm), tgt, gk)
+        return sampler_lib.guided_score(score, loss, kn.guidance_scale)(rot, trans, diffusion.NoiseLevel(t, jnp.int32(0)))
+
+    feat = model_lib.encode_object(params, norm.cloud, model_cfg)
+    rot = jnp.broadcast_to(jnp.eye(3), (num_grasps, 3, 3))
+    f_step = _flops(jax.jit(one_step).lower(params, feat, rot, jnp.zeros((num_grasps, 3)), jnp.float32(0.5)).compile())
+    f_enc = _flops(jax.jit(lambda p, c: model_lib.encode_object(p, c, model_cfg)).lower(params, norm.cloud).compile())
+    if f_step is None or f_enc is None:
+        return None
+    return f_step, f_enc
+
+
+def time_case(fn, make_args, repeats: int, warmup: int = 3):
+    args0 = make_args(0)
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args0).compile()
+    compile_s = time.perf_counter() - t0
+    for i in range(warmup):
+        jax.block_until_ready(compiled(*make_args(1000 + i)))
+    times = []
+    for i in range(repeats):
+        args = make_args(i + 1)
+        jax.block_until_ready(args)
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    return compiled, compile_s, times
+
+
+def main(argv=None):
+    on_cpu = jax.devices()[0].platform == "cpu"
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", choices=["paper", "small"], default="paper")
+    ap.add_argument("--backbone", choices=["dit", "mlp", "both"], default="both" if not on_cpu else "dit")
+    ap.add_argument("--grasps", default="1,10,100" if on_cpu else "1,10,100,1000",
+                    help="comma-separated grasp counts on one object")
+    ap.add_argument("--objects", default="4x100" if on_cpu else "32x100", help="OxG case (vmap over objects); '' to skip")
+    ap.add_argument("--points", type=int, default=1024)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--schedule", choices=["paper", "small"], default="paper",
+                    help="paper: 70 levels x 2 steps + 50 refinement steps")
+    ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/latency-<device>.json)")
+    args = ap.parse_args(argv)
+
+    sc = sampler_lib.SamplerConfig() if args.schedule == "paper" else sampler_lib.small_sampler_config()
+    backbones = ["dit", "mlp"] if args.backbone == "both" else [args.backbone]
+    dev = device_name()
+    rows = []
+    key = jax.random.PRNGKey(0)
+    for bb in backbones:
+        cfg = model_lib.ModelConfig(backbone=bb) if args.model == "paper" else model_lib.small_config(backbone=bb)
+        params = model_lib.init(key, cfg)
+        cases = [(1, int(g)) for g in args.grasps.split(",") if g]
+        if args.objects:
+            o, g = (int(v) for v in args.objects.lower().split("x"))
+            cases.append((o, g))
+        for n_obj, n_grasp in cases:
+            fn1 = sampling.make_grasp_sampler(cfg, sc, n_grasp, guided=True, init="prior")
+            if n_obj == 1:
+                def make_args(i, n_grasp=n_grasp):
+                    k = jax.random.PRNGKey(i)
+                    kc, kt, ks = jax.random.split(k, 3)
+                    tgt = jax.tree_util.tree_map(lambda x: x[0], _targets(kt, 1))
+                    return (params, _cloud(kc, args.points), ks, sampler_lib.default_knobs(), tgt,
+                            guidance.default_knobs(), jnp.eye(4))
+                fn = fn1
+            else:
+                def make_args(i, n_obj=n_obj):
+                    k = jax.random.PRNGKey(i)
+                    kc, kt, ks = jax.random.split(k, 3)
+                    clouds = jax.vmap(lambda kk: _cloud(kk, args.points))(jax.random.split(kc, n_obj))
+                    return (params, clouds, jax.random.split(ks, n_obj), sampler_lib.default_knobs(),
+                            _targets(kt, n_obj), guidance.default_knobs(), jnp.eye(4))
+                fn = jax.vmap(fn1, in_axes=(None, 0, 0, None, 0, None, None))
+            compiled, compile_s, times = time_case(fn, make_args, args.repeats)
+            med = statistics.median(times)
+            fl = per_step_flops(params, cfg, n_grasp, _cloud(key, args.points))
+            flops = None if fl is None else n_obj * (fl[0] * sc.num_steps + fl[1])
+            row = {
+                "backbone": bb, "objects": n_obj, "grasps": n_grasp, "median_s": med,
+                "p10_s": float(np.percentile(times, 10)), "p90_s": float(np.percentile(times, 90)),
+                "min_s": min(times), "compile_s": compile_s, "flops": flops,
+                "xla_whole_call_flops": _flops(compiled),
+                "tflops_per_s": None if flops is None else flops / med / 1e12,
+                "paper_1_grasp_over_ours": PAPER_GPU_S[1] / med if n_obj == 1 and n_grasp == 1 else None,
+                "paper_100_grasps_over_ours": PAPER_GPU_S[100] / med if n_obj == 1 and n_grasp == 100 else None,
+            }
+            if on_cpu and n_obj == 1 and n_grasp in AUTHORS_CPU_S[bb]:
+                row["authors_pytorch_same_cpu_over_ours"] = AUTHORS_CPU_S[bb][n_grasp] / med
+            rows.append(row)
+            print(f"{bb:4s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
+                  f"(p10 {row['p10_s']*1e3:.2f}, p90 {row['p90_s']*1e3:.2f}), compile {compile_s:.1f} s", flush=True)
+
+    print(f"\nDevice: {dev}; jax {jax.__version__}; model {args.model}; schedule {sc.num_levels}x{sc.steps_per_level}"
+          f"+{sc.refine_steps} steps; cloud {args.points} points; guided; {args.repeats} timed runs")
+    hdr = f"| backbone | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | TFLOP/s | paper/ours |"
+    print(hdr)
+    print("|" + "---|" * 8)
+    for r in rows:
+        ratio = r["paper_1_grasp_over_ours"] or r["paper_100_grasps_over_ours"]
+        extra = f"{ratio:.0f}x" if ratio else "-"
+        if "authors_pytorch_same_cpu_over_ours" in r:
+            extra += f" (authors' PyTorch, same CPU: {r['authors_pytorch_same_cpu_over_ours']:.0f}x)"
+        gf = "-" if r["flops"] is None else f"{r['flops']/1e9:.2f}"
+        tf = "-" if r["tflops_per_s"] is None else f"{r['tflops_per_s']:.2f}"
+        print(f"| {r['backbone']} | {r['objects']} x {r['grasps']} | {r['median_s']*1e3:.2f} | "
+              f"{r['p10_s']*1e3:.2f}-{r['p90_s']*1e3:.2f} | {r['compile_s']:.1f} | {gf} | {tf} | {extra} |")
+    out = args.out or os.path.join("benchmarks", "results",
+                                   "latency-" + dev.split(" ")[0].lower().replace("/", "-") + ".json")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w") as f:
+        json.dump({"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,
+                   "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps], "repeats": args.repeats,
+                   "rows": rows}, f, indent=1)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
