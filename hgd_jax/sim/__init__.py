@@ -1,0 +1,33 @@
+"""Simulated grasp-success check: floating Franka hand + free object in MuJoCo MJX, batched.
+
+Public interface (units: metres, seconds, newtons; poses map gripper-frame points to
+object-frame points, ``p_obj = R p_grip + t``; approach +z, closing along x, grasp
+centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
+
+- ``default_config(**overrides) -> SimConfig`` - frozen settings (timestep, substeps,
+  solver iterations, grip force, shake amplitude / frequency, thresholds, chunk size).
+- ``make_checker(objects, config=None) -> GraspChecker`` - pads the objects to one
+  geom layout, stacks their MJX models and jits the protocol once;
+  ``checker.check(obj_index (B,) int, poses (B, 4, 4)) -> GraspResult`` runs it in
+  chunks of ``config.chunk_size`` grasps.
+- ``check_grasps(obj, poses, config=None) -> GraspResult`` - one object (compiles each call).
+- ``reference_check(obj, poses, config=None) -> GraspResult`` - the same protocol in
+  plain MuJoCo (CPU, float64, one grasp at a time): the reference for MJX.
+- ``from_trimesh(mesh, ...) -> CompoundObject`` - any mesh as a few small convex hulls.
+- ``GraspResult`` fields: ``outcome`` (int codes ``SUCCESS, COLLISION, NO_CONTACT,
+  SLIPPED, UNSTABLE``; names in ``OUTCOME_NAMES``), ``displacement_closing`` /
+  ``rotation_closing`` (m / rad, object motion while the fingers close),
+  ``displacement_shaking`` / ``rotation_shaking`` (m / rad, object motion relative to
+  the hand during lift + shake), ``penetration`` (m, at the start), ``opening`` (m).
+
+Protocol and design notes: ``docs/sim.md``.
+"""
+from hgd_jax.sim.config import (COLLISION, NO_CONTACT, OUTCOME_NAMES, SLIPPED, SUCCESS, UNSTABLE, GraspResult,
+                                SimConfig, default_config)
+from hgd_jax.sim.objects import Layout, from_trimesh
+from hgd_jax.sim.protocol import GraspChecker, check_grasps, make_checker
+from hgd_jax.sim.reference import reference_check
+
+__all__ = ["COLLISION", "NO_CONTACT", "OUTCOME_NAMES", "SLIPPED", "SUCCESS", "UNSTABLE", "GraspResult", "SimConfig",
+           "default_config", "Layout", "from_trimesh", "GraspChecker", "check_grasps", "make_checker",
+           "reference_check"]

@@ -1,0 +1,118 @@
+"""Configuration and outcome codes of the grasp-success check (units: SI - metres, seconds, N, kg)."""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+# --- outcome codes ------------------------------------------------------------------
+SUCCESS = 0  # object still held between both fingers after lift + shake
+COLLISION = 1  # the open hand intersects the object at the start pose
+NO_CONTACT = 2  # after closing, the fingers do not both touch the object
+SLIPPED = 3  # held after closing but lost (or pivoted / slid away) during lift + shake
+UNSTABLE = 4  # the simulation produced non-finite or exploding states
+OUTCOME_NAMES = ("success", "collision", "no_contact", "slipped", "unstable")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings of the simulated grasp check.
+
+    Physics (MuJoCo option): ``timestep`` s, ``solver_iterations`` / ``ls_iterations``
+    of the Newton solver, float32 in MJX.  Hand: ``grip_force`` N per finger (Franka
+    datasheet: 70 N continuous), ``finger_damping`` N s/m sets the closing speed
+    (grip_force / finger_damping m/s).  Objects: ``density`` kg/m^3 and ``friction``
+    override the CompoundObject's values when not None.  Protocol (seconds / metres /
+    radians / Hz): closing for ``close_time`` with gravity off, then gravity on and a
+    lift of ``lift_height`` over ``lift_time``, a shake for ``shake_time`` (translation
+    ``shake_amplitude`` along the lift axis and rotation ``shake_angle`` about the
+    gripper y axis through the grasp centre, at ``shake_frequency``, under a half-sine
+    envelope), then a still ``hold_time``.  Gravity points along ``gravity_dir``
+    (object frame, unit vector; ``-z`` by default) with magnitude ``gravity``; the hand
+    lifts against it.  Thresholds: ``collision_depth`` m of initial penetration counts
+    as a collision; a finger "touches" when its distance to the object is below
+    ``touch_dist`` m; a grasp whose object, relative to the hand, moved its centre of
+    mass more than ``slip_distance`` m or turned more than ``slip_angle`` rad during
+    lift + shake counts as slipped even if both fingers still touch it (set them to inf
+    for ACRONYM's plain "still between the fingers"); ``max_speed`` m/s flags unstable runs.  ``substeps`` physics steps
+    make one scan tick; ``chunk_size`` grasps run per vmapped call.
+    """
+
+    timestep: float = 0.004
+    substeps: int = 5
+    solver_iterations: int = 6
+    ls_iterations: int = 6
+    grip_force: float = 70.0
+    finger_damping: float = 350.0
+    finger_armature: float = 0.5
+    hand_armature: float = 50.0
+    density: float | None = None
+    friction: float | None = None
+    contact_solref: tuple[float, float] = (0.01, 1.0)
+    contact_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
+    close_time: float = 0.3
+    lift_time: float = 0.3
+    lift_height: float = 0.1
+    shake_time: float = 0.6
+    shake_amplitude: float = 0.02
+    shake_angle: float = 0.3
+    shake_frequency: float = 2.0
+    hold_time: float = 0.1
+    gravity: float = 9.81
+    gravity_dir: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    collision_depth: float = 0.001
+    touch_dist: float = 0.002
+    slip_distance: float = 0.05
+    slip_angle: float = 0.785
+    max_speed: float = 20.0
+    max_hull_vertices: int = 32
+    chunk_size: int = 256
+
+    def __post_init__(self):
+        pos = dict(timestep=self.timestep, grip_force=self.grip_force, finger_damping=self.finger_damping,
+                   close_time=self.close_time, gravity=self.gravity, touch_dist=self.touch_dist)
+        for k, v in pos.items():
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"SimConfig.{k} must be finite and > 0, got {v!r}")
+        for k in ("substeps", "solver_iterations", "ls_iterations", "chunk_size", "max_hull_vertices"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"SimConfig.{k} must be >= 1")
+        g = np.asarray(self.gravity_dir, float)
+        if g.shape != (3,) or not np.isclose(np.linalg.norm(g), 1.0, atol=1e-6):
+            raise ValueError(f"SimConfig.gravity_dir must be a unit 3-vector, got {self.gravity_dir!r}")
+
+    @property
+    def tick(self) -> float:
+        """Seconds per scan tick (``substeps * timestep``)."""
+        return self.substeps * self.timestep
+
+    def n_ticks(self, seconds: float) -> int:
+        return max(1, int(round(seconds / self.tick)))
+
+
+def default_config(**overrides) -> SimConfig:
+    """The default :class:`SimConfig` (4 ms steps, 70 N per finger, ~1.3 s per trial)."""
+    return SimConfig(**overrides)
+
+
+class GraspResult(NamedTuple):
+    """Per-grasp results (leading batch axis B).
+
+    outcome: (B,) int32 code (SUCCESS, COLLISION, NO_CONTACT, SLIPPED, UNSTABLE).
+    displacement_closing: (B,) m, object translation during closing (world = start gripper frame).
+    rotation_closing: (B,) rad, object rotation during closing.
+    displacement_shaking: (B,) m, object translation relative to the hand (gripper frame)
+        between the end of closing and the end of the protocol.
+    rotation_shaking: (B,) rad, object rotation relative to the hand over the same span.
+    penetration: (B,) m, deepest initial hand-object penetration (>= 0).
+    opening: (B,) m, finger opening (sum of both fingers) at the end of closing.
+    """
+
+    outcome: np.ndarray
+    displacement_closing: np.ndarray
+    rotation_closing: np.ndarray
+    displacement_shaking: np.ndarray
+    rotation_shaking: np.ndarray
+    penetration: np.ndarray
+    opening: np.ndarray

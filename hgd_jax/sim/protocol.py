@@ -1,0 +1,300 @@
+"""Batched grasp-success check in MuJoCo MJX (the protocol; see docs/sim.md).
+
+Protocol per grasp H (gripper -> object frame, metres):
+1. World = gripper frame at H: the open hand (fingers at 0.04 m) at the identity, the
+   object at rest at H^-1, gravity off.  If the hand penetrates the object by more than
+   ``collision_depth`` -> COLLISION.
+2. Close: both fingers push with ``grip_force`` N for ``close_time`` s (gravity off).
+   Unless both fingers touch the object (distance < ``touch_dist``) -> NO_CONTACT.
+3. Gravity on (``gravity_dir`` in the object frame, applied to the object's centre of
+   mass), lift by ``lift_height`` against gravity, shake (translation along the lift
+   axis and rotation about the gripper y axis through the grasp centre), hold still.
+4. Both fingers still touch the object and it moved (relative to the hand) at most
+   ``slip_distance`` / turned at most ``slip_angle`` -> SUCCESS, else SLIPPED.  Non-finite states or
+   an object faster than ``max_speed`` -> UNSTABLE (checked before 2-4's codes).
+
+Batched: one jitted function vmaps this over a chunk of grasps; the per-object model
+fields are stacked (same-structure models, :class:`hgd_jax.sim.objects.Layout`) and
+gathered per grasp by ``obj_index``, so one compilation checks many objects x grasps.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from hgd_jax import se3
+from hgd_jax.shapes import CompoundObject
+from hgd_jax.sim import mjcf, objects
+from hgd_jax.sim.config import (COLLISION, NO_CONTACT, SLIPPED, SUCCESS, UNSTABLE, GraspResult, SimConfig,
+                                default_config)
+from hgd_jax.sim.trajectory import hand_motion, motion_time
+
+
+# --- input checks ------------------------------------------------------------------------
+
+def validate_poses(poses) -> np.ndarray:
+    """(B, 4, 4) finite rigid transforms -> float64 numpy array, else ValueError."""
+    p = np.asarray(poses, dtype=np.float64)
+    if p.ndim == 2 and p.shape == (4, 4):
+        p = p[None]
+    if p.ndim != 3 or p.shape[1:] != (4, 4):
+        raise ValueError(f"poses must have shape (B, 4, 4), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        bad = np.where(~np.all(np.isfinite(p), axis=(1, 2)))[0]
+        raise ValueError(f"poses contain NaN/inf (grasps {bad[:10].tolist()})")
+    rigid = np.asarray(se3.is_rigid(jnp.asarray(p), atol=1e-3))
+    if not np.all(rigid):
+        bad = np.where(~rigid)[0]
+        raise ValueError(f"poses must be rigid transforms (orthonormal R, det +1, last row 0 0 0 1); "
+                         f"grasps {bad[:10].tolist()} are not")
+    return p
+
+
+def start_object_pose(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Object position (B, 3) and quaternion wxyz (B, 4) in the start gripper frame (H^-1)."""
+    r, t = poses[:, :3, :3], poses[:, :3, 3]
+    rt = np.swapaxes(r, 1, 2)
+    pos = -np.einsum("bij,bj->bi", rt, t)
+    quat = np.asarray(se3.matrix_to_quat(jnp.asarray(rt)), np.float64)
+    return pos, quat
+
+
+def gravity_dir_gripper(poses: np.ndarray, cfg: SimConfig) -> np.ndarray:
+    """Unit gravity direction (B, 3) in the start gripper frame: R^T g_obj."""
+    return np.einsum("bji,j->bi", poses[:, :3, :3], np.asarray(cfg.gravity_dir, float))
+
+
+# --- model building ----------------------------------------------------------------------
+
+def build_mj_model(obj: CompoundObject, cfg: SimConfig, layout: objects.Layout | None = None) -> mujoco.MjModel:
+    """Compile the scene (hand + ``obj``) as a plain MuJoCo model."""
+    assets, body = objects.object_xml(obj, cfg, layout)
+    return mujoco.MjModel.from_xml_string(mjcf.scene_xml(cfg, assets, body))
+
+
+class SceneIndex:
+    """Addresses (qpos / dof / body / geom ids) shared by every model of one layout."""
+
+    def __init__(self, m: mujoco.MjModel):
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
+        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+        self.hand_qpos = np.array([m.jnt_qposadr[jid(n)] for n in mjcf.HAND_JOINTS])
+        self.hand_dof = np.array([m.jnt_dofadr[jid(n)] for n in mjcf.HAND_JOINTS])
+        self.finger_qpos = np.array([m.jnt_qposadr[jid(n)] for n in mjcf.FINGER_JOINTS])
+        self.finger_dof = np.array([m.jnt_dofadr[jid(n)] for n in mjcf.FINGER_JOINTS])
+        self.obj_qpos = int(m.jnt_qposadr[jid("object")])
+        self.obj_dof = int(m.jnt_dofadr[jid("object")])
+        self.obj_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
+        self.hand_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand")
+        self.left_geoms = np.array([gid(n) for n in mjcf.LEFT_GEOMS])
+        self.right_geoms = np.array([gid(n) for n in mjcf.RIGHT_GEOMS])
+        self.hand_geoms = np.array([gid(n) for n in mjcf.HAND_GEOMS])
+        self.object_geoms = np.where(m.geom_bodyid == self.obj_body)[0]
+
+
+def _pad_to(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Pad by repeating the last entry along each axis ('edge'), which adds only duplicates."""
+    return np.pad(x, [(0, s - d) for d, s in zip(x.shape, shape)], mode="edge")
+
+
+def stack_models(mx_list: list) -> tuple[object, object]:
+    """Stack same-structure MJX models: (stacked model, per-leaf bool 'varies' pytree).
+
+    Convex-hull arrays are padded with duplicates to common shapes first; leaves equal
+    across all models stay unstacked.  Static (numpy) fields are taken from the first
+    model - they agree for one layout except for mesh data that MJX only reads at
+    put_model.
+    """
+    # pad convex meshes slot by slot
+    conv = [m._impl.mesh_convex for m in mx_list]
+    if conv and len(conv[0]):
+        new = [list(c) for c in conv]
+        for k in range(len(conv[0])):
+            for field in ("vert", "face", "face_normal", "edge", "edge_face_normal"):
+                arrs = [np.asarray(getattr(c[k], field)) for c in conv]
+                shape = tuple(np.max([a.shape for a in arrs], axis=0))
+                for i, a in enumerate(arrs):
+                    new[i][k] = new[i][k].replace(**{field: jnp.asarray(_pad_to(a, shape))})
+        mx_list = [m.replace(_impl=m._impl.replace(mesh_convex=tuple(n))) for m, n in zip(mx_list, new)]
+    leaves0, treedef = jax.tree_util.tree_flatten(mx_list[0])
+    all_leaves = [jax.tree_util.tree_leaves(m) for m in mx_list]
+    if any(len(lv) != len(leaves0) for lv in all_leaves):
+        raise ValueError("models do not share one structure (different geom layouts?)")
+    stacked, varies = [], []
+    for j, l0 in enumerate(leaves0):
+        col = [np.asarray(lv[j]) for lv in all_leaves]
+        if any(c.shape != col[0].shape or c.dtype != col[0].dtype for c in col):
+            raise ValueError(f"model leaf {j} differs in shape across objects: {[c.shape for c in col][:4]}")
+        same = all(np.array_equal(c, col[0]) for c in col[1:])
+        stacked.append(l0 if same else jnp.asarray(np.stack(col)))
+        varies.append(not same)
+    return jax.tree_util.tree_unflatten(treedef, stacked), jax.tree_util.tree_unflatten(treedef, varies)
+
+
+# --- the simulation of one grasp (traced) ----------------------------------------------------
+
+def _quat_angle(q1, q2):
+    dot = jnp.abs(jnp.sum(q1 * q2, -1))
+    return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
+
+
+def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_quat, gdir):
+    """Run the protocol for one grasp; returns the per-grasp result fields (traced)."""
+    left_mask, right_mask = masks
+    hq, hd = jnp.asarray(idx.hand_qpos), jnp.asarray(idx.hand_dof)
+    qpos = d0.qpos.at[idx.obj_qpos:idx.obj_qpos + 3].set(obj_pos)
+    qpos = qpos.at[idx.obj_qpos + 3:idx.obj_qpos + 7].set(obj_quat)
+    qpos = qpos.at[jnp.asarray(idx.finger_qpos)].set(0.04)
+    d = d0.replace(qpos=qpos, ctrl=jnp.zeros_like(d0.ctrl))
+    d = mjx.forward(m, d)
+    dist0 = d._impl.contact.dist
+    penetration = jnp.maximum(-jnp.min(dist0), 0.0)
+    com0, quat0 = d.xipos[idx.obj_body], d.xquat[idx.obj_body]
+    mass = m.body_mass[idx.obj_body]
+
+    def touches(d):
+        dist = d._impl.contact.dist
+        dl = jnp.min(jnp.where(left_mask, dist, jnp.inf))
+        dr = jnp.min(jnp.where(right_mask, dist, jnp.inf))
+        return (dl < cfg.touch_dist) & (dr < cfg.touch_dist)
+
+    def obj_speed(d):
+        return jnp.linalg.norm(d.qvel[idx.obj_dof:idx.obj_dof + 3])
+
+    def run_phase(d, n_ticks, t0, gravity_on):
+        xfrc = jnp.zeros_like(d.xfrc_applied)
+        if gravity_on:
+            xfrc = xfrc.at[idx.obj_body, :3].set(mass * cfg.gravity * gdir)
+        d = d.replace(xfrc_applied=xfrc, ctrl=-jnp.ones_like(d.ctrl))
+
+        def substep(d, k):
+            t = t0 + k * cfg.timestep
+            if gravity_on:
+                pos, vel = hand_motion(t, -gdir, cfg, xp=jnp)
+            else:
+                pos, vel = jnp.zeros(6), jnp.zeros(6)
+            d = d.replace(qpos=d.qpos.at[hq].set(pos), qvel=d.qvel.at[hd].set(vel))
+            return mjx.step(m, d), None
+
+        def tick(carry, i):
+            d, vmax = carry
+            ks = i * cfg.substeps + jnp.arange(cfg.substeps)
+            d, _ = jax.lax.scan(substep, d, ks)
+            return (d, jnp.maximum(vmax, obj_speed(d))), None
+
+        (d, vmax), _ = jax.lax.scan(tick, (d, jnp.zeros(())), jnp.arange(n_ticks))
+        return d, vmax
+
+    d1, v1 = run_phase(d, cfg.n_ticks(cfg.close_time), 0.0, False)
+    d1 = mjx.forward(m, d1)  # contacts at the final closing state
+    held_close = touches(d1)
+    opening = jnp.sum(d1.qpos[jnp.asarray(idx.finger_qpos)])
+    com1, quat1 = d1.xipos[idx.obj_body], d1.xquat[idx.obj_body]
+
+    def rel(d):
+        r_h, p_h = d.xmat[idx.hand_body], d.xpos[idx.hand_body]
+        com = r_h.T @ (d.xipos[idx.obj_body] - p_h)
+        q = se3.matrix_to_quat(r_h.T @ d.xmat[idx.obj_body])
+        return com, q
+
+    rc1, rq1 = rel(d1)
+    d2, v2 = run_phase(d1, cfg.n_ticks(motion_time(cfg)), 0.0, True)
+    d2 = mjx.forward(m, d2)
+    held_end = touches(d2)
+    rc2, rq2 = rel(d2)
+    finite = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel)) & jnp.all(jnp.isfinite(d1.qpos))
+    fast = jnp.maximum(v1, v2) > cfg.max_speed
+    disp_shake, rot_shake = jnp.linalg.norm(rc2 - rc1), _quat_angle(rq1, rq2)
+    kept = held_end & (disp_shake <= cfg.slip_distance) & (rot_shake <= cfg.slip_angle)
+    outcome = jnp.where(
+        penetration > cfg.collision_depth, COLLISION,
+        jnp.where(~finite | fast, UNSTABLE,
+                  jnp.where(~held_close, NO_CONTACT, jnp.where(kept, SUCCESS, SLIPPED))))
+    sim = lambda x: jnp.where(outcome == COLLISION, 0.0, x)  # collisions are not simulated further
+    return dict(
+        outcome=outcome.astype(jnp.int32),
+        displacement_closing=sim(jnp.linalg.norm(com1 - com0)),
+        rotation_closing=sim(_quat_angle(quat0, quat1)),
+        displacement_shaking=sim(disp_shake),
+        rotation_shaking=sim(rot_shake),
+        penetration=penetration,
+        opening=jnp.where(outcome == COLLISION, 2 * 0.04, opening),
+    )
+
+
+class GraspChecker:
+    """Stacked same-structure MJX models of several objects and a jitted batched check.
+
+    ``check(obj_index (B,), poses (B, 4, 4))`` -> :class:`GraspResult` (numpy arrays).
+    """
+
+    def __init__(self, objs: Sequence[CompoundObject], config: SimConfig | None = None):
+        if len(objs) == 0:
+            raise ValueError("make_checker needs at least one object")
+        self.config = cfg = config or default_config()
+        self.objects = tuple(objs)
+        self.layout = objects.Layout.union(self.objects)
+        self.mj_models = [build_mj_model(o, cfg, self.layout) for o in self.objects]
+        self.index = SceneIndex(self.mj_models[0])
+        mx = [mjx.put_model(m, impl="jax") for m in self.mj_models]
+        self.model, self._varies = stack_models(mx)
+        template = mx[0]
+        d0 = mjx.make_data(template, impl="jax")
+        d0 = jax.jit(mjx.forward)(template, d0)
+        geom = np.asarray(d0._impl.contact.geom)
+        self.n_contacts = geom.shape[0]
+        in_l = np.isin(geom, self.index.left_geoms).any(1)
+        in_r = np.isin(geom, self.index.right_geoms).any(1)
+        self._masks = (jnp.asarray(in_l), jnp.asarray(in_r))
+        self._d0 = jax.tree_util.tree_map(lambda x: x, d0)
+        self._fn = jax.jit(self._chunk_fn)
+
+    def _chunk_fn(self, model, obj_index, obj_pos, obj_quat, gdir):
+        cfg, idx = self.config, self.index
+        varies = self._varies
+
+        def one(i, p, q, g):
+            m = jax.tree_util.tree_map(lambda x, v: x[i] if v else x, model, varies)
+            return _simulate_one(m, self._d0, idx, cfg, self._masks, p, q, g)
+
+        return jax.vmap(one)(obj_index, obj_pos, obj_quat, gdir)
+
+    def check(self, obj_index, poses) -> GraspResult:
+        """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,)."""
+        p = validate_poses(poses)
+        oi = np.asarray(obj_index)
+        if oi.ndim == 0:
+            oi = np.full(len(p), int(oi))
+        if oi.shape != (len(p),) or not np.issubdtype(oi.dtype, np.integer):
+            raise ValueError(f"obj_index must be an int array of shape ({len(p)},), got {oi.shape} {oi.dtype}")
+        if np.any((oi < 0) | (oi >= len(self.objects))):
+            raise ValueError(f"obj_index must lie in [0, {len(self.objects)})")
+        pos, quat = start_object_pose(p)
+        gdir = gravity_dir_gripper(p, self.config)
+        n, c = len(p), min(self.config.chunk_size, len(p))
+        outs = []
+        for s in range(0, n, c):
+            sl = slice(s, min(s + c, n))
+            k = sl.stop - sl.start
+            pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]
+            r = self._fn(self.model, jnp.asarray(pad(oi), jnp.int32), jnp.asarray(pad(pos), jnp.float32),
+                         jnp.asarray(pad(quat), jnp.float32), jnp.asarray(pad(gdir), jnp.float32))
+            outs.append({key: np.asarray(v)[:k] for key, v in r.items()})
+        return GraspResult(**{key: np.concatenate([o[key] for o in outs]) for key in GraspResult._fields})
+
+    __call__ = check
+
+
+def make_checker(objs: Sequence[CompoundObject], config: SimConfig | None = None) -> GraspChecker:
+    """A :class:`GraspChecker` for ``objs`` (padded to one layout, one compiled function)."""
+    return GraspChecker(objs, config)
+
+
+def check_grasps(obj: CompoundObject, poses, config: SimConfig | None = None) -> GraspResult:
+    """Check grasps (B, 4, 4) on one object (builds and compiles a checker each call)."""
+    return make_checker([obj], config).check(np.zeros(len(validate_poses(poses)), np.int64), poses)

@@ -1,0 +1,152 @@
+"""Tests of the MJX grasp-success check (CPU, small batches; one compile per checker)."""
+import chex
+import numpy as np
+import pytest
+import trimesh
+
+from hgd_jax import sim
+from hgd_jax.shapes import CompoundObject, Primitive
+from hgd_jax.sim import objects, protocol
+
+BOX = CompoundObject("box", "box", (Primitive("box", (0.02, 0.02, 0.04)),))  # 4 x 4 x 8 cm, 150 kg/m^3
+BAR = CompoundObject("bar", "bar", (Primitive("box", (0.15, 0.02, 0.02)),), density=2000.0)  # 30 cm, ~1 kg
+TOP_DOWN_X = np.diag([1.0, -1.0, -1.0])  # approach -z (from above), close along object x
+TOP_DOWN_Y = np.stack([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]], 1)  # approach -z, close along object y
+SIDE = np.stack([[0, 1, 0], [0, 0, 1], [1, 0, 0.0]], 1)  # approach +x, close along y
+
+
+def grasp(rot, centre):
+    """Pose whose grasp centre (0, 0, 0.1034 in the gripper frame) lies at `centre` (object frame)."""
+    h = np.eye(4)
+    h[:3, :3] = rot
+    h[:3, 3] = np.asarray(centre, float) - rot @ np.array([0, 0, 0.1034])
+    return h
+
+
+CASES = [  # (object index, pose, expected outcome)
+    (0, grasp(TOP_DOWN_X, [0, 0, 0]), sim.SUCCESS),
+    (0, grasp(TOP_DOWN_X, [0, 0.10, 0]), sim.NO_CONTACT),  # same grasp 10 cm away, in air
+    (0, grasp(TOP_DOWN_X, [0, 0, -0.044]), sim.COLLISION),  # palm through the box
+    (1, grasp(TOP_DOWN_Y, [0, 0, 0]), sim.SUCCESS),  # heavy bar, centre
+    (1, grasp(TOP_DOWN_Y, [0.148, 0, 0]), sim.SLIPPED),  # heavy bar, very edge
+    (0, grasp(SIDE, [0, 0, 0.01]), sim.SUCCESS),
+    (0, grasp(TOP_DOWN_X @ np.diag([-1.0, -1.0, 1.0]), [0, 0, 0]), sim.SUCCESS),  # half turn about approach
+    (0, grasp(TOP_DOWN_X, [0, 0, 0]), sim.SUCCESS),  # repeat of case 0
+]
+IDX = np.array([c[0] for c in CASES])
+POSES = np.stack([c[1] for c in CASES])
+EXPECTED = np.array([c[2] for c in CASES])
+
+
+@pytest.fixture(scope="module")
+def checker():
+    return sim.make_checker([BOX, BAR], sim.default_config(chunk_size=8))
+
+
+@pytest.fixture(scope="module")
+def result(checker):
+    return checker.check(IDX, POSES)
+
+
+def test_outcomes(result):
+    chex.assert_shape(result.outcome, (len(CASES),))
+    chex.assert_tree_all_finite([result.displacement_closing, result.displacement_shaking])
+    names = [sim.OUTCOME_NAMES[o] for o in result.outcome]
+    assert list(result.outcome) == list(EXPECTED), names
+
+
+def test_held_grasp_is_quiet(result):
+    # a centred antipodal grasp barely moves the box and the fingers rest on its faces
+    assert result.displacement_closing[0] < 0.005
+    assert result.displacement_shaking[0] < 0.01
+    assert abs(result.opening[0] - 0.04) < 0.004
+    # the edge grasp on the heavy bar moves it a lot relative to the hand
+    assert result.displacement_shaking[4] > sim.default_config().slip_distance or result.rotation_shaking[4] > 0.785
+
+
+def test_deterministic(checker, result):
+    again = checker.check(IDX, POSES)
+    for a, b in zip(result, again):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(result.displacement_shaking[0], result.displacement_shaking[7], atol=1e-6)
+
+
+def test_models_are_stacked(checker):
+    assert checker.model.geom_size.shape[0] == 2  # per-object field
+    assert checker.model.body_mass.shape[0] == 2
+    assert checker.model.body_mass[1, checker.index.obj_body] > 10 * checker.model.body_mass[0, checker.index.obj_body]
+
+
+def test_agrees_with_plain_mujoco(result):
+    ref = np.empty(len(CASES), int)
+    for i, obj in enumerate((BOX, BAR)):
+        sel = IDX == i
+        ref[sel] = sim.reference_check(obj, POSES[sel]).outcome
+    assert list(ref) == list(result.outcome)
+
+
+def test_bad_input(checker):
+    bad = POSES[:2].copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        checker.check(IDX[:2], bad)
+    scaled = POSES[:2].copy()
+    scaled[1, :3, :3] *= 1.2
+    with pytest.raises(ValueError, match="rigid"):
+        checker.check(IDX[:2], scaled)
+    with pytest.raises(ValueError, match="rigid"):
+        sim.reference_check(BOX, scaled)
+    with pytest.raises(ValueError, match="shape"):
+        checker.check(IDX[:2], POSES[:2, :3])
+    with pytest.raises(ValueError, match="obj_index"):
+        checker.check(np.array([0, 2]), POSES[:2])
+    with pytest.raises(ValueError, match="obj_index"):
+        checker.check(np.array([0.0, 1.0]), POSES[:2])
+    with pytest.raises(ValueError):
+        sim.default_config(timestep=-0.001)
+    with pytest.raises(ValueError):
+        sim.default_config(gravity_dir=(0.0, 0.0, -2.0))
+
+
+def _l_shape():
+    a = trimesh.creation.box((0.12, 0.03, 0.03))
+    b = trimesh.creation.box((0.03, 0.03, 0.09))
+    b.apply_translation((-0.045, 0, 0.06))
+    return trimesh.util.concatenate([a, b])
+
+
+def test_from_trimesh_hulls():
+    box = sim.from_trimesh(trimesh.creation.box((0.04, 0.04, 0.08)), max_hulls=4)
+    assert len(box.primitives) == 1 and box.primitives[0].kind == "convex"
+    np.testing.assert_allclose(np.abs(box.primitives[0].vertices).max(0), [0.02, 0.02, 0.04], atol=1e-9)
+    sphere = sim.from_trimesh(trimesh.creation.icosphere(3, radius=0.03), max_vertices=24)
+    v = sphere.primitives[0].vertices
+    assert len(v) <= 24 and np.allclose(np.linalg.norm(v, axis=1), 0.03, atol=1e-6)
+    ell = sim.from_trimesh(_l_shape(), max_hulls=6, max_vertices=16, density=300.0)
+    assert 3 <= len(ell.primitives) <= 6 and ell.density == 300.0
+    assert all(len(p.vertices) <= 16 for p in ell.primitives)
+    mp = objects.mass_properties(ell, sim.default_config())
+    assert mp["mass"] == pytest.approx(300.0 * (0.12 * 0.03 * 0.03 + 0.03 * 0.03 * 0.09), rel=0.05)
+    with pytest.raises(ValueError):
+        sim.from_trimesh(np.zeros((3, 3)))
+
+
+def test_mesh_object_in_mjx():
+    mesh_box = sim.from_trimesh(trimesh.creation.box((0.04, 0.04, 0.08)))
+    poses = np.stack([grasp(TOP_DOWN_X, [0, 0, 0]), grasp(TOP_DOWN_X, [0, 0.1, 0]), grasp(TOP_DOWN_X, [0, 0, -0.044])])
+    res = sim.check_grasps(mesh_box, poses, sim.default_config(chunk_size=3))
+    ref = sim.reference_check(mesh_box, poses)
+    assert list(res.outcome) == [sim.SUCCESS, sim.NO_CONTACT, sim.COLLISION]
+    assert list(ref.outcome) == list(res.outcome)
+
+
+def test_layout_padding():
+    mug = CompoundObject("mug", "mug", (Primitive("box", (0.03, 0.03, 0.04)),
+                                        Primitive("capsule", (0.008, 0.02), (0.045, 0, 0), part="handle")))
+    lay = objects.Layout.union([BOX, mug])
+    assert lay.counts == (1, 0, 1, 0)
+    m_box = protocol.build_mj_model(BOX, sim.default_config(), lay)
+    m_mug = protocol.build_mj_model(mug, sim.default_config(), lay)
+    assert m_box.ngeom == m_mug.ngeom and list(m_box.geom_type) == list(m_mug.geom_type)
+    # padding geoms add no mass
+    assert m_box.body_mass[-1] == pytest.approx(150.0 * 0.04 * 0.04 * 0.08)
