@@ -27,7 +27,7 @@ from tqdm import tqdm
 from hgd_jax.data.dataset import DatasetWriter
 from hgd_jax.data.generate import GeometricLabeller, SimLabeller, label_procedural, prepare_procedural
 from hgd_jax.objects.antipodal import default_config as antipodal_config
-from hgd_jax.objects.procedural import SPLITS, categories, object_name, object_split
+from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_name, object_split
 
 
 def parse_args(argv=None):
@@ -75,6 +75,13 @@ def run_acronym(args) -> dict:
     return w.manifest
 
 
+def _layout(category: str, seed: int) -> tuple:
+    """Primitive counts per kind and hull sizes: objects alike in this pad to one small sim layout."""
+    o = make_object(category, seed)
+    kinds = tuple(sum(p.kind == k for p in o.primitives) for k in ("box", "sphere", "capsule", "convex"))
+    return kinds, tuple(sorted(len(p.vertices) for p in o.primitives if p.kind == "convex"))
+
+
 def run(args) -> dict:
     """Generate (or resume) the dataset described by `args`; returns the manifest."""
     if args.acronym is not None:
@@ -88,6 +95,7 @@ def run(args) -> dict:
            "seed": args.seed, "antipodal": dataclasses.asdict(anti), **labeller.settings()}
     w = DatasetWriter(args.out, cfg, overwrite=args.overwrite, verify=args.verify)
     todo = [(c, s) for c, s in instances if not w.done(object_name(c, s))]
+    todo.sort(key=lambda cs: (_layout(*cs), cs))  # same-structure objects share a compiled checker
     skipped = len(instances) - len(todo)
     bar = tqdm(total=len(instances), initial=skipped, desc="objects", unit="obj")
     n = max(1, args.objects_per_chunk)
