@@ -1,0 +1,288 @@
+"""Public API: one human demonstration + an object cloud -> Franka grasps.
+
+    result = hgd_jax.sample(params, cloud, mano, key=key, num_grasps=16, config=config)
+
+Units and frames: metres, object frame, everywhere.  ``cloud`` (N, 3) is the object's
+point cloud; ``mano`` the demonstrating hand in the same frame (:class:`ManoParams` or
+OakInk's dict ``{"pose": (48,), "shape": (10,), "tsl": (3,)}``); grasps are (4, 4) poses
+mapping gripper-frame points to object-frame points.
+
+Pipeline (one jit): MANO forward -> hand-object contacts -> target (P_region, D_direct)
+(:func:`hgd_jax.hand.demo_to_target`) -> cloud encoding -> (guided) annealed Langevin on
+SE(3) (:mod:`hgd_jax.sampling`) -> per-grasp constraint values -> optional sort by loss.
+
+How things are passed
+---------------------
+* ``params``: the score network's parameter dict (``model.init`` / ``checkpoint.load_params``).
+* ``config``: :class:`SampleConfig`, frozen and hashable -- everything static (model
+  config, sampler schedule, init mode, guided on/off, hand model path, selection).  A
+  new config compiles once; it is cached.  From a parameter file::
+
+      params, model_cfg, _ = checkpoint.load_params(path)
+      config = SampleConfig(model=model_cfg)            # or: params, config = api.load(path)
+
+* ``knobs``: :class:`Knobs` (a pytree of float32 scalars, traced) -- Langevin step size,
+  noise scale, guidance scale, guidance weights/tolerances, contact thresholds.  Changing
+  them never recompiles.  Build with :func:`default_knobs` (keyword overrides by name).
+
+Batches: :func:`sample` can be ``jax.vmap``-ed over objects and hands (pass ``key``,
+``cloud``, ``mano`` batched; keyword arguments are mapped over their leading axis), or
+use the pure :func:`make_sample_fn` and vmap / jit it yourself.  Value checks (NaN,
+degenerate clouds) are skipped on tracers; shape checks always run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hgd_jax import gripper, guidance, model as model_lib, sampler as sampler_lib, sampling, se3, validation
+from hgd_jax.hand.contacts import ContactParams, default_config as default_contact_params
+from hgd_jax.hand import mano as mano_lib  # the module (hgd_jax.hand re-exports functions by other names)
+from hgd_jax.hand.targets import demo_to_target
+
+INIT_MODES = ("prior", "hand")
+SELECT_MODES = ("none", "best")
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleConfig:
+    """Static settings of :func:`sample` (hashable; each distinct value compiles once).
+
+    model: the score network's :class:`ModelConfig` (must match ``params``).
+    sampler: the Langevin schedule (:class:`SamplerConfig`; default the paper's 70 x 2 + 50).
+    init: ``"prior"`` (the paper: uniform rotations, Gaussian translations around the cloud
+      mean) or ``"hand"`` (every chain starts at the hand-derived pose: orientation D_direct,
+      grasp centre -- 0.1034 m along the approach axis -- on P_region; the authors' code).
+    guided: constraint guidance on (HGDiffuser) or off (plain unguided sampling, same call).
+    mano_path: MANO ``.pkl`` (or its folder); None = ``$HGD_MANO_PATH`` if set, else the
+      built-in hand.  side: ``"right"`` | ``"left"`` (left needs a MANO file).
+    select: ``"none"`` (sampling order) or ``"best"`` (sorted by constraint loss, lowest
+      first; with ``num_keep`` the lowest-loss ones only).
+    prior_trans_std: std of the prior's translations, network units (1 unit = 1/8 m).
+    """
+
+    model: model_lib.ModelConfig = model_lib.ModelConfig()
+    sampler: sampler_lib.SamplerConfig = sampler_lib.SamplerConfig()
+    init: str = "prior"
+    guided: bool = True
+    mano_path: str | None = None
+    side: str = "right"
+    select: str = "none"
+    prior_trans_std: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.model, model_lib.ModelConfig):
+            raise ValueError(f"config.model must be a ModelConfig, got {type(self.model).__name__}")
+        if not isinstance(self.sampler, sampler_lib.SamplerConfig):
+            raise ValueError(f"config.sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
+        if self.init not in INIT_MODES:
+            raise ValueError(f"config.init must be one of {INIT_MODES}, got {self.init!r}")
+        if self.select not in SELECT_MODES:
+            raise ValueError(f"config.select must be one of {SELECT_MODES}, got {self.select!r}")
+        if self.side not in ("right", "left"):
+            raise ValueError(f"config.side must be 'right' or 'left', got {self.side!r}")
+        if not self.prior_trans_std > 0:
+            raise ValueError(f"config.prior_trans_std must be > 0, got {self.prior_trans_std}")
+
+
+class Knobs(NamedTuple):
+    """Traced runtime knobs (float32 scalars): changing them does not recompile."""
+
+    sampler: sampler_lib.SamplerKnobs  # step_size, noise_scale, guidance_scale
+    guidance: guidance.GuidanceKnobs  # beta [1/m], tau_region [m], tau_direct [rad]
+    contact: ContactParams  # contact_dist [m], max_angle [rad], touch_dist [m]
+
+
+def default_knobs(**overrides) -> Knobs:
+    """Defaults of every knob (see the sub-modules); override any by its field name, e.g.
+    ``default_knobs(guidance_scale=10.0, tau_region=0.02, contact_dist=0.01)``."""
+    groups = {"sampler": sampler_lib.default_knobs()._asdict(),
+              "guidance": guidance.default_knobs()._asdict(),
+              "contact": default_contact_params()._asdict()}
+    for name, value in overrides.items():
+        for g in groups.values():
+            if name in g:
+                g[name] = value
+                break
+        else:
+            known = sorted(k for g in groups.values() for k in g)
+            raise ValueError(f"unknown knob {name!r}; known: {known}")
+    return _as_knobs(Knobs(sampler_lib.SamplerKnobs(**groups["sampler"]),
+                           guidance.GuidanceKnobs(**groups["guidance"]),
+                           ContactParams(**groups["contact"])))
+
+
+def _as_knobs(knobs) -> Knobs:
+    """Knobs with float32 scalar leaves (same dtypes always -> no retrace on value changes)."""
+    if not isinstance(knobs, Knobs):
+        raise ValueError(f"knobs must be hgd_jax.api.Knobs (see default_knobs), got {type(knobs).__name__}")
+    knobs = Knobs(sampler_lib.SamplerKnobs(*knobs.sampler), guidance.GuidanceKnobs(*knobs.guidance),
+                  ContactParams(*knobs.contact))
+    for name, x in zip(("sampler", "guidance", "contact"), knobs):
+        for field, v in x._asdict().items():
+            if np.shape(v) != ():
+                raise ValueError(f"knob {name}.{field} must be a scalar, got shape {np.shape(v)}")
+            if not isinstance(v, jax.core.Tracer) and not np.isfinite(np.asarray(v, np.float64)):
+                raise ValueError(f"knob {name}.{field} is not finite: {v}")
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float32), knobs)
+
+
+class SampleResult(NamedTuple):
+    """What :func:`sample` returns (K = num_keep or num_grasps; leading batch axes under vmap).
+
+    grasps (K, 4, 4): gripper -> object frame, metres.
+    region_distance (K,): grasp centre to P_region [m]; angle (K,): symmetric geodesic angle
+      to D_direct [rad]; loss (K,): beta * ReLU(d - tau_region) + ReLU(angle - tau_direct).
+    index (K,) int32: each grasp's chain index among the num_grasps samples.
+    target: :class:`hgd_jax.guidance.GraspTarget` (point P_region (3,) m, rot D_direct (3, 3)).
+    source int32: 0 = P_region from contacts, 1 = fallback (object point nearest the palm
+      centre); num_contacts int32.
+    """
+
+    grasps: jax.Array
+    region_distance: jax.Array
+    angle: jax.Array
+    loss: jax.Array
+    index: jax.Array
+    target: guidance.GraspTarget
+    source: jax.Array
+    num_contacts: jax.Array
+
+
+def hand_pose(target: guidance.GraspTarget) -> jax.Array:
+    """The hand-derived grasp (4, 4): orientation D_direct, grasp centre on P_region."""
+    rot = jnp.asarray(target.rot)
+    return se3.make_pose(rot, target.point - gripper.GRASP_CENTER[2] * rot[:, 2])
+
+
+def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None = None):
+    """Pure ``fn(params, cloud, mano, key, knobs, hand) -> SampleResult`` (jit / vmap it).
+
+    cloud (N, 3) m; mano :class:`ManoParams` (1-d leaves); key a PRNG key; knobs
+    :class:`Knobs`; hand the :class:`HandModel` (see :func:`resolve_hand`).  No input
+    value checks here -- :func:`sample` does them.
+    """
+    num_grasps = int(num_grasps)
+    if num_grasps < 1:
+        raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
+    if num_keep is not None:
+        num_keep = int(num_keep)
+        if not 1 <= num_keep <= num_grasps:
+            raise ValueError(f"num_keep must be in [1, num_grasps={num_grasps}], got {num_keep}")
+    init = "pose" if config.init == "hand" else "prior"
+    grasp_fn = sampling.make_grasp_sampler(config.model, config.sampler, num_grasps, guided=config.guided,
+                                           init=init, prior_trans_std=config.prior_trans_std)
+
+    def fn(params, cloud, mano, key, knobs: Knobs, hand):
+        out = mano_lib.forward(hand, mano)
+        demo = demo_to_target(out, cloud, knobs.contact)
+        target = guidance.GraspTarget(demo.point, demo.rot)
+        poses = grasp_fn(params, cloud, key, knobs.sampler, target, knobs.guidance, hand_pose(target))
+        rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)
+        loss = guidance.constraint_loss(rot, trans, target, knobs.guidance)  # (B,)
+        vals = guidance.constraint_values(poses, target)
+        index = jnp.arange(num_grasps, dtype=jnp.int32)
+        if config.select == "best" or num_keep is not None:
+            index = jnp.argsort(loss, stable=True).astype(jnp.int32)
+        if num_keep is not None:
+            index = index[:num_keep]
+        return SampleResult(poses[index], vals["region_distance"][index], vals["angle"][index], loss[index],
+                            index, target, demo.source, demo.num_contacts)
+
+    return fn
+
+
+@functools.lru_cache(maxsize=64)
+def _jitted(config: SampleConfig, num_grasps: int, num_keep: int | None):
+    return jax.jit(make_sample_fn(config, num_grasps, num_keep))
+
+
+@functools.lru_cache(maxsize=8)
+def _load_hand(path: str | None, side: str) -> mano_lib.HandModel:
+    return mano_lib.hand_model(path, side)
+
+
+def resolve_hand(config: SampleConfig) -> mano_lib.HandModel:
+    """The hand model of ``config`` (MANO file from config.mano_path / $HGD_MANO_PATH, else
+    the built-in hand); loaded once per resolved path."""
+    p = mano_lib.resolve_mano_path(config.mano_path, config.side)
+    return _load_hand(None if p is None else str(p), config.side)
+
+
+@functools.lru_cache(maxsize=16)
+def _param_template(model_cfg):
+    return jax.eval_shape(lambda: model_lib.init(jax.random.PRNGKey(0), model_cfg))
+
+
+def _check_params(params, model_cfg):
+    want = _param_template(model_cfg)
+    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(want):
+        raise ValueError("params do not match config.model (different parameter tree); pass the "
+                         "ModelConfig the params were made with, e.g. SampleConfig(model=load_params(p)[1])")
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(want)):
+        if tuple(np.shape(a)) != tuple(b.shape):
+            raise ValueError(f"params do not match config.model: a leaf has shape {np.shape(a)}, "
+                             f"the model expects {b.shape}")
+
+
+def _as_mano(mano) -> mano_lib.ManoParams:
+    if isinstance(mano, mano_lib.ManoParams):
+        mano = mano_lib.mano_params(pose=mano.pose, shape=mano.shape, trans=mano.trans)
+    elif isinstance(mano, Mapping):
+        mano = mano_lib.mano_params(mano)
+    else:
+        raise ValueError(f"mano must be ManoParams or a dict with keys pose, shape, tsl; got {type(mano).__name__}")
+    return mano_lib.check_params(mano)
+
+
+def _check_key(key):
+    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != ():
+            raise ValueError(f"key must be a single PRNG key, got shape {key.shape}")
+        return key
+    s = tuple(np.shape(key))
+    if s != (2,) or np.dtype(getattr(key, "dtype", np.int64)) != np.uint32:
+        raise ValueError(f"key must be a jax.random.PRNGKey (shape (2,) uint32), got shape {s}")
+    return key
+
+
+def sample(params, cloud, mano, *, key, num_grasps: int = 1, num_keep: int | None = None,
+           config: SampleConfig | None = None, knobs: Knobs | None = None,
+           hand: mano_lib.HandModel | None = None) -> SampleResult:
+    """Sample grasps for one object from one human demonstration (jitted, cached).
+
+    params: score-network parameters for ``config.model``; cloud (N, 3) metres, object
+    frame (N >= 16, finite); mano: :class:`ManoParams` or OakInk dict (pose (48,), shape
+    (10,), tsl (3,) m); key: PRNG key; num_grasps: chains; num_keep: keep only the
+    ``num_keep`` lowest-loss grasps (implies sorting); config: :class:`SampleConfig`
+    (default: paper schedule, guided, prior init, default ModelConfig); knobs:
+    :class:`Knobs` (traced; default :func:`default_knobs`); hand: a :class:`HandModel`
+    overriding ``config.mano_path``.  Raises ValueError on bad inputs.
+    """
+    config = SampleConfig() if config is None else config
+    if not isinstance(config, SampleConfig):
+        raise ValueError(f"config must be a SampleConfig, got {type(config).__name__}")
+    validation.check_cloud(cloud)
+    mano = _as_mano(mano)
+    key = _check_key(key)
+    _check_params(params, config.model)
+    knobs = default_knobs() if knobs is None else _as_knobs(knobs)
+    if hand is None:
+        hand = resolve_hand(config)
+    elif not isinstance(hand, mano_lib.HandModel):
+        raise ValueError(f"hand must be a HandModel, got {type(hand).__name__}")
+    fn = _jitted(config, int(num_grasps), None if num_keep is None else int(num_keep))
+    return fn(params, jnp.asarray(cloud, jnp.float32), mano, key, knobs, hand)
+
+
+def load(path: str, **overrides) -> tuple[dict, SampleConfig]:
+    """Parameter file -> (params, SampleConfig(model=<the file's ModelConfig>, **overrides))."""
+    from hgd_jax import checkpoint
+    params, model_cfg, _ = checkpoint.load_params(path)
+    return params, SampleConfig(model=model_cfg, **overrides)
