@@ -1,13 +1,17 @@
 """Build the grasp dataset: procedural objects -> antipodal candidates -> MJX labels -> npz shards.
 
-CPU smoke size (the default)::
+CPU smoke size (the default: mug, bottle, hammer, knife; 1 object each, 32 candidates)::
 
     python -m experiments.make_dataset --out data/grasps_cpu
 
 Full size on the GPU (see docs/data.md)::
 
-    python -m experiments.make_dataset --out data/grasps_full --split all \
-        --objects-per-category 100 --grasps-per-object 2000 --objects-per-chunk 16 --sim-chunk-size 4096 --workers 12
+    python -m experiments.make_dataset --out data/grasps_full --categories all --split train \
+        --objects-per-category 64 --grasps-per-object 2000 --objects-per-chunk 32 --sim-chunk-size 4096 --workers 12
+
+and the same with ``--split val --objects-per-category 8`` and ``--split test
+--objects-per-category 16`` into the same ``--out`` (split and count are not part of the
+config, so the runs share one manifest).
 
 Resumable: re-running with the same settings skips objects already in the manifest.
 ``--acronym DIR --mesh-root DIR`` converts ACRONYM .h5 files into the same shard format.
@@ -30,12 +34,16 @@ from hgd_jax.objects.antipodal import default_config as antipodal_config
 from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_name, object_split
 
 
+CPU_CATEGORIES = ("mug", "bottle", "hammer", "knife")  # the default smoke size: one compiled checker on CPU
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="data/grasps_cpu", help="dataset directory (created; resumed if it exists)")
     p.add_argument("--split", default="train", choices=(*SPLITS, "all"))
     p.add_argument("--objects-per-category", type=int, default=1)
-    p.add_argument("--categories", default="all", help="comma-separated category names, or 'all'")
+    p.add_argument("--categories", default=",".join(CPU_CATEGORIES),
+                   help="comma-separated category names, or 'all' (default: a 4-category CPU smoke set)")
     p.add_argument("--grasps-per-object", type=int, default=32, help="antipodal candidates per object")
     p.add_argument("--cloud-points", type=int, default=2048, help="surface points stored per object")
     p.add_argument("--seed", type=int, default=0)
