@@ -1,12 +1,13 @@
 """Build the grasp dataset: procedural objects -> antipodal candidates -> MJX labels -> npz shards.
 
-CPU smoke size (the default: mug, bottle, hammer, knife; 1 object each, 32 candidates)::
+CPU smoke size (the default: 1 object per category, 32 candidates each, labelled by plain
+MuJoCo on a CPU-only machine, by MJX when JAX sees a GPU)::
 
     python -m experiments.make_dataset --out data/grasps_cpu
 
 Full size on the GPU (see docs/data.md)::
 
-    python -m experiments.make_dataset --out data/grasps_full --categories all --split train \
+    python -m experiments.make_dataset --out data/grasps_full --labeller mjx --split train \
         --objects-per-category 64 --grasps-per-object 2000 --objects-per-chunk 32 --sim-chunk-size 4096 --workers 12
 
 and the same with ``--split val --objects-per-category 8`` and ``--split test
@@ -29,12 +30,10 @@ import sys
 from tqdm import tqdm
 
 from hgd_jax.data.dataset import DatasetWriter
-from hgd_jax.data.generate import GeometricLabeller, SimLabeller, label_procedural, prepare_procedural
+from hgd_jax.data.generate import (GeometricLabeller, MujocoLabeller, SimLabeller, label_procedural,
+                                   prepare_procedural)
 from hgd_jax.objects.antipodal import default_config as antipodal_config
 from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_name, object_split
-
-
-CPU_CATEGORIES = ("mug", "bottle", "hammer", "knife")  # the default smoke size: one compiled checker on CPU
 
 
 def parse_args(argv=None):
@@ -42,13 +41,14 @@ def parse_args(argv=None):
     p.add_argument("--out", default="data/grasps_cpu", help="dataset directory (created; resumed if it exists)")
     p.add_argument("--split", default="train", choices=(*SPLITS, "all"))
     p.add_argument("--objects-per-category", type=int, default=1)
-    p.add_argument("--categories", default=",".join(CPU_CATEGORIES),
-                   help="comma-separated category names, or 'all' (default: a 4-category CPU smoke set)")
+    p.add_argument("--categories", default="all", help="comma-separated category names, or 'all'")
     p.add_argument("--grasps-per-object", type=int, default=32, help="antipodal candidates per object")
     p.add_argument("--cloud-points", type=int, default=2048, help="surface points stored per object")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--labeller", default="mjx", choices=("mjx", "geometric"),
-                   help="mjx: simulated check (hgd_jax.sim); geometric: physics-free heuristic for smoke tests")
+    p.add_argument("--labeller", default="auto", choices=("auto", "mjx", "mujoco", "geometric"),
+                   help="mjx: batched MJX check (GPU); mujoco: the same protocol in plain MuJoCo (CPU, no "
+                        "compilation); auto: mjx if JAX has a GPU, else mujoco; geometric: physics-free "
+                        "heuristic for smoke tests")
     p.add_argument("--objects-per-chunk", type=int, default=4, help="objects labelled by one compiled checker")
     p.add_argument("--sim-chunk-size", type=int, default=None, help="grasps per vmapped simulator call")
     p.add_argument("--workers", type=int, default=1,
@@ -63,10 +63,15 @@ def parse_args(argv=None):
 def make_labeller(args):
     if args.labeller == "geometric":
         return GeometricLabeller()
+    import jax
+
     import hgd_jax.sim as sim
 
+    kind = args.labeller
+    if kind == "auto":
+        kind = "mujoco" if jax.default_backend() == "cpu" else "mjx"
     over = {} if args.sim_chunk_size is None else {"chunk_size": args.sim_chunk_size}
-    return SimLabeller(sim.default_config(**over))
+    return (SimLabeller if kind == "mjx" else MujocoLabeller)(sim.default_config(**over))
 
 
 def run_acronym(args) -> dict:

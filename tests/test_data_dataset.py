@@ -196,3 +196,20 @@ def test_sim_labeller_plugs_in(tmp_path, monkeypatch):
     recs = label_objects([make_object("can", 0)], lab, 6, 64)
     assert seen["n"] == 6 and recs[0].num_success == 3
     assert recs[0].outcome_names == tuple(sim.OUTCOME_NAMES)
+
+
+def test_mujoco_labeller_routes_each_object(monkeypatch):
+    """The plain-MuJoCo labeller checks each object's own grasps (reference_check stubbed)."""
+    sim = pytest.importorskip("hgd_jax.sim")
+    seen = []
+
+    def fake_check(obj, poses, config=None):
+        seen.append((obj.name, len(poses)))
+        code = sim.SUCCESS if obj.category == "can" else sim.NO_CONTACT
+        return sim.GraspResult(**{f: np.zeros(len(poses)) for f in sim.GraspResult._fields})._replace(
+            outcome=np.full(len(poses), code))
+
+    monkeypatch.setattr(sim, "reference_check", fake_check)
+    recs = label_objects([make_object("can", 0), make_object("pen", 0)], generate.MujocoLabeller(), 5, 64)
+    assert sorted(seen) == [("can_0000000", 5), ("pen_0000000", 5)]
+    assert recs[0].num_success == 5 and recs[1].num_success == 0

@@ -3,8 +3,9 @@
 A labeller is any callable ``labeller(objects, obj_index (B,), poses (B, 4, 4)) ->
 outcome (B,) int`` with attributes ``name`` (str), ``outcome_names`` (tuple of str) and
 ``success_code`` (int); poses are gripper-to-object transforms (object frame, metres).
-:class:`SimLabeller` runs the MuJoCo MJX check of :mod:`hgd_jax.sim`;
-:class:`GeometricLabeller` is a physics-free heuristic for smoke tests and CI only.
+:class:`SimLabeller` runs the batched MuJoCo MJX check of :mod:`hgd_jax.sim` (for the
+GPU), :class:`MujocoLabeller` the same protocol in plain MuJoCo (for the CPU: no
+compilation); :class:`GeometricLabeller` is a physics-free heuristic for tests only.
 """
 from __future__ import annotations
 
@@ -40,6 +41,22 @@ class SimLabeller:
     def __call__(self, objects: Sequence[CompoundObject], obj_index, poses) -> np.ndarray:
         checker = self.sim.make_checker(list(objects), self.config)
         return np.asarray(checker.check(np.asarray(obj_index, np.int64), np.asarray(poses)).outcome, np.int64)
+
+
+class MujocoLabeller(SimLabeller):
+    """The same protocol in plain MuJoCo (``hgd_jax.sim.reference_check``, CPU, float64,
+    one grasp at a time): no compilation, so it is the fast choice on a CPU."""
+
+    name = "mujoco"
+
+    def __call__(self, objects: Sequence[CompoundObject], obj_index, poses) -> np.ndarray:
+        idx, poses = np.asarray(obj_index, np.int64), np.asarray(poses)
+        out = np.zeros(len(poses), np.int64)
+        for i, o in enumerate(objects):
+            sel = np.nonzero(idx == i)[0]
+            if len(sel):
+                out[sel] = np.asarray(self.sim.reference_check(o, poses[sel], self.config).outcome)
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
