@@ -45,7 +45,8 @@ def make_optimizer(cfg: TrainConfig = TrainConfig()) -> optax.GradientTransforma
 
 def init_state(key: jax.Array, model_cfg: model_lib.ModelConfig, optimizer) -> TrainState:
     params = model_lib.init(key, model_cfg)
-    return TrainState(params, params, optimizer.init(params), jnp.zeros((), jnp.int32))
+    ema = jax.tree_util.tree_map(jnp.copy, params)  # its own buffers (the step donates the state)
+    return TrainState(params, ema, optimizer.init(params), jnp.zeros((), jnp.int32))
 
 
 def make_train_step(model_cfg: model_lib.ModelConfig, optimizer, cfg: TrainConfig = TrainConfig()):

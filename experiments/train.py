@@ -1,0 +1,196 @@
+"""Train the HGDiffuser score network by denoising score matching.
+
+Smoke run on a fresh machine (CPU, a few minutes; builds a small dataset if missing)::
+
+    python -m experiments.train
+
+Paper-size model on the GPU (DiT depth 4, width 128, 30 gripper points, 32 objects a batch)::
+
+    python -m experiments.train --config paper --data data/grasps_full --steps 20000 --out runs/dit
+    python -m experiments.train --config paper --backbone mlp --data data/grasps_full --out runs/mlp
+
+``--resume`` continues a run exactly (same batches, same noise) from ``<out>/state.npz``.
+Data: a dataset directory made by ``experiments.make_dataset`` (procedural or converted
+ACRONYM), or ``--acronym DIR --mesh-root DIR`` to read ACRONYM .h5 files directly.
+Outputs in ``--out``: ``state.npz`` (full training state, atomic), ``params.npz`` (EMA
+parameters, portable), ``log.csv`` (step, loss, grad norm, wall time) and ``loss.png``.
+Data parallel over all visible devices (batch objects sharded, parameters replicated).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from hgd_jax import model as model_lib, trainer, training
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", choices=["small", "paper"], default="small")
+    p.add_argument("--backbone", choices=["dit", "mlp"], default="dit")
+    p.add_argument("--data", default="data/grasps_cpu", help="dataset directory (built small if missing)")
+    p.add_argument("--acronym", default=None, help="ACRONYM .h5 directory (instead of --data)")
+    p.add_argument("--mesh-root", default=None)
+    p.add_argument("--split", default="train")
+    p.add_argument("--steps", type=int, default=None, help="total steps (small: 600, paper: 20000)")
+    p.add_argument("--steps-per-call", type=int, default=None, help="steps per jitted call (small: 50, paper: 500)")
+    p.add_argument("--batch-objects", type=int, default=None, help="objects per batch (small: 4, paper: 32)")
+    p.add_argument("--grasps-per-object", type=int, default=None, help="small: 16, paper: 32")
+    p.add_argument("--points", type=int, default=None, help="cloud points (small: 256, paper: 1024)")
+    p.add_argument("--lr", type=float, default=None, help="small: 1e-3, paper: 1e-4 (the paper's)")
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--ema", type=float, default=None, help="EMA decay (small 0.99, paper 0.999)")
+    p.add_argument("--warmup", type=int, default=None)
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="run directory (default runs/<backbone>-<config>)")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--ckpt-every", type=int, default=None, help="steps between checkpoints (default: every call)")
+    p.add_argument("--no-plot", action="store_true")
+    return p.parse_args(argv)
+
+
+SIZES = {
+    "small": dict(steps=600, steps_per_call=50, batch_objects=4, grasps_per_object=16, points=256, lr=1e-3,
+                  ema=0.99, warmup=0),
+    "paper": dict(steps=20000, steps_per_call=500, batch_objects=32, grasps_per_object=32, points=1024, lr=1e-4,
+                  ema=0.999, warmup=500),
+}
+
+
+def load_records(args):
+    if args.acronym:
+        from hgd_jax.data.acronym import acronym_files, load_acronym_record
+        if not args.mesh_root:
+            raise SystemExit("--acronym needs --mesh-root")
+        return [load_acronym_record(f, args.mesh_root)[0] for f in acronym_files(args.acronym)], "acronym"
+    from hgd_jax.data.dataset import load_dataset, read_manifest
+    if not os.path.exists(os.path.join(args.data, "manifest.json")):
+        if args.config != "small":
+            raise SystemExit(f"no dataset at {args.data}: run python -m experiments.make_dataset first")
+        print(f"no dataset at {args.data}: building the small default one (CPU, MJX labels)", file=sys.stderr)
+        from experiments import make_dataset
+        make_dataset.main(["--out", args.data, "--objects-per-category", "1", "--grasps-per-object", "48"])
+    ds = load_dataset(args.data, split=args.split)
+    return list(ds), read_manifest(args.data).get("content_hash", "")
+
+
+def write_log(path: str, rows: list[dict], header: bool) -> None:
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "loss", "grad_norm", "wall_s"])
+        if header:
+            w.writeheader()
+        w.writerows(rows)
+
+
+def plot_log(log_path: str, png_path: str, title: str) -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib missing: no loss plot", file=sys.stderr)
+        return
+    data = np.genfromtxt(log_path, delimiter=",", names=True)
+    if data.size < 2:
+        return
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(data["step"], data["loss"], lw=0.8, label="DSM loss (per call mean)")
+    ax.set_xlabel("step"); ax.set_ylabel("loss"); ax.set_yscale("log"); ax.grid(alpha=0.3)
+    ax.set_title(title); ax.legend()
+    fig.tight_layout(); fig.savefig(png_path, dpi=120); plt.close(fig)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    sz = dict(SIZES[args.config])
+    for k in sz:
+        v = getattr(args, k)
+        if v is not None:
+            sz[k] = v
+    out = args.out or os.path.join("runs", f"{args.backbone}-{args.config}")
+    os.makedirs(out, exist_ok=True)
+    state_path, log_path = os.path.join(out, "state.npz"), os.path.join(out, "log.csv")
+
+    if args.config == "paper":
+        model_cfg = model_lib.ModelConfig(backbone=args.backbone, compute_dtype=args.dtype)
+    else:
+        model_cfg = model_lib.small_config(backbone=args.backbone, compute_dtype=args.dtype)
+    train_cfg = training.TrainConfig(learning_rate=sz["lr"], weight_decay=args.weight_decay, ema_decay=sz["ema"],
+                                     warmup_steps=sz["warmup"])
+    records, data_hash = load_records(args)
+    n_dev = jax.device_count()
+    if sz["batch_objects"] % n_dev:
+        raise SystemExit(f"--batch-objects {sz['batch_objects']} must be divisible by the {n_dev} devices")
+    ds = trainer.to_device_dataset(records, seed=args.seed)
+    print(f"{len(records)} objects ({int(ds.counts.shape[0])} with successful grasps, "
+          f"{int(ds.counts.sum())} grasps); {n_dev} device(s): {jax.devices()[0].device_kind}", file=sys.stderr)
+
+    optimizer = training.make_optimizer(train_cfg)
+    if args.resume and os.path.exists(state_path):
+        state, base_key, model_cfg, train_cfg, record = trainer.load_train_state(state_path, optimizer)
+        optimizer = training.make_optimizer(train_cfg)
+        if record["extra"].get("data_hash") not in (None, data_hash):
+            print("warning: the data manifest hash differs from the checkpoint's", file=sys.stderr)
+        print(f"resuming {state_path} at step {int(state.step)}", file=sys.stderr)
+    else:
+        if args.resume:
+            print(f"--resume: no checkpoint at {state_path}, starting fresh", file=sys.stderr)
+        key = jax.random.PRNGKey(args.seed)
+        k_init, base_key = jax.random.split(key)
+        state = training.init_state(k_init, model_cfg, optimizer)
+        if os.path.exists(log_path):
+            os.remove(log_path)
+    print(f"model: {model_cfg.backbone}, {model_lib.num_params(state.params):,} parameters", file=sys.stderr)
+
+    mesh = trainer.data_mesh()
+    # commit the state to its (replicated) sharding once, so the first call's output
+    # has the same signature as its input and the step compiles only once
+    state, base_key = trainer.replicate((state, base_key), mesh)
+    sample_batch = trainer.make_batch_sampler(ds, sz["batch_objects"], sz["grasps_per_object"], sz["points"])
+    start = int(state.step)
+    total = sz["steps"]
+    spc = sz["steps_per_call"]
+    runners = {}
+    ckpt_every = args.ckpt_every or spc
+    extra = {"data_hash": data_hash, "data": args.acronym or args.data, "sizes": sz}
+    bar = tqdm(total=total, initial=start, desc=f"train {model_cfg.backbone}", unit="step")
+    t0 = time.perf_counter()
+    last_ckpt = start
+    step = start
+    while step < total:
+        n = min(spc, total - step)
+        if n not in runners:
+            runners[n] = trainer.make_parallel_train(model_cfg, train_cfg, optimizer, sample_batch, n, mesh)
+        state, metrics = runners[n](state, base_key)
+        m = jax.device_get(metrics)
+        step = int(state.step)
+        if not np.all(np.isfinite(m["loss"])):
+            bar.close()
+            raise SystemExit(f"non-finite loss near step {step}; last good checkpoint: {state_path}")
+        write_log(log_path, [{"step": step, "loss": float(np.mean(m["loss"])), "grad_norm": float(np.mean(m["grad_norm"])),
+                              "wall_s": time.perf_counter() - t0}], header=not os.path.exists(log_path))
+        bar.update(n)
+        bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}")
+        if step - last_ckpt >= ckpt_every or step >= total:
+            trainer.save_train_state(state_path, state, base_key, model_cfg, train_cfg, extra)
+            last_ckpt = step
+    bar.close()
+    trainer.save_train_state(state_path, state, base_key, model_cfg, train_cfg, extra)
+    trainer.export_params(state_path, os.path.join(out, "params.npz"), optimizer)
+    if not args.no_plot:
+        plot_log(log_path, os.path.join(out, "loss.png"), f"{model_cfg.backbone} ({args.config})")
+    print(f"done: {step} steps in {time.perf_counter() - t0:.1f} s -> {out}/params.npz", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
