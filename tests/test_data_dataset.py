@@ -213,3 +213,13 @@ def test_mujoco_labeller_routes_each_object(monkeypatch):
     recs = label_objects([make_object("can", 0), make_object("pen", 0)], generate.MujocoLabeller(), 5, 64)
     assert sorted(seen) == [("can_0000000", 5), ("pen_0000000", 5)]
     assert recs[0].num_success == 5 and recs[1].num_success == 0
+
+
+def test_plain_mujoco_labels_real_candidates():
+    """End to end with the real plain-MuJoCo protocol (no compilation): valid codes per grasp."""
+    sim = pytest.importorskip("hgd_jax.sim")
+    recs = label_objects([make_object("can", 1)], generate.MujocoLabeller(), 3, 64, seed=0)
+    r = recs[0]
+    assert len(r.grasps) == 3 and r.outcome.shape == (3,)
+    assert set(r.outcome.tolist()) <= set(range(len(sim.OUTCOME_NAMES)))
+    np.testing.assert_array_equal(r.success, r.outcome == sim.SUCCESS)
