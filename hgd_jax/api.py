@@ -25,9 +25,13 @@ How things are passed
   noise scale, guidance scale, guidance weights/tolerances, contact thresholds.  Changing
   them never recompiles.  Build with :func:`default_knobs` (keyword overrides by name).
 
-Batches: :func:`sample` can be ``jax.vmap``-ed over objects and hands (pass ``key``,
-``cloud``, ``mano`` batched; keyword arguments are mapped over their leading axis), or
-use the pure :func:`make_sample_fn` and vmap / jit it yourself.  Value checks (NaN,
+Batches: :func:`sample` can be ``jax.vmap``-ed over objects and hands; close over the
+static arguments (``config``, ``num_grasps``; vmap maps every keyword argument)::
+
+    run = lambda c, m, k: hgd_jax.sample(params, c, m, key=k, num_grasps=100, config=config)
+    res = jax.vmap(run)(clouds (B, N, 3), manos (ManoParams with (B, ...) leaves or a dict), keys (B, 2))
+
+or use the pure :func:`make_sample_fn` and vmap / jit it yourself.  Value checks (NaN,
 degenerate clouds) are skipped on tracers; shape checks always run.
 """
 from __future__ import annotations
