@@ -1,0 +1,481 @@
+"""Task-oriented grasping benchmark (the paper's Tables I-III): every method on the same
+test objects, the same demonstrations, the same device, one run.
+
+    python -m experiments.benchmark_tog --small --out /tmp/tog.json --report /tmp/tog.md
+    python -m experiments.benchmark_tog --params P.npz --params-mlp P_mlp.npz \
+        --objects-per-category 8 --out experiments/results/benchmark_tog.json \
+        --report /tmp/benchmark_tog.md --plots experiments/results/
+
+Methods (ids for ``--methods``):
+  hgd_1, hgd_100          HGDiffuser guided sampling, 1 / 100 chains (keep the lowest loss), prior init
+  hgd_hand_1, hgd_hand_100 the same from the hand-derived pose (the authors' code)
+  ts_100 .. ts_1000       Ours-TS: unguided sampling of N, keep the lowest constraint loss
+  demograsp               rule-based conversion of the hand (no sampling)
+  rta_sv, rta_mv          two-stage with a non-learned task-agnostic sampler: antipodal pairs
+                          from a single-view cloud / 4 views merged, then the same filter
+                          (stands in for the Contact-GraspNet based RTAGrasp / RTAGrasp-MV)
+  mlp_1                   guided sampling with the MLP backbone (ablation, needs --params-mlp)
+
+Per demonstration each method returns one grasp; it is checked in simulation (MJX, or
+plain MuJoCo with ``--sim reference``) and for task compliance (:mod:`hgd_jax.metrics`).
+Times are wall-clock per object of the jitted call after a warm-up (first object run
+once untimed), including the demonstration -> target step.  Outputs: JSON (``--out``),
+markdown tables (``--report``), plots (``--plots DIR``: success vs time, per category).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hgd_jax import api, checkpoint, guidance, metrics, model as model_lib, se3
+from hgd_jax import sampler as sampler_lib
+from hgd_jax.baselines.demograsp import demograsp
+from hgd_jax.demos import dataset as demo_data
+from hgd_jax.hand import mano as mano_lib
+from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.hand.targets import demo_to_target
+from hgd_jax.objects.antipodal import grasp_poses, hand_contains
+from hgd_jax.objects.pointcloud import random_camera, sample_partial, sample_surface
+from hgd_jax.objects.procedural import make_object
+
+ALL_METHODS = ("hgd_1", "hgd_100", "hgd_hand_1", "hgd_hand_100", "ts_100", "ts_200", "ts_500", "ts_1000",
+               "demograsp", "rta_sv", "rta_mv", "mlp_1")
+SMALL_METHODS = ("hgd_1", "hgd_8", "hgd_hand_1", "ts_8", "ts_16", "demograsp", "rta_sv", "rta_mv", "mlp_1")
+SMALL_CATEGORIES = ("knife", "mug", "bottle")
+PAPER = {  # the paper's Table I/II (success %, time s; RTX 3090)
+    "demograsp": (27.85, None), "rta_sv": (59.06, None), "rta_mv": (71.47, 1.019),
+    "ts_100": (71.18, 0.671), "ts_200": (75.35, 1.352), "ts_500": (78.12, 3.428), "ts_1000": (77.68, 6.793),
+    "hgd_1": (81.21, 0.191), "hgd_100": (81.38, 0.716), "mlp_1": (71.35, 0.163)}
+LABELS = {"demograsp": "DemoGrasp", "rta_sv": "Two-stage antipodal, 1 view (RTAGrasp stand-in)",
+          "rta_mv": "Two-stage antipodal, 4 views (RTAGrasp-MV stand-in)", "mlp_1": "HGDiffuser w/o DiT (MLP), 1"}
+
+
+def label(m: str) -> str:
+    if m in LABELS:
+        return LABELS[m]
+    kind, n = m.rsplit("_", 1)
+    return {"hgd": f"HGDiffuser, {n} sample(s)", "hgd_hand": f"HGDiffuser hand init, {n} sample(s)",
+            "ts": f"Ours-TS, {n} samples + filter"}[kind]
+
+
+def parse_method(m: str):
+    """-> (family, n): family in hgd, hgd_hand, ts, mlp, demograsp, rta_sv, rta_mv."""
+    if m in ("demograsp", "rta_sv", "rta_mv"):
+        return m, 1
+    head, _, n = m.rpartition("_")
+    if head not in ("hgd", "hgd_hand", "ts", "mlp") or not n.isdigit() or int(n) < 1:
+        raise ValueError(f"unknown method {m!r}; e.g. {', '.join(ALL_METHODS)}")
+    return head, int(n)
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+def load_model(path: str | None, backbone: str, small: bool, seed: int):
+    """(params, ModelConfig, source) from a parameter file, the shipped checkpoint
+    (``hgd_jax.load_pretrained`` when it exists and backbone is dit), or a fresh untrained model."""
+    if path:
+        params, cfg, _ = checkpoint.load_params(path)
+        return params, cfg, path
+    if backbone == "dit":
+        import hgd_jax
+        loader = getattr(hgd_jax, "load_pretrained", None)
+        if loader is not None:
+            try:
+                out = loader()
+                params, cfg = out[0], out[1]
+                return params, cfg, "hgd_jax.load_pretrained()"
+            except Exception as e:  # noqa: BLE001 - fall back loudly below
+                warnings.warn(f"hgd_jax.load_pretrained() failed: {e}")
+    cfg = model_lib.small_config(backbone=backbone) if small else model_lib.ModelConfig(backbone=backbone)
+    bar = "!" * 78
+    print(f"{bar}\n!! WARNING: no checkpoint for the {backbone} model: using an UNTRAINED model.\n"
+          f"!! Numbers are meaningless; pass --params{'-mlp' if backbone == 'mlp' else ''} PATH.\n{bar}",
+          file=sys.stderr)
+    return model_lib.init(jax.random.PRNGKey(seed), cfg), cfg, "untrained"
+
+
+# --------------------------------------------------------------------------- the antipodal baseline
+
+
+def cloud_antipodal(points, normals, num: int, rng: np.random.Generator, max_width: float = 0.08,
+                    min_width: float = 0.003, radius: float = 0.004, cone: float = np.deg2rad(20.0),
+                    attempts: int = 4) -> np.ndarray:
+    """Non-learned task-agnostic grasp candidates from a cloud with normals (object frame, m).
+
+    For random points p (normal n) find the nearest cloud point q within `radius` of the
+    line p - s n (min_width < s < max_width) whose normal is within `cone` of -n; the
+    jaws close along q - p, the approach is a random direction perpendicular to it, the
+    grasp centre at the pair's midpoint pushed 0..2 cm deeper.  Candidates whose open hand
+    contains cloud points are dropped.  Returns (K <= num, 4, 4), possibly empty.
+    """
+    pts = np.asarray(points, float)
+    nrm = np.asarray(normals, float)
+    out = []
+    for _ in range(attempts):
+        i = rng.choice(len(pts), size=min(len(pts), 2 * num), replace=False)
+        p, n = pts[i], nrm[i]
+        rel = pts[None] - p[:, None]  # (M, N, 3)
+        s = -np.einsum("mnc,mc->mn", rel, n)
+        perp = np.linalg.norm(rel + s[..., None] * n[:, None], axis=-1)
+        opp = -np.einsum("nc,mc->mn", nrm, n) >= np.cos(cone)
+        ok = (s > min_width) & (s < max_width) & (perp < radius) & opp
+        s = np.where(ok, s, np.inf)
+        j = s.argmin(1)
+        has = np.isfinite(s[np.arange(len(p)), j])
+        if not has.any():
+            continue
+        p, q = p[has], pts[j[has]]
+        k = len(p)
+        poses = grasp_poses(p, q, rng.uniform(0, 2 * np.pi, k), rng.uniform(0.0, 0.02, k), rng.random(k) < 0.5)
+        poses = poses[~hand_contains(poses, pts)]
+        out.append(poses)
+        if sum(len(o) for o in out) >= num:
+            break
+    if not out:
+        return np.zeros((0, 4, 4))
+    return np.concatenate(out)[:num]
+
+
+def best_by_loss(poses: np.ndarray, target, knobs) -> tuple[np.ndarray, float]:
+    """Lowest constraint-loss pose among candidates (identity-free: None when empty)."""
+    p = jnp.asarray(poses, jnp.float32)
+    loss = np.asarray(guidance.constraint_loss(se3.pose_rot(p), se3.pose_trans(p), target, knobs))
+    i = int(np.argmin(loss))
+    return np.asarray(poses[i]), float(loss[i])
+
+
+# --------------------------------------------------------------------------- runner
+
+
+@dataclasses.dataclass
+class Case:
+    """One demonstration on one object, with every input the methods need."""
+
+    obj: object
+    record: demo_data.DemoRecord
+    cloud: np.ndarray  # (N, 3) full surface cloud, for the learned methods and the target
+    views: list  # 4 partial PointClouds
+    target: object  # guidance.GraspTarget from the full cloud (for the metric: D_direct)
+
+
+def make_cases(records, num_points: int, seed: int, hand_model):
+    cases = []
+    objs = {}
+    for r in records:
+        if r.spec.object_name not in objs:
+            objs[r.spec.object_name] = make_object(r.spec.category, r.spec.object_seed)
+        obj = objs[r.spec.object_name]
+        rng = np.random.default_rng([seed, r.spec.object_seed, len(cases)])
+        cloud = sample_surface(obj, num_points, seed=rng).points
+        cams = [random_camera(np.random.default_rng([seed, r.spec.object_seed, k])) for k in range(4)]
+        views = [sample_partial(obj, num_points, camera=c, seed=rng) for c in cams]
+        tgt = demo_to_target(mano_lib.ManoParams(*(jnp.asarray(x) for x in r.params)), jnp.asarray(cloud),
+                             model=hand_model)
+        cases.append(Case(obj, r, cloud, views, guidance.GraspTarget(tgt.point, tgt.rot)))
+    return cases
+
+
+def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs):
+    """method id -> fn(case, key) -> (pose (4, 4) numpy, extra dict); all jitted once."""
+    fns = {}
+    for m in methods:
+        fam, n = parse_method(m)
+        if fam in ("hgd", "hgd_hand", "ts", "mlp"):
+            p, c = (params_mlp, cfg_mlp) if fam == "mlp" else (params, cfg)
+            sc = api.SampleConfig(model=c, sampler=sampler_cfg, init="hand" if fam == "hgd_hand" else "prior",
+                                  guided=fam != "ts", select="best")
+            f = jax.jit(api.make_sample_fn(sc, n, 1))
+
+            def run(case, key, f=f, p=p):
+                r = f(p, jnp.asarray(case.cloud, jnp.float32), case.record.params_j, key, knobs, hand_model)
+                g = np.asarray(r.grasps[0])
+                return g, {"loss": float(r.loss[0]), "region_distance": float(r.region_distance[0]),
+                           "angle": float(r.angle[0])}
+            fns[m] = run
+        elif fam == "demograsp":
+            f = jax.jit(lambda cloud, mano: demograsp(cloud, mano, model=hand_model))
+
+            def run(case, key, f=f):
+                return np.asarray(f(jnp.asarray(case.cloud, jnp.float32), case.record.params_j)), {}
+            fns[m] = run
+        else:
+            nviews = 1 if fam == "rta_sv" else 4
+            tgt_fn = jax.jit(lambda cloud, mano: demo_to_target(mano, cloud, knobs.contact, model=hand_model))
+
+            def run(case, key, nviews=nviews, tgt_fn=tgt_fn):
+                pts = np.concatenate([v.points for v in case.views[:nviews]])
+                nrm = np.concatenate([v.normals for v in case.views[:nviews]])
+                rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+                t = tgt_fn(jnp.asarray(pts[:: nviews], jnp.float32), case.record.params_j)
+                cands = cloud_antipodal(pts, nrm, 100, rng)
+                if len(cands) == 0:  # nothing found: the hand-derived pose as a last resort
+                    return np.asarray(api.hand_pose(guidance.GraspTarget(t.point, t.rot))), {"candidates": 0}
+                g, loss = best_by_loss(cands, guidance.GraspTarget(t.point, t.rot), knobs.guidance)
+                return g, {"loss": loss, "candidates": int(len(cands))}
+            fns[m] = run
+    return fns
+
+
+def simulate(cases, poses, sim: str, sim_cfg=None):
+    """Outcome codes (M, C) for poses (M, C, 4, 4) (method x case)."""
+    from hgd_jax import sim as sim_lib
+    names = [c.record.spec.object_name for c in cases]
+    uniq = list(dict.fromkeys(names))
+    M, C = poses.shape[:2]
+    out = np.zeros((M, C), np.int64)
+    if sim == "mjx":
+        objs = [cases[names.index(u)].obj for u in uniq]
+        checker = sim_lib.make_checker(objs, sim_cfg)
+        idx = np.tile(np.array([uniq.index(n) for n in names]), M)
+        res = checker.check(idx, poses.reshape(-1, 4, 4))
+        return np.asarray(res.outcome).reshape(M, C)
+    for u in uniq:
+        cols = [i for i, n in enumerate(names) if n == u]
+        res = sim_lib.reference_check(cases[cols[0]].obj, poses[:, cols].reshape(-1, 4, 4), sim_cfg)
+        out[:, cols] = np.asarray(res.outcome).reshape(M, len(cols))
+    return out
+
+
+def run_benchmark(args) -> dict:
+    small = args.small
+    methods = tuple(args.methods.split(",")) if args.methods else (SMALL_METHODS if small else ALL_METHODS)
+    for m in methods:
+        parse_method(m)
+    cats = tuple(args.categories.split(",")) if args.categories else (SMALL_CATEGORIES if small else None)
+    tasks = tuple(args.tasks.split(",")) if args.tasks else (("use", "handover") if small else None)
+    per_cat = args.objects_per_category or 1
+    hand_model = builtin_hand() if args.mano is None else mano_lib.hand_model(args.mano)
+    demo_dir = args.demos or os.path.join(tempfile.gettempdir(), f"hgd_demos_{'small' if small else 'full'}_"
+                                          f"{per_cat}_{args.demo_seed}")
+    t0 = time.perf_counter()
+    records = demo_data.load_or_write(demo_dir, "test", per_cat, args.demo_seed, cats, tasks, model=hand_model,
+                                      progress=not args.quiet)
+    if args.max_demos:
+        records = records[:args.max_demos]
+    t_demos = time.perf_counter() - t0
+    params, cfg, src = load_model(args.params, "dit", small, args.seed)
+    need_mlp = any(parse_method(m)[0] == "mlp" for m in methods)
+    params_mlp, cfg_mlp, src_mlp = load_model(args.params_mlp, "mlp", small, args.seed + 1) if need_mlp else \
+        (None, None, None)
+    if args.sampler == "paper":
+        sampler_cfg = sampler_lib.SamplerConfig()
+    elif args.sampler == "small":
+        sampler_cfg = sampler_lib.small_sampler_config()
+    else:
+        sampler_cfg = sampler_lib.SamplerConfig(num_levels=3, steps_per_level=1, refine_steps=2)
+    knobs = api.default_knobs()
+    cases = make_cases(records, args.num_points, args.seed, hand_model)
+    for c in cases:
+        c.record = _WithJax(c.record)
+    fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs)
+    key = jax.random.PRNGKey(args.seed)
+    poses = np.zeros((len(methods), len(cases), 4, 4))
+    times = np.zeros((len(methods), len(cases)))
+    extras = [[None] * len(cases) for _ in methods]
+    from tqdm import tqdm
+    for mi, m in enumerate(tqdm(methods, desc="methods", disable=args.quiet)):
+        key, kw = jax.random.split(key)
+        fns[m](cases[0], kw)  # warm-up (compile), untimed
+        for ci, case in enumerate(cases):
+            key, k = jax.random.split(key)
+            t1 = time.perf_counter()
+            g, extra = fns[m](case, k)
+            times[mi, ci] = time.perf_counter() - t1
+            poses[mi, ci], extras[mi][ci] = g, extra
+    t2 = time.perf_counter()
+    outcome = simulate(cases, poses, args.sim)
+    t_sim = time.perf_counter() - t2
+    from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
+    comp = np.zeros((len(methods), len(cases)), bool)
+    pads_ok = np.zeros_like(comp)
+    appr_ok = np.zeros_like(comp)
+    for ci, case in enumerate(cases):
+        c = metrics.task_compliance(case.obj, poses[:, ci], case.record.part, np.asarray(case.target.rot))
+        comp[:, ci], pads_ok[:, ci], appr_ok[:, ci] = c.compliant, c.pads_on_part, c.approach_ok
+    cats_of = [c.record.spec.category for c in cases]
+    res = {"meta": {"small": small, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+                    "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
+                    "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim, "num_points": args.num_points,
+                    "demo_set": {"dir": demo_dir, **{k: v for k, v in demo_data.read_manifest(demo_dir).items()
+                                                     if k in ("version", "digest", "seed", "num_demos")}},
+                    "num_cases": len(cases), "categories": sorted(set(cats_of)),
+                    "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed,
+                    "seconds": {"demos": t_demos, "sim": t_sim}},
+           "paper": {k: {"success": v[0], "time": v[1]} for k, v in PAPER.items()},
+           "methods": {}}
+    for mi, m in enumerate(methods):
+        sim_ok = outcome[mi] == SUCCESS
+        s = metrics.summarize(sim_ok, comp[mi], cats_of)
+        res["methods"][m] = {
+            "label": label(m), **{k: s[k] for k in ("n", "sim", "compliant", "success")},
+            "pads_on_part": 100.0 * float(pads_ok[mi].mean()), "approach_ok": 100.0 * float(appr_ok[mi].mean()),
+            "time_mean": float(times[mi].mean()), "time_median": float(np.median(times[mi])),
+            "outcomes": {OUTCOME_NAMES[k]: int((outcome[mi] == k).sum()) for k in range(len(OUTCOME_NAMES))},
+            "per_category": {k: v["success"] for k, v in s["per_group"].items()},
+            "per_category_detail": s["per_group"],
+            "cases": [{"object": c.record.spec.object_name, "task": c.record.spec.task, "part": c.record.part,
+                       "outcome": int(outcome[mi, ci]), "compliant": bool(comp[mi, ci]),
+                       "time": float(times[mi, ci]), **(extras[mi][ci] or {})} for ci, c in enumerate(cases)]}
+    return res
+
+
+class _WithJax:
+    """A DemoRecord with its hand as jnp arrays (``params_j``) for the jitted methods."""
+
+    def __init__(self, r):
+        self._r = r
+        self.params_j = mano_lib.ManoParams(*(jnp.asarray(x, jnp.float32) for x in r.params))
+
+    def __getattr__(self, k):
+        return getattr(self._r, k)
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def _f(x, nd=1):
+    return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def report_markdown(res: dict) -> str:
+    meth = res["methods"]
+    meta = res["meta"]
+    out = [f"### Task-oriented grasping ({meta['num_cases']} demonstrations, {len(meta['categories'])} categories, "
+           f"{meta['backend']}: {meta['device']})", "",
+           f"Checkpoint: `{meta['params']}`" + (f", MLP: `{meta['params_mlp']}`" if meta.get("params_mlp") else "")
+           + f"; sim: {meta['sim']}; sampler {meta['sampler']['num_levels']} x {meta['sampler']['steps_per_level']}"
+           f" + {meta['sampler']['refine_steps']}; demo set v{meta['demo_set'].get('version')} "
+           f"`{str(meta['demo_set'].get('digest', ''))[:12]}`.", "",
+           "| method | success % | sim % | compliant % | time / object (s) | paper success % | paper time (s) |",
+           "|---|---|---|---|---|---|---|"]
+    for m, r in meth.items():
+        p = res["paper"].get(m, {})
+        out.append(f"| {r['label']} | {_f(r['success'])} | {_f(r['sim'])} | {_f(r['compliant'])} | "
+                   f"{_f(r['time_mean'], 3)} | {_f(p.get('success'), 2)} | {_f(p.get('time'), 3)} |")
+    counts = sorted({parse_method(m)[1] for m in meth if parse_method(m)[0] in ("ts", "hgd")})
+    if counts:
+        out += ["", "| samples | Ours-TS success % | Ours-TS time (s) | HGDiffuser success % | HGDiffuser time (s) |",
+                "|---|---|---|---|---|"]
+        for n in counts:
+            ts, hg = meth.get(f"ts_{n}"), meth.get(f"hgd_{n}")
+            out.append(f"| {n} | {_f(ts and ts['success'])} | {_f(ts and ts['time_mean'], 3)} | "
+                       f"{_f(hg and hg['success'])} | {_f(hg and hg['time_mean'], 3)} |")
+    cats = meta["categories"]
+    out += ["", "| category | " + " | ".join(meth) + " |", "|---" * (len(meth) + 1) + "|"]
+    for c in cats:
+        out.append(f"| {c} | " + " | ".join(_f(meth[m]["per_category"].get(c)) for m in meth) + " |")
+    out += ["", "success = simulated success AND task-compliant (both pads on the demonstrated part, approach "
+            "within 45 deg of the demonstrated wrist approach); time per object, jitted, after warm-up."]
+    return "\n".join(out) + "\n"
+
+
+def write_plots(res: dict, outdir: str) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    os.makedirs(outdir, exist_ok=True)
+    meth = res["methods"]
+    paths = []
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for m, r in meth.items():
+        ax.scatter(max(r["time_mean"], 1e-4), r["success"], s=30)
+        ax.annotate(m, (max(r["time_mean"], 1e-4), r["success"]), fontsize=7, xytext=(3, 3),
+                    textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_xlabel("time per object [s]")
+    ax.set_ylabel("task-oriented success [%]")
+    ax.set_title(f"success vs time ({res['meta']['backend']})")
+    ax.grid(alpha=0.3)
+    paths.append(_save(fig, os.path.join(outdir, "tog_success_vs_time.png")))
+    cats = res["meta"]["categories"]
+    fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(cats) * max(1, len(meth)) / 3), 4))
+    w = 0.8 / max(1, len(meth))
+    for k, (m, r) in enumerate(meth.items()):
+        vals = [r["per_category"].get(c, np.nan) for c in cats]
+        ax.bar(np.arange(len(cats)) + k * w, vals, w, label=m)
+    ax.set_xticks(np.arange(len(cats)) + 0.4 - w / 2)
+    ax.set_xticklabels(cats, rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel("success [%]")
+    ax.legend(fontsize=6, ncol=3)
+    fig.tight_layout()
+    paths.append(_save(fig, os.path.join(outdir, "tog_per_category.png")))
+    return paths
+
+
+def _save(fig, path):
+    import matplotlib.pyplot as plt
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description="Task-oriented grasping benchmark (HGDiffuser and baselines).")
+    ap.add_argument("--small", action="store_true", help="CPU smoke mode: 3 categories, small model/sampler")
+    ap.add_argument("--params", default=None, help="DiT checkpoint (.npz); default load_pretrained / untrained")
+    ap.add_argument("--params-mlp", default=None, help="MLP-backbone checkpoint for mlp_* methods")
+    ap.add_argument("--objects-per-category", type=int, default=None, help="test objects per category (default 1)")
+    ap.add_argument("--categories", default=None, help="comma-separated (default: all; --small: knife,mug,bottle)")
+    ap.add_argument("--tasks", default=None, help="comma-separated (default: all four; --small: use,handover)")
+    ap.add_argument("--methods", default=None, help=f"comma-separated (default: {','.join(ALL_METHODS)})")
+    ap.add_argument("--max-demos", type=int, default=None, help="use only the first N demonstrations")
+    ap.add_argument("--demos", default=None, help="demo-set directory (written if missing)")
+    ap.add_argument("--demo-seed", type=int, default=0)
+    ap.add_argument("--mano", default=None, help="MANO_RIGHT.pkl for demos and targets (default built-in hand)")
+    ap.add_argument("--sampler", choices=("paper", "small", "tiny"), default=None,
+                    help="Langevin schedule (default paper; --small: tiny)")
+    ap.add_argument("--sim", choices=("mjx", "reference"), default=None,
+                    help="grasp check: MJX batched (default) or plain MuJoCo (--small default)")
+    ap.add_argument("--num-points", type=int, default=1024)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="benchmark_tog.json")
+    ap.add_argument("--report", default=None, help="markdown report path")
+    ap.add_argument("--plots", default=None, help="directory for the PNG plots")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def main(argv=None) -> dict:
+    args = parser().parse_args(argv)
+    if args.sampler is None:
+        args.sampler = "tiny" if args.small else "paper"
+    if args.sim is None:
+        args.sim = "reference" if args.small else "mjx"
+    res = run_benchmark(args)
+    atomic_write_text(args.out, json.dumps(res, indent=1, sort_keys=False))
+    md = report_markdown(res)
+    if args.report:
+        atomic_write_text(args.report, md)
+    if args.plots:
+        res_paths = write_plots(res, args.plots)
+        print("plots:", ", ".join(res_paths))
+    if not args.quiet:
+        print(md)
+    return res
+
+
+if __name__ == "__main__":
+    main()
