@@ -1,0 +1,31 @@
+"""Shipped pretrained score networks (trained by ``python -m experiments.train --config paper``).
+
+Files live in ``hgd_jax/assets/`` as portable parameter files (see :mod:`hgd_jax.checkpoint`):
+``hgd_dit.npz`` (the DiT backbone, default) and ``hgd_mlp.npz`` (the "w/o DiT" ablation).
+They were trained on this project's procedural objects with MJX-labelled grasps, not on
+ACRONYM: see docs/results.md for how well they do and on what.
+"""
+from __future__ import annotations
+
+import os
+
+from hgd_jax import checkpoint
+
+ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+FILES = {"dit": "hgd_dit.npz", "mlp": "hgd_mlp.npz"}
+
+
+def pretrained_path(backbone: str = "dit") -> str:
+    if backbone not in FILES:
+        raise ValueError(f"backbone must be one of {sorted(FILES)}, got {backbone!r}")
+    return os.path.join(ASSETS, FILES[backbone])
+
+
+def load_pretrained(backbone: str = "dit"):
+    """-> (params, ModelConfig, meta) of the shipped checkpoint for ``backbone``."""
+    path = pretrained_path(backbone)
+    if not os.path.exists(path):
+        raise FileNotFoundError(
+            f"no shipped checkpoint at {path}; train one with `python -m experiments.train --config paper "
+            f"--backbone {backbone}` and pass its params.npz instead")
+    return checkpoint.load_params(path)
