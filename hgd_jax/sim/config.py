@@ -19,6 +19,10 @@ OUTCOME_NAMES = ("success", "collision", "no_contact", "slipped", "unstable")
 class SimConfig:
     """Static settings of the simulated grasp check.
 
+    Contacts: ``condim`` 4 (sliding + torsional friction; the torsional coefficient
+    ``torsional_friction`` m models the finger pads' contact patch, so point contacts
+    cannot spin freely); ``multiccd`` gives plain MuJoCo several contact points per
+    convex pair, as MJX's manifolds have.
     Physics (MuJoCo option): ``timestep`` s, ``solver_iterations`` / ``ls_iterations``
     of the Newton solver, float32 in MJX.  Hand: ``grip_force`` N per finger (Franka
     datasheet: 70 N continuous), ``finger_damping`` N s/m sets the closing speed
@@ -49,6 +53,9 @@ class SimConfig:
     hand_armature: float = 50.0
     density: float | None = None
     friction: float | None = None
+    condim: int = 4
+    torsional_friction: float = 0.005
+    multiccd: bool = True
     contact_solref: tuple[float, float] = (0.01, 1.0)
     contact_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     close_time: float = 0.3

@@ -15,7 +15,7 @@ Hand (primitive boxes only, sized from the Franka hand's public description):
   setting their position and velocity every step (an infinitely stiff floating hand).
 Finger actuation: a motor per finger pushing closed with ``grip_force`` N (bounded,
 not teleporting); joint damping ``finger_damping`` N s/m limits the closing speed.
-Contacts: only hand-object pairs (contype/conaffinity), condim 3, pyramidal cone;
+Contacts: only hand-object pairs (contype/conaffinity), condim 4 by default, pyramidal cone;
 the hand's friction is low so each contact uses the object's friction (MuJoCo takes
 the max of the two).
 """
@@ -45,7 +45,7 @@ def _f(v) -> str:
 def hand_xml(cfg: SimConfig) -> str:
     """The hand's <body> element (gripper frame, metres)."""
     gc = _f(gripper.GRASP_CENTER)
-    col = ('contype="1" conaffinity="0" condim="3" friction="0.01 0.005 0.0001" '
+    col = (f'contype="1" conaffinity="0" condim="{cfg.condim}" friction="0.01 0.0001 0.0001" '
            f'solref="{_f(cfg.contact_solref)}" solimp="{_f(cfg.contact_solimp)}"')
     fingers = []
     for side, quat in (("left", "1 0 0 0"), ("right", "0 0 0 1")):
@@ -78,7 +78,7 @@ def scene_xml(cfg: SimConfig, object_assets: str, object_body: str) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep:.9g}" iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}"
           gravity="0 0 0" integrator="Euler" cone="pyramidal" solver="Newton" jacobian="dense">
-    <flag warmstart="enable"/>
+    <flag warmstart="enable" multiccd="{'enable' if cfg.multiccd else 'disable'}"/>
   </option>
   <asset>{object_assets}
   </asset>

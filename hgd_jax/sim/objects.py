@@ -107,7 +107,7 @@ def object_xml(obj: CompoundObject, cfg: SimConfig, layout: Layout | None = None
                 raise ValueError(f"object {obj.name!r} has more {kind} geoms than the layout {layout.counts}")
             own = own + [_DUMMY[kind]] * (layout.counts[k_i] - len(own))
         prims.extend(own)
-    attrs = (f'contype="0" conaffinity="1" condim="3" friction="{mu:.9g} 0.005 0.0001" '
+    attrs = (f'contype="0" conaffinity="1" condim="{cfg.condim}" friction="{mu:.9g} {cfg.torsional_friction:.9g} 0.0001" '
              f'solref="{_f(cfg.contact_solref)}" solimp="{_f(cfg.contact_solimp)}" margin="0" gap="0"')
     assets, geoms = _geoms_xml(prims, "o", attrs, None)
     inertia = np.maximum(mp["inertia"], 1e-9)

@@ -5,7 +5,9 @@ Protocol per grasp H (gripper -> object frame, metres):
    object at rest at H^-1, gravity off.  If the hand penetrates the object by more than
    ``collision_depth`` -> COLLISION.
 2. Close: both fingers push with ``grip_force`` N for ``close_time`` s (gravity off).
-   Unless both fingers touch the object (distance < ``touch_dist``) -> NO_CONTACT.
+   Unless both fingers touch the object (distance < ``touch_dist``) at the end: if no
+   finger ever penetrated it during closing -> NO_CONTACT, else (pushed / squeezed out
+   while closing) -> SLIPPED.
 3. Gravity on (``gravity_dir`` in the object frame, applied to the object's centre of
    mass), lift by ``lift_height`` against gravity, shake (translation along the lift
    axis and rotation about the gripper y axis through the grasp centre), hold still.
@@ -182,15 +184,19 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
             return mjx.step(m, d), None
 
         def tick(carry, i):
-            d, vmax = carry
+            d, vmax, ever = carry
             ks = i * cfg.substeps + jnp.arange(cfg.substeps)
             d, _ = jax.lax.scan(substep, d, ks)
-            return (d, jnp.maximum(vmax, obj_speed(d))), None
+            return (d, jnp.maximum(vmax, obj_speed(d)), ever | finger_contact(d)), None
 
-        (d, vmax), _ = jax.lax.scan(tick, (d, jnp.zeros(())), jnp.arange(n_ticks))
-        return d, vmax
+        (d, vmax, ever), _ = jax.lax.scan(tick, (d, jnp.zeros(()), jnp.zeros((), bool)), jnp.arange(n_ticks))
+        return d, vmax, ever
 
-    d1, v1 = run_phase(d, cfg.n_ticks(cfg.close_time), 0.0, False)
+    def finger_contact(d):
+        """Any finger geom in penetrating contact with the object (last step's contacts)."""
+        return jnp.any((left_mask | right_mask) & (d._impl.contact.dist < 0.0))
+
+    d1, v1, touched = run_phase(d, cfg.n_ticks(cfg.close_time), 0.0, False)
     d1 = mjx.forward(m, d1)  # contacts at the final closing state
     held_close = touches(d1)
     opening = jnp.sum(d1.qpos[jnp.asarray(idx.finger_qpos)])
@@ -203,7 +209,7 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
         return com, q
 
     rc1, rq1 = rel(d1)
-    d2, v2 = run_phase(d1, cfg.n_ticks(motion_time(cfg)), 0.0, True)
+    d2, v2, _ = run_phase(d1, cfg.n_ticks(motion_time(cfg)), 0.0, True)
     d2 = mjx.forward(m, d2)
     held_end = touches(d2)
     rc2, rq2 = rel(d2)
@@ -214,7 +220,7 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
     outcome = jnp.where(
         penetration > cfg.collision_depth, COLLISION,
         jnp.where(~finite | fast, UNSTABLE,
-                  jnp.where(~held_close, NO_CONTACT, jnp.where(kept, SUCCESS, SLIPPED))))
+                  jnp.where(~held_close, jnp.where(touched, SLIPPED, NO_CONTACT), jnp.where(kept, SUCCESS, SLIPPED))))
     sim = lambda x: jnp.where(outcome == COLLISION, 0.0, x)  # collisions are not simulated further
     return dict(
         outcome=outcome.astype(jnp.int32),
@@ -264,8 +270,12 @@ class GraspChecker:
 
         return jax.vmap(one)(obj_index, obj_pos, obj_quat, gdir)
 
-    def check(self, obj_index, poses) -> GraspResult:
-        """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,)."""
+    def check(self, obj_index, poses, chunk_size: int | None = None) -> GraspResult:
+        """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,).
+
+        Runs in chunks of ``chunk_size`` (default ``config.chunk_size``) grasps; the last
+        chunk is padded, so each chunk size compiles once.
+        """
         p = validate_poses(poses)
         oi = np.asarray(obj_index)
         if oi.ndim == 0:
@@ -276,7 +286,7 @@ class GraspChecker:
             raise ValueError(f"obj_index must lie in [0, {len(self.objects)})")
         pos, quat = start_object_pose(p)
         gdir = gravity_dir_gripper(p, self.config)
-        n, c = len(p), min(self.config.chunk_size, len(p))
+        n, c = len(p), min(int(chunk_size or self.config.chunk_size), len(p))
         outs = []
         for s in range(0, n, c):
             sl = slice(s, min(s + c, n))

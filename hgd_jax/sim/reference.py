@@ -60,7 +60,8 @@ def _run_one(m, d, idx: SceneIndex, cfg: SimConfig, pos, quat, gdir) -> dict:
         if gravity_on:
             d.xfrc_applied[idx.obj_body, :3] = mass * cfg.gravity * gdir
         d.ctrl[:] = -1.0
-        vmax = 0.0
+        vmax, ever = 0.0, False
+        fingers = set(idx.left_geoms.tolist()) | set(idx.right_geoms.tolist())
         for i in range(n_ticks):
             for k in range(cfg.substeps):
                 t = (i * cfg.substeps + k) * cfg.timestep
@@ -68,21 +69,24 @@ def _run_one(m, d, idx: SceneIndex, cfg: SimConfig, pos, quat, gdir) -> dict:
                 d.qpos[idx.hand_qpos] = p
                 d.qvel[idx.hand_dof] = v
                 mujoco.mj_step(m, d)
+            ever = ever or any(d.contact.dist[c] < 0 and (int(d.contact.geom1[c]) in fingers
+                                                           or int(d.contact.geom2[c]) in fingers)
+                               for c in range(d.ncon))
             sp = float(np.linalg.norm(d.qvel[idx.obj_dof:idx.obj_dof + 3]))
             vmax = max(vmax, sp if np.isfinite(sp) else np.inf)
             if not np.isfinite(vmax):
                 break
         mujoco.mj_forward(m, d)
-        return vmax
+        return vmax, ever
 
-    v1 = phase(cfg.n_ticks(cfg.close_time), False)
+    v1, touched = phase(cfg.n_ticks(cfg.close_time), False)
     finite = np.all(np.isfinite(d.qpos))
     held_close = finite and touches()
     out["opening"] = float(np.sum(d.qpos[idx.finger_qpos]))
     out["displacement_closing"] = float(np.linalg.norm(d.xipos[idx.obj_body] - com0))
     out["rotation_closing"] = _quat_angle(q0, d.xquat[idx.obj_body])
     rc1, rq1 = rel()
-    v2 = phase(cfg.n_ticks(motion_time(cfg)), True) if finite else np.inf
+    v2 = phase(cfg.n_ticks(motion_time(cfg)), True)[0] if finite else np.inf
     finite = finite and np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
     held_end = finite and touches()
     rc2, rq2 = rel()
@@ -91,7 +95,7 @@ def _run_one(m, d, idx: SceneIndex, cfg: SimConfig, pos, quat, gdir) -> dict:
     if not finite or max(v1, v2) > cfg.max_speed:
         out["outcome"] = UNSTABLE
     elif not held_close:
-        out["outcome"] = NO_CONTACT
+        out["outcome"] = SLIPPED if touched else NO_CONTACT
     else:
         kept = (held_end and out["displacement_shaking"] <= cfg.slip_distance
                 and out["rotation_shaking"] <= cfg.slip_angle)

@@ -1,0 +1,139 @@
+"""Grasp-trial throughput of the MJX grasp check, and MJX-vs-plain-MuJoCo agreement.
+
+    python -m benchmarks.sim_throughput                     # CPU: small defaults (< ~2 min)
+    python -m benchmarks.sim_throughput --batch-sizes 1024 4096 8192 --grid 100x100 \\
+        --agree-grasps 300                                 # GPU
+
+Trials per second = grasps / wall time of ``checker.check`` (after a warm-up call that
+compiles that chunk size); the grid run times one call checking O objects x G grasps
+(random boxes - the primitive fast path - unless --objects mixed).  Agreement runs the
+same grasps (``scenes.sample_grasps``) on ``scenes.demo_objects('mixed')`` through MJX
+and ``reference_check`` (plain MuJoCo, CPU).  Writes JSON to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import time
+
+import jax
+import mujoco
+import numpy as np
+
+from hgd_jax import sim
+from hgd_jax.sim import scenes
+
+
+def _device_name() -> str:
+    d = jax.devices()[0]
+    kind = d.device_kind if d.platform != "cpu" else "cpu"
+    return re.sub(r"[^a-z0-9]+", "-", kind.lower()).strip("-")
+
+
+def _grid(s: str) -> tuple[int, int]:
+    o, g = s.lower().split("x")
+    return int(o), int(g)
+
+
+def throughput(args, cfg) -> dict:
+    n_obj, n_grasp = _grid(args.grid)
+    objs = scenes.demo_objects(n_obj, seed=1, kind=args.objects)
+    t0 = time.perf_counter()
+    checker = sim.make_checker(objs, cfg)
+    build_s = time.perf_counter() - t0
+    pool = np.concatenate([scenes.sample_grasps(o, n_grasp, seed=i) for i, o in enumerate(objs)])
+    pool_idx = np.repeat(np.arange(n_obj), n_grasp)
+    rows = []
+    for b in args.batch_sizes:
+        sel = np.arange(b * args.repeats) % len(pool)
+        t0 = time.perf_counter()
+        checker.check(pool_idx[sel[:b]], pool[sel[:b]], chunk_size=b)  # compile this chunk size
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = checker.check(pool_idx[sel], pool[sel], chunk_size=b)
+        dt = time.perf_counter() - t0
+        rows.append(dict(batch=b, grasps=len(sel), seconds=dt, trials_per_s=len(sel) / dt, compile_s=compile_s,
+                         outcomes=np.bincount(res.outcome, minlength=5).tolist()))
+        print(f"  batch {b:6d}: {len(sel) / dt:10.1f} trials/s  ({len(sel)} grasps in {dt:.2f} s, "
+              f"compile {compile_s:.1f} s)", flush=True)
+    best = max(rows, key=lambda r: r["trials_per_s"])["batch"]
+    t0 = time.perf_counter()
+    res = checker.check(pool_idx, pool, chunk_size=best)
+    grid_s = time.perf_counter() - t0
+    print(f"  grid {n_obj} objects x {n_grasp} grasps: {grid_s:.2f} s at chunk {best}", flush=True)
+    return dict(objects=args.objects, n_objects=n_obj, layout=list(checker.layout.counts), build_s=build_s,
+                contacts_per_env=checker.n_contacts, rows=rows,
+                grid=dict(n_objects=n_obj, n_grasps=n_grasp, chunk=best, seconds=grid_s,
+                          trials_per_s=n_obj * n_grasp / grid_s,
+                          outcomes=np.bincount(res.outcome, minlength=5).tolist()))
+
+
+def agreement(args, cfg) -> dict:
+    objs = scenes.demo_objects(args.agree_objects, seed=2, kind="mixed")
+    per = max(1, args.agree_grasps // len(objs))
+    poses = [scenes.sample_grasps(o, per, seed=100 + i) for i, o in enumerate(objs)]
+    checker = sim.make_checker(objs, cfg)
+    idx = np.repeat(np.arange(len(objs)), per)
+    t0 = time.perf_counter()
+    mjx_out = checker.check(idx, np.concatenate(poses), chunk_size=min(args.agree_chunk, len(idx))).outcome
+    mjx_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ref_out = np.concatenate([sim.reference_check(o, p, cfg).outcome for o, p in zip(objs, poses)])
+    ref_s = time.perf_counter() - t0
+    conf = np.zeros((5, 5), int)
+    np.add.at(conf, (ref_out, mjx_out), 1)
+    per_obj = {o.name: float(np.mean(mjx_out[idx == i] == ref_out[idx == i])) for i, o in enumerate(objs)}
+    agree = float(np.mean(mjx_out == ref_out))
+    print(f"  MJX vs MuJoCo: {agree * 100:.1f} % of {len(idx)} grasps on {len(objs)} objects agree", flush=True)
+    print("  confusion (rows MuJoCo, cols MJX; " + ", ".join(sim.OUTCOME_NAMES) + "):")
+    for r in conf:
+        print("   ", " ".join(f"{v:5d}" for v in r))
+    return dict(n_grasps=int(len(idx)), n_objects=len(objs), agreement=agree, confusion=conf.tolist(),
+                per_object=per_obj, mjx_seconds_incl_compile=mjx_s, reference_seconds=ref_s,
+                reference_trials_per_s=len(idx) / ref_s)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cpu = jax.devices()[0].platform == "cpu"
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32] if cpu else [256, 1024, 4096, 8192])
+    ap.add_argument("--repeats", type=int, default=2, help="timed grasps = batch * repeats")
+    ap.add_argument("--grid", default="4x16" if cpu else "100x100", help="OBJECTSxGRASPS for the wall-time run")
+    ap.add_argument("--objects", choices=["boxes", "mixed"], default="boxes")
+    ap.add_argument("--agree-grasps", type=int, default=0 if cpu else 300)
+    ap.add_argument("--agree-objects", type=int, default=6)
+    ap.add_argument("--agree-chunk", type=int, default=64 if cpu else 512)
+    ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    cfg = sim.default_config()
+    dev = _device_name()
+    out = args.out or os.path.join("benchmarks", "results", f"sim-throughput-{dev}.json")
+    print(f"device {jax.devices()[0]} ({dev}); jax {jax.__version__}, mujoco {mujoco.__version__}; "
+          f"{cfg.n_ticks(cfg.close_time) * cfg.substeps + cfg.n_ticks(cfg.lift_time + cfg.shake_time + cfg.hold_time) * cfg.substeps}"
+          f" steps of {cfg.timestep * 1e3:g} ms per trial", flush=True)
+    report = dict(device=dev, device_str=str(jax.devices()[0]), jax=jax.__version__, mujoco=mujoco.__version__,
+                  python=platform.python_version(), cpu_count=os.cpu_count(),
+                  config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__})
+    if not args.skip_throughput:
+        report["throughput"] = throughput(args, cfg)
+    if args.agree_grasps > 0:
+        report["agreement"] = agreement(args, cfg)
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(report, f, indent=1)
+    if "throughput" in report:
+        print("\n| batch | trials/s | grasps | seconds |\n|---|---|---|---|")
+        for r in report["throughput"]["rows"]:
+            print(f"| {r['batch']} | {r['trials_per_s']:.1f} | {r['grasps']} | {r['seconds']:.2f} |")
+        g = report["throughput"]["grid"]
+        print(f"| grid {g['n_objects']}x{g['n_grasps']} | {g['trials_per_s']:.1f} | {g['n_objects'] * g['n_grasps']} "
+              f"| {g['seconds']:.2f} |")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
