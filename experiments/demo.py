@@ -1,0 +1,97 @@
+"""The one command to try hgd-jax: a test object, a human demonstration, task-oriented grasps.
+
+    python -m experiments.demo [--params P.npz] [--category mug --task use] [--out demo.png]
+
+Loads the shipped checkpoint (``hgd_jax.load_pretrained()`` when it exists, else
+``--params``, else an untrained small model with a loud warning), builds a built-in test
+object and its synthetic demonstration (:mod:`hgd_jax.demos`), samples task-oriented
+grasps with guided diffusion (:func:`hgd_jax.api.sample`), checks them in simulation
+(MJX on a GPU, plain MuJoCo on a CPU by default), scores task compliance
+(:mod:`hgd_jax.metrics`), prints what happened and writes a PNG.  Defaults finish in about
+a minute on a 2-core CPU (small schedule; ``--sampler paper`` for the paper's).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hgd_jax import api, metrics, sampler as sampler_lib, viz
+from hgd_jax.demos import generate_demo, task_part
+from hgd_jax.hand import mano as mano_lib
+from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.objects import make_object
+from hgd_jax.objects.pointcloud import sample_surface
+from experiments.benchmark_tog import load_model
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--params", default=None, help="checkpoint (.npz); default load_pretrained / untrained")
+    ap.add_argument("--category", default="knife")
+    ap.add_argument("--task", default="use", choices=("use", "hold", "liftup", "handover"))
+    ap.add_argument("--object-seed", type=int, default=2_000_000, help="test-split instance seed")
+    ap.add_argument("--num-grasps", type=int, default=8)
+    ap.add_argument("--sampler", choices=("paper", "small"), default="small")
+    ap.add_argument("--sim", choices=("auto", "mjx", "reference"), default="auto",
+                    help="auto: MJX on a GPU, plain MuJoCo on a CPU (MJX compiles slowly there)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="demo.png")
+    a = ap.parse_args(argv)
+
+    t_all = time.perf_counter()
+    if a.sim == "auto":
+        a.sim = "reference" if jax.default_backend() == "cpu" else "mjx"
+    params, cfg, src = load_model(a.params, "dit", small=a.params is None, seed=a.seed)
+    obj = make_object(a.category, a.object_seed)
+    tp = task_part(a.category, a.task)
+    hand = builtin_hand()
+    print(f"object {obj.name} (parts {', '.join(obj.parts)}); task {a.task} -> part {tp.part!r} ({tp.approach})")
+    t0 = time.perf_counter()
+    demo = generate_demo(obj, a.task, a.seed, model=hand)
+    print(f"demonstration: penetration {demo.penetration * 1000:.1f} mm, {demo.num_contacts} contacts, "
+          f"P_region on {tp.part}: {demo.region_on_part} ({time.perf_counter() - t0:.1f} s)")
+    cloud = sample_surface(obj, 1024, seed=a.seed).points
+    sc = api.SampleConfig(model=cfg, sampler=sampler_lib.SamplerConfig() if a.sampler == "paper"
+                          else sampler_lib.small_sampler_config(), select="best")
+    mano = mano_lib.ManoParams(*(jnp.asarray(x) for x in demo.params))
+    key = jax.random.PRNGKey(a.seed)
+    k1, k2 = jax.random.split(key)
+    t0 = time.perf_counter()
+    api.sample(params, cloud, mano, key=k1, num_grasps=a.num_grasps, config=sc, hand=hand).grasps.block_until_ready()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = api.sample(params, cloud, mano, key=k2, num_grasps=a.num_grasps, config=sc, hand=hand)
+    res.grasps.block_until_ready()
+    t_sample = time.perf_counter() - t0
+    grasps = np.asarray(res.grasps)
+    print(f"sampled {a.num_grasps} grasps in {t_sample:.3f} s (jitted; first call incl. compile {t_compile:.1f} s); "
+          f"target source {'contacts' if int(res.source) == 0 else 'fallback'}")
+    from hgd_jax import sim as sim_lib
+    t0 = time.perf_counter()
+    out = (sim_lib.check_grasps(obj, grasps) if a.sim == "mjx" else sim_lib.reference_check(obj, grasps)).outcome
+    t_sim = time.perf_counter() - t0
+    comp = metrics.task_compliance(obj, grasps, tp.part, np.asarray(res.target.rot))
+    ok = metrics.task_success(np.asarray(out) == sim_lib.SUCCESS, comp.compliant)
+    print(f" #  loss   dist[cm] angle[deg]  sim          pads(part)        approach  task-success")
+    for i in range(len(grasps)):
+        pads = "/".join("-" if p < 0 else obj.parts[p] for p in comp.pad_parts[i])
+        print(f"{i:2d} {float(res.loss[i]):6.3f} {100 * float(res.region_distance[i]):7.2f} "
+              f"{np.degrees(float(res.angle[i])):9.1f}  {sim_lib.OUTCOME_NAMES[int(out[i])]:12s} {pads:17s} "
+              f"{np.degrees(comp.angle[i]):6.1f}   {bool(ok[i])}")
+    print(f"simulation {t_sim:.1f} s ({a.sim}); task-oriented success {100 * ok.mean():.0f} % "
+          f"(sim {100 * np.mean(np.asarray(out) == 0):.0f} %, compliant {100 * comp.compliant.mean():.0f} %)")
+    hv = np.asarray(mano_lib.forward(hand, mano).vertices)
+    cl = sample_surface(obj, 1024, seed=a.seed)
+    colors = [viz.OUTCOME_COLORS[0] if s else viz.OUTCOME_COLORS[1] for s in ok]
+    viz.plot_scene(a.out, cl.points, cl.parts, cl.part_names, hv, grasps, colors, np.asarray(res.target.point),
+                   np.asarray(res.target.rot), title=f"{obj.name} / {a.task} -> {tp.part} (checkpoint: {src})")
+    print(f"picture: {a.out}  (green = task-oriented success, red = not); total {time.perf_counter() - t_all:.1f} s")
+    return {"outcome": np.asarray(out), "compliant": comp.compliant, "success": ok, "png": a.out}
+
+
+if __name__ == "__main__":
+    main()
