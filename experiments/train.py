@@ -54,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default=None, help="run directory (default runs/<backbone>-<config>)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--ckpt-every", type=int, default=None, help="steps between checkpoints (default: every call)")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="stop (checkpoint + export) after the call that passes this many seconds")
     p.add_argument("--no-plot", action="store_true")
     return p.parse_args(argv)
 
@@ -183,6 +185,9 @@ def main(argv=None) -> int:
         if step - last_ckpt >= ckpt_every or step >= total:
             trainer.save_train_state(state_path, state, base_key, model_cfg, train_cfg, extra)
             last_ckpt = step
+        if args.time_limit is not None and time.perf_counter() - t0 > args.time_limit:
+            print(f"time limit reached at step {step}; --resume continues", file=sys.stderr)
+            break
     bar.close()
     trainer.save_train_state(state_path, state, base_key, model_cfg, train_cfg, extra)
     trainer.export_params(state_path, os.path.join(out, "params.npz"), optimizer)
