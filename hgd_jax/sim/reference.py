@@ -73,7 +73,9 @@ def _run_one(m, d, idx: SceneIndex, cfg: SimConfig, pos, quat, gdir) -> dict:
                                                            or int(d.contact.geom2[c]) in fingers)
                                for c in range(d.ncon))
             sp = float(np.linalg.norm(d.qvel[idx.obj_dof:idx.obj_dof + 3]))
-            vmax = max(vmax, sp if np.isfinite(sp) else np.inf)
+            # MuJoCo resets the state itself on a bad acceleration: treat that as unstable
+            bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+            vmax = max(vmax, sp if (np.isfinite(sp) and not bad) else np.inf)
             if not np.isfinite(vmax):
                 break
         mujoco.mj_forward(m, d)
