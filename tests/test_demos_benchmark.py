@@ -1,0 +1,21 @@
+"""benchmark_tog --small end to end on the CPU (tiny sizes) and the demo / visualize scripts."""
+import json
+
+from experiments import benchmark_tog
+
+
+def test_benchmark_small_runs_and_writes_every_method(tmp_path):
+    out, rep = tmp_path / "tog.json", tmp_path / "tog.md"
+    benchmark_tog.main(["--small", "--categories", "knife", "--tasks", "use", "--num-points", "256",
+                        "--demos", str(tmp_path / "demos"), "--out", str(out), "--report", str(rep),
+                        "--plots", str(tmp_path), "--quiet"])
+    res = json.loads(out.read_text())
+    assert set(res["methods"]) == set(benchmark_tog.SMALL_METHODS)
+    for m, r in res["methods"].items():
+        assert r["n"] == 1 and 0.0 <= r["success"] <= min(r["sim"], r["compliant"]) <= 100.0
+        assert r["time_mean"] > 0 and set(r["per_category"]) == {"knife"}
+        assert sum(r["outcomes"].values()) == 1
+    md = rep.read_text()
+    assert "| method |" in md and "| samples |" in md and "| category |" in md
+    assert (tmp_path / "tog_success_vs_time.png").stat().st_size > 1000
+    assert (tmp_path / "tog_per_category.png").stat().st_size > 1000
