@@ -25,6 +25,7 @@ el sim
 timeout 70 python -m benchmarks.sim_throughput --batch-sizes 4096 --grid 100x100 --agree-grasps 300 --agree-chunk 512 --out $R/sim-throughput.json > $R/sim.log 2>&1; tail -8 $R/sim.log
 tar czf $OUT/results.tgz -C $R .
 el eval
+[ -n "${SKIP_EVAL:-}" ] && { el done; exit 0; }
 timeout $(( 585 - ($(date +%s) - T0) )) python -m experiments.eval_sampler --params $OUT/dit_params.npz --params-mlp $OUT/mlp_params.npz \
   --objects-per-category 1 --grasps 32 --out $R/eval_sampler.json > $R/eval.log 2>&1; tail -4 $R/eval.log
 tar czf $OUT/results.tgz -C $R .
