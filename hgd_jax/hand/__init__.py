@@ -16,7 +16,8 @@ from hgd_jax.hand.builtin import builtin_hand  # noqa: F401
 from hgd_jax.hand.oakink import (  # noqa: F401
     bbox_centre, load_hand_param, load_object_mesh, save_hand_param, to_object_frame,
 )
-from hgd_jax.hand.contacts import ContactParams, Contacts, contacts, default_config  # noqa: F401
+from hgd_jax.hand.contacts import ContactParams, Contacts, default_config  # noqa: F401
+from hgd_jax.hand.contacts import contacts as find_contacts  # noqa: F401  (keeps hgd_jax.hand.contacts the module)
 from hgd_jax.hand.targets import (  # noqa: F401
     HAND_TO_GRIPPER, SOURCE_CONTACTS, SOURCE_FALLBACK, GraspTarget, demo_to_target,
     hand_to_gripper_offset, wrist_orientation,

@@ -49,4 +49,6 @@ def check_cloud(cloud, name: str = "cloud", batched: bool = False):
             raise ValueError(f"{name} contains NaN or inf")
         if np.ptp(c.reshape(-1, s[-2], 3), axis=1).max() <= 1e-6:
             raise ValueError(f"{name} is degenerate: all points coincide")
+        if np.abs(c).max() > 10.0:
+            raise ValueError(f"{name} spans more than 10 m; clouds must be in metres")
     return cloud
