@@ -167,9 +167,9 @@ def main(argv=None):
     print("|" + "---|" * 8)
     for r in rows:
         ratio = r["paper_1_grasp_over_ours"] or r["paper_100_grasps_over_ours"]
-        extra = f"{ratio:.0f}x" if ratio else "-"
+        extra = f"{ratio:.2f}x" if ratio else "-"
         if "authors_pytorch_same_cpu_over_ours" in r:
-            extra += f" (authors' PyTorch, same CPU: {r['authors_pytorch_same_cpu_over_ours']:.0f}x)"
+            extra += f" (authors' PyTorch, same CPU: {r['authors_pytorch_same_cpu_over_ours']:.1f}x)"
         gf = "-" if r["flops"] is None else f"{r['flops']/1e9:.2f}"
         tf = "-" if r["tflops_per_s"] is None else f"{r['tflops_per_s']:.2f}"
         print(f"| {r['backbone']} | {r['objects']} x {r['grasps']} | {r['median_s']*1e3:.2f} | "
