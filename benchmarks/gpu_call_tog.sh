@@ -2,20 +2,21 @@
 # Second bounded GPU call (< 600 s): the task-oriented benchmark with the trained
 # checkpoints (carried in data_cache/ckpt) on the carried demo set, then per-step profiles.
 set -u
-T0=$(date +%s); el() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+T0=$(date +%s)
 . benchmarks/gpu_env.sh
-R=/tmp/res; mkdir -p $R/plots
+. benchmarks/gpu_stages.sh
+mkdir -p $R/plots
 CK=${CK:-data_cache/ckpt}
 el tog
 timeout ${TOG_S:-420} python -m experiments.benchmark_tog --params $CK/dit_params.npz --params-mlp $CK/mlp_params.npz \
   --objects-per-category 1 --demos data_cache/demos_test_1 ${TOG_ARGS:-} --quiet \
   --out $R/benchmark_tog.json --report $R/benchmark_tog.md --plots $R/plots > $R/tog.log 2>&1; tail -25 $R/tog.log | cut -c1-300
-tar czf $OUT/results.tgz -C $R .
+pack
 el profile
 timeout 60 python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_f32.json > $R/prof.log 2>&1
 timeout 50 env XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
   python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_cmdbuf.json >> $R/prof.log 2>&1
 timeout $(( 590 - ($(date +%s) - T0) )) python -m benchmarks.profile_step --grasps 1,100 --dtype bfloat16 --out $R/prof_bf16.json >> $R/prof.log 2>&1
 grep -E "^\||device|Error" $R/prof.log | head -20
-tar czf $OUT/results.tgz -C $R .
+pack
 el done

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # One bounded GPU call (< 600 s): train DiT + MLP (paper size, in parallel) on the carried
 # dataset, then latency, simulator throughput and the sampler ablation, each under a timeout.
-# Everything small lands in $OUT/results.tgz; the two parameter files next to it.
+# Small results land in $OUT/results.tgz; the two parameter files next to it.
+#   carry: ["wheels", "data_cache/grasps_cpu8"]; env: DATA, TRAIN_S (default 230), SKIP_EVAL
 set -u
-T0=$(date +%s); el() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+T0=$(date +%s)
 . benchmarks/gpu_env.sh
-R=/tmp/res; mkdir -p $R
-nvidia-smi --query-gpu=name,clocks.sm,clocks.max.sm,power.draw --format=csv > $R/gpu.txt; cat $R/gpu.txt
+. benchmarks/gpu_stages.sh
+gpu_info
 DATA=${DATA:-data_cache/grasps_cpu8}
 TL=${TRAIN_S:-230}
 el train
@@ -16,17 +17,12 @@ for bb in dit mlp; do
 done
 wait
 for bb in dit mlp; do tail -2 $R/train_$bb.log; cp /tmp/runs/$bb/params.npz $OUT/${bb}_params.npz; cp /tmp/runs/$bb/log.csv $R/${bb}_log.csv; done
-tar czf $OUT/results.tgz -C $R .
-el latency
-timeout 110 python -m benchmarks.latency --model paper --backbone dit --out $R/latency-dit.json > $R/latency-dit.log 2>&1; tail -9 $R/latency-dit.log
-timeout 45 python -m benchmarks.latency --model paper --backbone mlp --grasps 1,100 --objects "" --out $R/latency-mlp.json > $R/latency-mlp.log 2>&1; tail -4 $R/latency-mlp.log
-tar czf $OUT/results.tgz -C $R .
-el sim
-timeout 70 python -m benchmarks.sim_throughput --batch-sizes 4096 --grid 100x100 --agree-grasps 300 --agree-chunk 512 --out $R/sim-throughput.json > $R/sim.log 2>&1; tail -8 $R/sim.log
-tar czf $OUT/results.tgz -C $R .
-el eval
+pack
+stage_latency
+stage_sim
 [ -n "${SKIP_EVAL:-}" ] && { el done; exit 0; }
+el eval
 timeout $(( 585 - ($(date +%s) - T0) )) python -m experiments.eval_sampler --params $OUT/dit_params.npz --params-mlp $OUT/mlp_params.npz \
   --objects-per-category 1 --grasps 32 --out $R/eval_sampler.json > $R/eval.log 2>&1; tail -4 $R/eval.log
-tar czf $OUT/results.tgz -C $R .
+pack
 el done

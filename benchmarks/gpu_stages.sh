@@ -1,0 +1,18 @@
+# Shared stages of the bounded GPU calls (source after benchmarks/gpu_env.sh).
+# Each stage writes into $R and refreshes $OUT/results.tgz, so a later timeout loses nothing.
+T0=${T0:-$(date +%s)}
+el() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+R=${R:-/tmp/res}; mkdir -p "$R"
+pack() { tar czf "$OUT/results.tgz" -C "$R" .; }
+gpu_info() { nvidia-smi --query-gpu=name,clocks.sm,clocks.max.sm,power.draw --format=csv > "$R/gpu.txt"; cat "$R/gpu.txt"; }
+stage_latency() {
+  el latency
+  timeout 110 python -m benchmarks.latency --model paper --backbone dit --out "$R/latency-dit.json" > "$R/latency-dit.log" 2>&1; tail -9 "$R/latency-dit.log"
+  timeout 40 python -m benchmarks.latency --model paper --backbone mlp --grasps 1,100 --objects "" --out "$R/latency-mlp.json" > "$R/latency-mlp.log" 2>&1; tail -4 "$R/latency-mlp.log"
+  pack
+}
+stage_sim() {
+  el sim
+  timeout 75 python -m benchmarks.sim_throughput --batch-sizes 4096 --grid 100x100 --agree-grasps 300 --agree-chunk 512 --out "$R/sim-throughput.json" > "$R/sim.log" 2>&1; tail -8 "$R/sim.log"
+  pack
+}
