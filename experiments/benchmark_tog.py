@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hgd_jax.atomic import atomic_write, atomic_write_text
 from hgd_jax import api, checkpoint, guidance, metrics, model as model_lib, se3
 from hgd_jax import sampler as sampler_lib
 from hgd_jax.baselines.demograsp import demograsp
@@ -412,21 +413,10 @@ def write_plots(res: dict, outdir: str) -> list[str]:
 
 def _save(fig, path):
     import matplotlib.pyplot as plt
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    try:
+        return atomic_write(path, lambda f: fig.savefig(f, dpi=110, format="png"))
+    finally:
+        plt.close(fig)
 
 
 def parser() -> argparse.ArgumentParser:

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hgd_jax.atomic import atomic_write_text
 from hgd_jax import checkpoint, guidance, model as model_lib, sampler as sampler_lib, sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
 
@@ -150,10 +151,7 @@ def main(argv=None) -> int:
         print(f"{name}: success {ok.mean()*100:.1f}% collision {rates['collision']:.1f}% "
               f"({t_sample / len(objs) * 1e3:.1f} ms/object)", file=sys.stderr)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=1)
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, json.dumps(results, indent=1))
     write_report(results, args.report or os.path.splitext(args.out)[0] + ".md")
     plot(results, args.plot or os.path.splitext(args.out)[0] + ".png")
     print(f"wrote {args.out}", file=sys.stderr)

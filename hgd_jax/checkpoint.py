@@ -14,12 +14,12 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
 
 import jax
 import numpy as np
 
 from hgd_jax import model as model_lib
+from hgd_jax.atomic import atomic_write_bytes
 
 FORMAT_NAME = "hgd-jax-params"
 FORMAT_VERSION = 1
@@ -53,22 +53,6 @@ def unflatten_like(template, arrays: dict[str, np.ndarray], prefix: str, source:
     leaves = [arrays[k] for k in flat_t]  # same order as tree_flatten
     treedef = jax.tree_util.tree_structure(template)
     return jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
-
-
-def atomic_write_bytes(path: str, data: bytes) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_npz(path: str, arrays: dict[str, np.ndarray]) -> None:

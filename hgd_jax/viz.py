@@ -14,23 +14,16 @@ points to object-frame points (approach +z, closing along x).
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
+
+from hgd_jax.atomic import atomic_write, atomic_write_bytes
 
 PART_COLORS = np.array([[0.12, 0.47, 0.71], [1.0, 0.5, 0.05], [0.17, 0.63, 0.17], [0.84, 0.15, 0.16],
                         [0.58, 0.4, 0.74], [0.55, 0.34, 0.29], [0.89, 0.47, 0.76], [0.5, 0.5, 0.5]])
 OUTCOME_COLORS = {0: (0.1, 0.7, 0.1), 1: (0.85, 0.1, 0.1), 2: (0.95, 0.6, 0.0), 3: (0.6, 0.2, 0.8),
                   4: (0.3, 0.3, 0.3)}
 _VIEWS = {"iso": (25, -60), "top": (89, -90), "front": (0, -90), "side": (0, 0)}
-
-
-def _atomic_target(path: str):
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    return tmp
 
 
 def plot_scene(path: str, points, parts=None, part_names=None, hand_vertices=None, grasps=None,
@@ -98,12 +91,10 @@ def plot_scene(path: str, points, parts=None, part_names=None, hand_vertices=Non
                    [part_names[i] for i in used], loc="lower center", ncol=max(1, len(used)))
     if title:
         fig.suptitle(title)
-    tmp = _atomic_target(path)
     try:
-        fig.savefig(tmp, dpi=dpi, format="png")
+        atomic_write(path, lambda f: fig.savefig(f, dpi=dpi, format="png"))
     finally:
         plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
@@ -169,8 +160,5 @@ def save_scene(path: str, scene) -> str:
         else:
             pcs = [g for g in scene.dump() if isinstance(g, trimesh.PointCloud)]
             data = trimesh.PointCloud(np.concatenate([p.vertices for p in pcs])).export(file_type="ply")
-    tmp = _atomic_target(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, data)
     return path

@@ -41,10 +41,11 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from typing import Iterator, Sequence
 
 import numpy as np
+
+from hgd_jax.atomic import atomic_write
 
 SHARD_FORMAT = "hgd-jax-grasp-shard"
 MANIFEST_FORMAT = "hgd-jax-grasps"
@@ -97,22 +98,6 @@ class ObjectRecord:
 # --------------------------------------------------------------------------- shards
 
 
-def _atomic_write(path: str, write) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.splitext(path)[1])
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def file_sha256(path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -161,7 +146,7 @@ def save_shard(path, rec: ObjectRecord) -> str:
         contact_parts=np.asarray(rec.contact_parts if rec.contact_parts is not None else np.full((k, 2), -1),
                                  np.int16).reshape(k, 2),
     )
-    _atomic_write(os.fspath(path), lambda f: np.savez_compressed(f, **arrays))
+    atomic_write(os.fspath(path), lambda f: np.savez_compressed(f, **arrays))
     return arrays_sha256(arrays)
 
 
@@ -218,7 +203,7 @@ def write_manifest(root, config: dict, entries: Sequence[dict]) -> dict:
              num_success=int(sum(e["num_success"] for e in entries)), content_hash=content_hash(entries),
              objects=entries)
     data = json.dumps(m, indent=1, sort_keys=True, default=str).encode()
-    _atomic_write(os.path.join(os.fspath(root), MANIFEST), lambda f: f.write(data))
+    atomic_write(os.path.join(os.fspath(root), MANIFEST), lambda f: f.write(data))
     return m
 
 

@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hgd_jax.atomic import atomic_write_bytes
 from hgd_jax.demos.generator import GENERATOR_VERSION, DemoConfig, generate_demo
 from hgd_jax.demos.tasks import INTENT_CODES, TASKS, task_part
 from hgd_jax.hand import mano as mano_lib
@@ -74,14 +75,6 @@ def demo_specs(split: str = "test", per_category: int = 1, seed: int = 0, catego
         if t not in TASKS:
             raise ValueError(f"unknown task {t!r}; tasks: {TASKS}")
     return [DemoSpec(c, s, t, int(seed)) for c, s in object_split(split, per_category, cats) for t in tasks]
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 def _sha256(path: Path) -> str:
@@ -132,14 +125,14 @@ def write_demo_set(root, split: str = "test", per_category: int = 1, seed: int =
             save_hand_param(tmp, demo.hand_param())
             d.mkdir(parents=True, exist_ok=True)
             os.replace(tmp, pkl)
-            _atomic_write(d / "source.txt", (INTENT_CODES[spec.task] + "\n").encode())
+            atomic_write_bytes(d / "source.txt", (INTENT_CODES[spec.task] + "\n").encode())
             meta = dict(demo.metadata(), object_seed=int(spec.object_seed), settings_key=key)
-            _atomic_write(meta_path, json.dumps(meta, indent=1, sort_keys=True).encode())
+            atomic_write_bytes(meta_path, json.dumps(meta, indent=1, sort_keys=True).encode())
         entries.append({"path": f"{spec.relpath}/hand_param.pkl", "sha256": _sha256(pkl),
                         **{k: v for k, v in meta.items() if k != "settings_key"}})
     digest = hashlib.sha256("".join(e["path"] + e["sha256"] for e in entries).encode()).hexdigest()
     manifest = dict(settings, num_demos=len(entries), digest=digest, entries=entries)
-    _atomic_write(root / "manifest.json", json.dumps(manifest, indent=1, sort_keys=True).encode())
+    atomic_write_bytes(root / "manifest.json", json.dumps(manifest, indent=1, sort_keys=True).encode())
     return manifest
 
 
