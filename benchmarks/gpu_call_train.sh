@@ -21,8 +21,5 @@ pack
 stage_latency
 stage_sim
 [ -n "${SKIP_EVAL:-}" ] && { el done; exit 0; }
-el eval
-timeout $(( 585 - ($(date +%s) - T0) )) python -m experiments.eval_sampler --params $OUT/dit_params.npz --params-mlp $OUT/mlp_params.npz \
-  --objects-per-category 1 --grasps 32 --out $R/eval_sampler.json > $R/eval.log 2>&1; tail -4 $R/eval.log
-pack
+stage_eval $OUT $(( 585 - ($(date +%s) - T0) ))
 el done

@@ -13,6 +13,7 @@ project's 2-core CPU machine (FACTS.md) by ours.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -108,6 +109,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--schedule", choices=["paper", "small"], default="paper",
                     help="paper: 70 levels x 2 steps + 50 refinement steps")
+    ap.add_argument("--kernel", choices=["xla", "pallas", "both"], default="xla",
+                    help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.fused_dit)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/latency-<device>.json)")
     args = ap.parse_args(argv)
 
@@ -116,8 +119,11 @@ def main(argv=None):
     dev = device_name()
     rows = []
     key = jax.random.PRNGKey(0)
-    for bb in backbones:
+    kernels = ["xla", "pallas"] if args.kernel == "both" else [args.kernel]
+    variants = [(bb, kn) for bb in backbones for kn in kernels if bb == "dit" or kn == "xla"]
+    for bb, kern in variants:
         cfg = model_lib.ModelConfig(backbone=bb) if args.model == "paper" else model_lib.small_config(backbone=bb)
+        cfg = dataclasses.replace(cfg, kernel=kern)
         params = model_lib.init(key, cfg)
         cases = [(1, int(g)) for g in args.grasps.split(",") if g]
         if args.objects:
@@ -146,7 +152,7 @@ def main(argv=None):
             fl = per_step_flops(params, cfg, n_grasp, _cloud(key, args.points))
             flops = None if fl is None else n_obj * (fl[0] * sc.num_steps + fl[1])
             row = {
-                "backbone": bb, "objects": n_obj, "grasps": n_grasp, "median_s": med,
+                "backbone": bb, "kernel": kern, "objects": n_obj, "grasps": n_grasp, "median_s": med,
                 "p10_s": float(np.percentile(times, 10)), "p90_s": float(np.percentile(times, 90)),
                 "min_s": min(times), "compile_s": compile_s, "flops": flops,
                 "xla_whole_call_flops": _flops(compiled),
@@ -157,14 +163,14 @@ def main(argv=None):
             if on_cpu and n_obj == 1 and n_grasp in AUTHORS_CPU_S[bb]:
                 row["authors_pytorch_same_cpu_over_ours"] = AUTHORS_CPU_S[bb][n_grasp] / med
             rows.append(row)
-            print(f"{bb:4s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
+            print(f"{bb:4s} {kern:6s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
                   f"(p10 {row['p10_s']*1e3:.2f}, p90 {row['p90_s']*1e3:.2f}), compile {compile_s:.1f} s", flush=True)
 
     print(f"\nDevice: {dev}; jax {jax.__version__}; model {args.model}; schedule {sc.num_levels}x{sc.steps_per_level}"
           f"+{sc.refine_steps} steps; cloud {args.points} points; guided; {args.repeats} timed runs")
-    hdr = f"| backbone | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | TFLOP/s | paper/ours |"
+    hdr = f"| backbone | kernel | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | TFLOP/s | paper/ours |"
     print(hdr)
-    print("|" + "---|" * 8)
+    print("|" + "---|" * 9)
     for r in rows:
         ratio = r["paper_1_grasp_over_ours"] or r["paper_100_grasps_over_ours"]
         extra = f"{ratio:.2f}x" if ratio else "-"
@@ -172,7 +178,7 @@ def main(argv=None):
             extra += f" (authors' PyTorch, same CPU: {r['authors_pytorch_same_cpu_over_ours']:.1f}x)"
         gf = "-" if r["flops"] is None else f"{r['flops']/1e9:.2f}"
         tf = "-" if r["tflops_per_s"] is None else f"{r['tflops_per_s']:.2f}"
-        print(f"| {r['backbone']} | {r['objects']} x {r['grasps']} | {r['median_s']*1e3:.2f} | "
+        print(f"| {r['backbone']} | {r['kernel']} | {r['objects']} x {r['grasps']} | {r['median_s']*1e3:.2f} | "
               f"{r['p10_s']*1e3:.2f}-{r['p90_s']*1e3:.2f} | {r['compile_s']:.1f} | {gf} | {tf} | {extra} |")
     out = args.out or os.path.join("benchmarks", "results",
                                    "latency-" + dev.split(" ")[0].lower().replace("/", "-") + ".json")

@@ -51,11 +51,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--grasps", default="1,100")
     ap.add_argument("--dtype", default="float32")
+    ap.add_argument("--kernel", choices=["xla", "pallas"], default="xla")
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--steps", type=int, default=8, help="steps per timed multi-step call")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    cfg = model_lib.ModelConfig(compute_dtype=args.dtype)
+    cfg = model_lib.ModelConfig(compute_dtype=args.dtype, kernel=args.kernel)
     sc = dataclasses.replace(sampler_lib.SamplerConfig(), unroll=args.unroll)
     key = jax.random.PRNGKey(0)
     params = model_lib.init(key, cfg)
@@ -90,7 +91,7 @@ def main(argv=None):
         gr = jax.jit(sampler_lib.tangent_grad(loss))
         t_grad = _time(gr, rot, tr)
         k_step = _kernels(f1.lower(params, rot, tr, key).compile())
-        row = dict(grasps=g, dtype=args.dtype, unroll=args.unroll, full_s=t_full, per_step_s=per_step,
+        row = dict(grasps=g, dtype=args.dtype, kernel=args.kernel, unroll=args.unroll, full_s=t_full, per_step_s=per_step,
                    steps=sc.num_steps, loop_share=per_step * sc.num_steps / t_full,
                    network_call_s=t_net, guidance_grad_call_s=t_grad, kernels_one_step_call=k_step)
         rows.append(row)

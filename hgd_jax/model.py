@@ -44,11 +44,14 @@ class ModelConfig:
     time_freq_dim: int = 256  # sinusoidal embedding size before its MLP
     trans_scale: float = 8.0  # metres -> network units
     compute_dtype: str = "float32"  # "bfloat16": token path in bf16 (params cast once)
+    kernel: str = "xla"  # "pallas": DiT forward as one fused kernel (hgd_jax.fused_dit; small batches on GPU)
     vn: vn_pointnet.VNConfig = vn_pointnet.VNConfig()
 
     def __post_init__(self):
         if self.backbone not in ("dit", "mlp"):
             raise ValueError(f"backbone must be 'dit' or 'mlp', got {self.backbone!r}")
+        if self.kernel not in ("xla", "pallas"):
+            raise ValueError(f"kernel must be 'xla' or 'pallas', got {self.kernel!r}")
         if self.width % self.num_heads:
             raise ValueError(f"width {self.width} not divisible by num_heads {self.num_heads}")
 
@@ -148,6 +151,9 @@ def condition(p: Params, obj_feat: jax.Array, t: jax.Array, cfg: ModelConfig) ->
 
 def apply_conditioned(p: Params, cond: dict, rot: jax.Array, trans: jax.Array, cfg: ModelConfig) -> jax.Array:
     """Raw output (B, 6) from precomputed :func:`condition` (leaves (B, .) or unbatched)."""
+    if cfg.backbone == "dit" and cfg.kernel == "pallas":
+        from hgd_jax import fused_dit  # Pallas is imported only when asked for
+        return fused_dit.fused_apply_conditioned(p, cond, rot, trans, cfg)
     dt = jnp.dtype(cfg.compute_dtype)
     pts = jnp.asarray(gripper.gripper_points(cfg.num_points) * cfg.trans_scale, rot.dtype)  # (G, 3)
     xg = jnp.einsum("bij,gj->bgi", rot, pts) + trans[:, None, :]  # (B, G, 3) gripper points
