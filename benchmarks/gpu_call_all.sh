@@ -11,7 +11,7 @@ gpu_info
 stage_latency
 stage_sim
 DATA=${DATA:-data_cache/grasps_cpu8}
-TL=${TRAIN_S:-200}
+TL=${TRAIN_S:-180}
 el train
 for bb in dit mlp; do
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout $((TL + 45)) python -m experiments.train --config paper --backbone $bb \

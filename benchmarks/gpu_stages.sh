@@ -9,6 +9,8 @@ stage_latency() {
   el latency
   timeout 110 python -m benchmarks.latency --model paper --backbone dit --out "$R/latency-dit.json" > "$R/latency-dit.log" 2>&1; tail -9 "$R/latency-dit.log"
   timeout 40 python -m benchmarks.latency --model paper --backbone mlp --grasps 1,100 --objects "" --out "$R/latency-mlp.json" > "$R/latency-mlp.log" 2>&1; tail -4 "$R/latency-mlp.log"
+  timeout ${PALLAS_S:-60} python -m benchmarks.latency --model paper --backbone dit --kernel pallas --grasps 1,10,100 --objects "" \
+    --out "$R/latency-pallas.json" > "$R/latency-pallas.log" 2>&1; tail -6 "$R/latency-pallas.log" | cut -c1-300
   pack
 }
 stage_sim() {
