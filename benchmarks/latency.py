@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import guidance, model as model_lib, sampler as sampler_lib, sampling, se3
+from hgd_jax import atomic, guidance, model as model_lib, sampler as sampler_lib, sampling, se3
 
 PAPER_GPU_S = {1: 0.191, 100: 0.716}  # HGDiffuser, RTX 3090, PyTorch
 AUTHORS_CPU_S = {"dit": {1: 4.03, 10: 6.66, 100: 36.4}, "mlp": {1: 4.32, 10: 9.41, 100: 24.9}}
@@ -119,6 +119,14 @@ def main(argv=None):
     dev = device_name()
     rows = []
     key = jax.random.PRNGKey(0)
+    out = args.out or os.path.join("benchmarks", "results",
+                                   "latency-" + dev.split(" ")[0].lower().replace("/", "-") + ".json")
+
+    def write_json():  # after every case, so a run cut short by a timeout keeps what it measured
+        atomic.atomic_write_text(out, json.dumps({"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,
+                                "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
+                                "repeats": args.repeats, "rows": rows}, indent=1))
+
     kernels = ["xla", "pallas"] if args.kernel == "both" else [args.kernel]
     variants = [(bb, kn) for bb in backbones for kn in kernels if bb == "dit" or kn == "xla"]
     for bb, kern in variants:
@@ -163,6 +171,7 @@ def main(argv=None):
             if on_cpu and n_obj == 1 and n_grasp in AUTHORS_CPU_S[bb]:
                 row["authors_pytorch_same_cpu_over_ours"] = AUTHORS_CPU_S[bb][n_grasp] / med
             rows.append(row)
+            write_json()
             print(f"{bb:4s} {kern:6s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
                   f"(p10 {row['p10_s']*1e3:.2f}, p90 {row['p90_s']*1e3:.2f}), compile {compile_s:.1f} s", flush=True)
 
@@ -180,13 +189,7 @@ def main(argv=None):
         tf = "-" if r["tflops_per_s"] is None else f"{r['tflops_per_s']:.2f}"
         print(f"| {r['backbone']} | {r['kernel']} | {r['objects']} x {r['grasps']} | {r['median_s']*1e3:.2f} | "
               f"{r['p10_s']*1e3:.2f}-{r['p90_s']*1e3:.2f} | {r['compile_s']:.1f} | {gf} | {tf} | {extra} |")
-    out = args.out or os.path.join("benchmarks", "results",
-                                   "latency-" + dev.split(" ")[0].lower().replace("/", "-") + ".json")
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,
-                   "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps], "repeats": args.repeats,
-                   "rows": rows}, f, indent=1)
+    write_json()
     print(f"wrote {out}")
 
 

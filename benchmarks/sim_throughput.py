@@ -23,7 +23,7 @@ import jax
 import mujoco
 import numpy as np
 
-from hgd_jax import sim
+from hgd_jax import atomic, sim
 from hgd_jax.sim import scenes
 
 
@@ -118,13 +118,13 @@ def main(argv=None):
     report = dict(device=dev, device_str=str(jax.devices()[0]), jax=jax.__version__, mujoco=mujoco.__version__,
                   python=platform.python_version(), cpu_count=os.cpu_count(),
                   config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__})
+    save = lambda: atomic.atomic_write_text(out, json.dumps(report, indent=1))  # after each part
     if not args.skip_throughput:
         report["throughput"] = throughput(args, cfg)
+        save()
     if args.agree_grasps > 0:
         report["agreement"] = agreement(args, cfg)
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(report, f, indent=1)
+    save()
     if "throughput" in report:
         print("\n| batch | trials/s | grasps | seconds |\n|---|---|---|---|")
         for r in report["throughput"]["rows"]:
