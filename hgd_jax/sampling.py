@@ -82,3 +82,32 @@ def sample_grasps(params, cloud, key, *, model_cfg, sampler_cfg=sampler_lib.Samp
     return fn(params, jnp.asarray(cloud, jnp.float32), key, knobs,
               identity_target() if target is None else target, gknobs,
               jnp.eye(4) if init_pose is None else jnp.asarray(init_pose, jnp.float32))
+
+
+def make_sharded_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_lib.SamplerConfig,
+                         num_grasps: int, mesh, *, guided: bool = True, init: str = "prior"):
+    """Many objects x ``num_grasps`` grasps, objects split over the devices of ``mesh``.
+
+    ``mesh``: a 1-d :class:`jax.sharding.Mesh` with axis ``"data"`` (:func:`hgd_jax.trainer.data_mesh`).
+    Returns the jitted ``fn(params, clouds (O, N, 3), keys (O, 2), knobs, targets (O-batched
+    GraspTarget), gknobs, init_pose (4, 4)) -> poses (O, num_grasps, 4, 4)``; parameters and
+    knobs are replicated, every per-object input and the output are sharded along the
+    object axis (no communication: each device samples its own objects).  O must be a
+    multiple of the number of devices.  Same results as ``jax.vmap`` of
+    :func:`make_grasp_sampler` on one device.
+    """
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    per_object = jax.vmap(make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=guided, init=init),
+                          in_axes=(None, 0, 0, None, 0, None, None))
+    split, rep = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
+    jitted = jax.jit(per_object, in_shardings=(rep, split, split, rep, split, rep, rep), out_shardings=split)
+    n_dev = mesh.devices.size
+
+    def fn(params, clouds, keys, knobs, targets, gknobs, init_pose):
+        if clouds.ndim != 3 or clouds.shape[0] % n_dev:
+            raise ValueError(f"clouds must be (O, N, 3) with O a multiple of the {n_dev} devices, "
+                             f"got {tuple(clouds.shape)}")
+        return jitted(params, clouds, keys, knobs, targets, gknobs, init_pose)
+
+    fn.jitted = jitted
+    return fn
