@@ -195,8 +195,9 @@ def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_m
                                   guided=fam != "ts", select="best")
             f = jax.jit(api.make_sample_fn(sc, n, 1))
 
-            def run(case, key, f=f, p=p):
-                r = f(p, jnp.asarray(case.cloud, jnp.float32), case.record.params_j, key, knobs, hand_model)
+            def run(case, key, kn=None, f=f, p=p):  # kn: Knobs override (traced, no recompile)
+                r = f(p, jnp.asarray(case.cloud, jnp.float32), case.record.params_j, key,
+                      knobs if kn is None else kn, hand_model)
                 g = np.asarray(r.grasps[0])
                 return g, {"loss": float(r.loss[0]), "region_distance": float(r.region_distance[0]),
                            "angle": float(r.angle[0])}
@@ -245,6 +246,90 @@ def simulate(cases, poses, sim: str, sim_cfg=None):
     return out
 
 
+def knobs_from_args(args) -> api.Knobs:
+    """Runtime knobs: library defaults, with --guidance-scale / --beta when given."""
+    over = {k: float(v) for k, v in (("guidance_scale", getattr(args, "guidance_scale", None)),
+                                     ("beta", getattr(args, "beta", None))) if v is not None}
+    return api.default_knobs(**over)
+
+
+def knobs_dict(knobs) -> dict:
+    return {g: {k: float(v) for k, v in part._asdict().items()} for g, part in zip(knobs._fields, knobs)}
+
+
+def sampler_config(name: str) -> sampler_lib.SamplerConfig:
+    if name == "paper":
+        return sampler_lib.SamplerConfig()
+    if name == "small":
+        return sampler_lib.small_sampler_config()
+    return sampler_lib.SamplerConfig(num_levels=3, steps_per_level=1, refine_steps=2)
+
+
+def load_cases(demo_dir: str, split: str, per_cat: int, demo_seed: int, cats, tasks, hand_model, num_points: int,
+               seed: int, max_demos=None, progress: bool = True):
+    """(cases, seconds for the demo set) for the demo set at demo_dir (written if missing)."""
+    t0 = time.perf_counter()
+    records = demo_data.load_or_write(demo_dir, split, per_cat, demo_seed, cats, tasks, model=hand_model,
+                                      progress=progress)
+    if max_demos:
+        records = records[:max_demos]
+    t_demos = time.perf_counter() - t0
+    cases = make_cases(records, num_points, seed, hand_model)
+    for c in cases:
+        c.record = _WithJax(c.record)
+    return cases, t_demos
+
+
+def run_method(fn, cases, key, **kw):
+    """One method on every case: warm-up (compile, untimed) then one call per case.
+    -> (poses (C, 4, 4), times (C,), extras, key after the splits)."""
+    key, kw_key = jax.random.split(key)
+    fn(cases[0], kw_key, **kw)  # warm-up (compile), untimed
+    poses = np.zeros((len(cases), 4, 4))
+    times = np.zeros(len(cases))
+    extras = [None] * len(cases)
+    for ci, case in enumerate(cases):
+        key, k = jax.random.split(key)
+        t1 = time.perf_counter()
+        g, extra = fn(case, k, **kw)
+        times[ci] = time.perf_counter() - t1
+        poses[ci], extras[ci] = g, extra
+    return poses, times, extras, key
+
+
+def evaluate(cases, poses, sim: str):
+    """Simulation outcome and task compliance of poses (M, C, 4, 4).
+    -> (outcome, compliant, pads_on_part, approach_ok), each (M, C); seconds of simulation."""
+    t2 = time.perf_counter()
+    outcome = simulate(cases, poses, sim)
+    t_sim = time.perf_counter() - t2
+    M = poses.shape[0]
+    comp = np.zeros((M, len(cases)), bool)
+    pads_ok = np.zeros_like(comp)
+    appr_ok = np.zeros_like(comp)
+    for ci, case in enumerate(cases):
+        c = metrics.task_compliance(case.obj, poses[:, ci], case.record.part, np.asarray(case.target.rot))
+        comp[:, ci], pads_ok[:, ci], appr_ok[:, ci] = c.compliant, c.pads_on_part, c.approach_ok
+    return outcome, comp, pads_ok, appr_ok, t_sim
+
+
+def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extras) -> dict:
+    """The result entry of one method (1-d rows over the cases)."""
+    from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
+    cats_of = [c.record.spec.category for c in cases]
+    s = metrics.summarize(outcome == SUCCESS, comp, cats_of)
+    return {
+        "label": label(m), **{k: s[k] for k in ("n", "sim", "compliant", "success")},
+        "pads_on_part": 100.0 * float(pads_ok.mean()), "approach_ok": 100.0 * float(appr_ok.mean()),
+        "time_mean": float(times.mean()), "time_median": float(np.median(times)),
+        "outcomes": {OUTCOME_NAMES[k]: int((outcome == k).sum()) for k in range(len(OUTCOME_NAMES))},
+        "per_category": {k: v["success"] for k, v in s["per_group"].items()},
+        "per_category_detail": s["per_group"],
+        "cases": [{"object": c.record.spec.object_name, "task": c.record.spec.task, "part": c.record.part,
+                   "outcome": int(outcome[ci]), "compliant": bool(comp[ci]),
+                   "time": float(times[ci]), **(extras[ci] or {})} for ci, c in enumerate(cases)]}
+
+
 def run_benchmark(args) -> dict:
     small = args.small
     methods = tuple(args.methods.split(",")) if args.methods else (SMALL_METHODS if small else ALL_METHODS)
@@ -256,55 +341,28 @@ def run_benchmark(args) -> dict:
     hand_model = builtin_hand() if args.mano is None else mano_lib.hand_model(args.mano)
     demo_dir = args.demos or os.path.join(tempfile.gettempdir(), f"hgd_demos_{'small' if small else 'full'}_"
                                           f"{per_cat}_{args.demo_seed}")
-    t0 = time.perf_counter()
-    records = demo_data.load_or_write(demo_dir, "test", per_cat, args.demo_seed, cats, tasks, model=hand_model,
-                                      progress=not args.quiet)
-    if args.max_demos:
-        records = records[:args.max_demos]
-    t_demos = time.perf_counter() - t0
+    cases, t_demos = load_cases(demo_dir, "test", per_cat, args.demo_seed, cats, tasks, hand_model,
+                                args.num_points, args.seed, args.max_demos, progress=not args.quiet)
     params, cfg, src = load_model(args.params, "dit", small, args.seed)
     need_mlp = any(parse_method(m)[0] == "mlp" for m in methods)
     params_mlp, cfg_mlp, src_mlp = load_model(args.params_mlp, "mlp", small, args.seed + 1) if need_mlp else \
         (None, None, None)
-    if args.sampler == "paper":
-        sampler_cfg = sampler_lib.SamplerConfig()
-    elif args.sampler == "small":
-        sampler_cfg = sampler_lib.small_sampler_config()
-    else:
-        sampler_cfg = sampler_lib.SamplerConfig(num_levels=3, steps_per_level=1, refine_steps=2)
-    knobs = api.default_knobs()
-    cases = make_cases(records, args.num_points, args.seed, hand_model)
-    for c in cases:
-        c.record = _WithJax(c.record)
+    sampler_cfg = sampler_config(args.sampler)
+    knobs = knobs_from_args(args)
     fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs)
     key = jax.random.PRNGKey(args.seed)
     poses = np.zeros((len(methods), len(cases), 4, 4))
     times = np.zeros((len(methods), len(cases)))
-    extras = [[None] * len(cases) for _ in methods]
+    extras = [None] * len(methods)
     from tqdm import tqdm
     for mi, m in enumerate(tqdm(methods, desc="methods", disable=args.quiet)):
-        key, kw = jax.random.split(key)
-        fns[m](cases[0], kw)  # warm-up (compile), untimed
-        for ci, case in enumerate(cases):
-            key, k = jax.random.split(key)
-            t1 = time.perf_counter()
-            g, extra = fns[m](case, k)
-            times[mi, ci] = time.perf_counter() - t1
-            poses[mi, ci], extras[mi][ci] = g, extra
-    t2 = time.perf_counter()
-    outcome = simulate(cases, poses, args.sim)
-    t_sim = time.perf_counter() - t2
-    from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
-    comp = np.zeros((len(methods), len(cases)), bool)
-    pads_ok = np.zeros_like(comp)
-    appr_ok = np.zeros_like(comp)
-    for ci, case in enumerate(cases):
-        c = metrics.task_compliance(case.obj, poses[:, ci], case.record.part, np.asarray(case.target.rot))
-        comp[:, ci], pads_ok[:, ci], appr_ok[:, ci] = c.compliant, c.pads_on_part, c.approach_ok
+        poses[mi], times[mi], extras[mi], key = run_method(fns[m], cases, key)
+    outcome, comp, pads_ok, appr_ok, t_sim = evaluate(cases, poses, args.sim)
     cats_of = [c.record.spec.category for c in cases]
     res = {"meta": {"small": small, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
-                    "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim, "num_points": args.num_points,
+                    "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
+                    "num_points": args.num_points,
                     "demo_set": {"dir": demo_dir, **{k: v for k, v in demo_data.read_manifest(demo_dir).items()
                                                      if k in ("version", "digest", "seed", "num_demos")}},
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
@@ -313,18 +371,8 @@ def run_benchmark(args) -> dict:
            "paper": {k: {"success": v[0], "time": v[1]} for k, v in PAPER.items()},
            "methods": {}}
     for mi, m in enumerate(methods):
-        sim_ok = outcome[mi] == SUCCESS
-        s = metrics.summarize(sim_ok, comp[mi], cats_of)
-        res["methods"][m] = {
-            "label": label(m), **{k: s[k] for k in ("n", "sim", "compliant", "success")},
-            "pads_on_part": 100.0 * float(pads_ok[mi].mean()), "approach_ok": 100.0 * float(appr_ok[mi].mean()),
-            "time_mean": float(times[mi].mean()), "time_median": float(np.median(times[mi])),
-            "outcomes": {OUTCOME_NAMES[k]: int((outcome[mi] == k).sum()) for k in range(len(OUTCOME_NAMES))},
-            "per_category": {k: v["success"] for k, v in s["per_group"].items()},
-            "per_category_detail": s["per_group"],
-            "cases": [{"object": c.record.spec.object_name, "task": c.record.spec.task, "part": c.record.part,
-                       "outcome": int(outcome[mi, ci]), "compliant": bool(comp[mi, ci]),
-                       "time": float(times[mi, ci]), **(extras[mi][ci] or {})} for ci, c in enumerate(cases)]}
+        res["methods"][m] = summarize_method(m, cases, outcome[mi], comp[mi], pads_ok[mi], appr_ok[mi],
+                                             times[mi], extras[mi])
     return res
 
 
@@ -436,6 +484,10 @@ def parser() -> argparse.ArgumentParser:
                     help="Langevin schedule (default paper; --small: tiny)")
     ap.add_argument("--sim", choices=("mjx", "reference"), default=None,
                     help="grasp check: MJX batched (default) or plain MuJoCo (--small default)")
+    ap.add_argument("--guidance-scale", type=float, default=None,
+                    help="guidance scale alpha (default: hgd_jax.sampler.default_knobs, 20)")
+    ap.add_argument("--beta", type=float, default=None,
+                    help="weight of L_region [1/m] (default: hgd_jax.guidance.default_knobs, 10)")
     ap.add_argument("--num-points", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmark_tog.json")

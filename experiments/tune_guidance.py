@@ -1,0 +1,226 @@
+"""Tune the guidance knobs of HGDiffuser-1-sample on the VALIDATION split (never the test split).
+
+    python -m experiments.tune_guidance --demos data_cache/demos_val_1 \
+        --out experiments/results/tune_guidance_cpu.json
+
+For every setting of the grid (the product of ``--alphas`` x ``--betas`` x ``--step-sizes``
+x ``--noise-scales``) the ``hgd_1`` method of :mod:`experiments.benchmark_tog` (guided
+sampling from the prior, 1 chain) runs on every validation demonstration with the *same*
+PRNG key sequence (the one benchmark_tog gives its first method), then every grasp is
+checked in simulation and for task compliance with benchmark_tog's own functions.  All
+knobs are traced, so the sampler is compiled once for the whole sweep.
+
+Outputs: JSON (``--out``, rewritten after every setting; ``--resume`` keeps the settings
+already there when the demo set, seed and sampler match) and a markdown table (``--report``,
+default: the JSON path with ``.md``).  A DemoGrasp row (rule-based, no sampling) is added as
+a reference for where the hand itself points (``--no-demograsp`` to skip).
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from experiments import benchmark_tog as bt
+from hgd_jax import api
+from hgd_jax.atomic import atomic_write_text
+from hgd_jax.demos import dataset as demo_data
+from hgd_jax.hand import mano as mano_lib
+from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
+
+DEFAULT = {"guidance_scale": 20.0, "beta": 10.0, "step_size": 1e-3, "noise_scale": 0.5}  # library defaults
+SPLIT = "val"
+
+
+def _floats(s: str) -> list[float]:
+    return [float(x) for x in s.split(",") if x.strip()]
+
+
+def setting_key(st: dict) -> str:
+    return f"a={st['guidance_scale']:g} b={st['beta']:g} step={st['step_size']:g} noise={st['noise_scale']:g}"
+
+
+def grid(args) -> list[dict]:
+    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n}
+            for a, b, s, n in itertools.product(_floats(args.alphas), _floats(args.betas),
+                                                _floats(args.step_sizes), _floats(args.noise_scales))]
+
+
+def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float) -> dict:
+    s = bt.summarize_method("hgd_1" if st else name, cases, outcome, comp, pads, appr, times, extras)
+    n = len(cases)
+    out = {"name": name, "knobs": st, **{k: s[k] for k in ("n", "success", "sim", "compliant", "pads_on_part",
+                                                            "approach_ok", "time_mean")},
+           "collision": 100.0 * float((outcome == OUTCOME_NAMES.index("collision")).sum()) / n,
+           "outcomes": s["outcomes"], "per_category": s["per_category"], "seconds": seconds,
+           "case_outcome": [int(x) for x in outcome], "case_compliant": [bool(x) for x in comp]}
+    if extras and extras[0] and "loss" in extras[0]:
+        for k in ("loss", "region_distance", "angle"):
+            out[f"median_{k}"] = float(np.median([e[k] for e in extras]))
+    return out
+
+
+def report_markdown(res: dict) -> str:
+    meta = res["meta"]
+    rows = res["settings"]
+    dflt = next((r for r in rows if r["knobs"] == DEFAULT), None)
+    best = res.get("best")
+    out = [f"### Guidance-knob sweep, HGDiffuser 1 sample, {meta['split']} split "
+           f"({meta['num_cases']} demonstrations, {len(meta['categories'])} categories, {meta['backend']})", "",
+           f"Checkpoint `{meta['params']}`; sampler {meta['sampler']['num_levels']} x "
+           f"{meta['sampler']['steps_per_level']} + {meta['sampler']['refine_steps']}; sim: {meta['sim']}; "
+           f"demo set `{meta['demo_set']['dir']}` v{meta['demo_set'].get('version')} "
+           f"`{str(meta['demo_set'].get('digest', ''))[:12]}`; seed {meta['seed']} (same key sequence for every "
+           f"setting); tau_region {meta['fixed']['tau_region']:g} m, tau_direct {meta['fixed']['tau_direct']:g} rad.",
+           "",
+           "| alpha | beta | step | noise | success % | sim % | compliant % | collision % | slipped % | "
+           "d success | median region dist (cm) | median angle (deg) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        k = r["knobs"]
+        tag = (" (default)" if k == DEFAULT else "") + (" **best**" if best == r["name"] else "")
+        d = "-" if dflt is None else f"{r['success'] - dflt['success']:+.1f}"
+        out.append(f"| {k['guidance_scale']:g}{tag} | {k['beta']:g} | {k['step_size']:g} | {k['noise_scale']:g} | "
+                   f"{r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | {r['collision']:.1f} | "
+                   f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | {d} | "
+                   f"{100 * r.get('median_region_distance', np.nan):.2f} | "
+                   f"{np.rad2deg(r.get('median_angle', np.nan)):.1f} |")
+    for r in res.get("reference", []):
+        out.append(f"| {r['name']} (reference) | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
+                   f"{r['compliant']:.1f} | {r['collision']:.1f} | "
+                   f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | - | - | - |")
+    out += ["", "success = simulated success AND task-compliant; collision / slipped: simulated outcome shares. "
+            "Best = highest validation success (ties: fewer collisions, then closer to the default knobs)."]
+    if best and dflt:
+        b = next(r for r in rows if r["name"] == best)
+        out.append(f"Best `{best}`: {b['success']:.1f} % vs default {dflt['success']:.1f} % "
+                   f"({b['success'] - dflt['success']:+.1f} points on {b['n']} demonstrations).")
+    return "\n".join(out) + "\n"
+
+
+def pick_best(rows: list[dict]) -> str | None:
+    if not rows:
+        return None
+
+    def dist(k):  # closeness to the defaults, log scale
+        return sum(abs(np.log(k[n] / DEFAULT[n])) for n in DEFAULT)
+    return max(rows, key=lambda r: (round(r["success"], 6), -r["collision"], -dist(r["knobs"])))["name"]
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description="Guidance-knob sweep of HGDiffuser-1 on the validation split.")
+    ap.add_argument("--demos", default="data_cache/demos_val_1", help="validation demo-set dir (written if missing)")
+    ap.add_argument("--objects-per-category", type=int, default=1)
+    ap.add_argument("--categories", default=None, help="comma-separated (default all)")
+    ap.add_argument("--tasks", default=None, help="comma-separated (default all four)")
+    ap.add_argument("--demo-seed", type=int, default=0)
+    ap.add_argument("--max-demos", type=int, default=None)
+    ap.add_argument("--params", default=None, help="DiT checkpoint (default: the shipped one)")
+    ap.add_argument("--sampler", choices=("paper", "small", "tiny"), default="paper")
+    ap.add_argument("--sim", choices=("mjx", "reference"), default="reference")
+    ap.add_argument("--num-points", type=int, default=1024)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--alphas", default="5,10,20,40", help="guidance scales alpha")
+    ap.add_argument("--betas", default="3,10", help="beta [1/m] (weight of L_region)")
+    ap.add_argument("--step-sizes", default="1e-3")
+    ap.add_argument("--noise-scales", default="0.5")
+    ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
+    ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
+    ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")
+    ap.add_argument("--out", default="experiments/results/tune_guidance_cpu.json")
+    ap.add_argument("--report", default=None, help="markdown path (default: --out with .md)")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def main(argv=None) -> dict:
+    args = parser().parse_args(argv)
+    report = args.report or os.path.splitext(args.out)[0] + ".md"
+    settings = grid(args)
+    if not args.no_default and DEFAULT not in settings:
+        settings.append(dict(DEFAULT))
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    hand_model = builtin_hand()
+    cases, t_demos = bt.load_cases(args.demos, SPLIT, args.objects_per_category, args.demo_seed,
+                                   None if args.categories is None else args.categories.split(","),
+                                   None if args.tasks is None else args.tasks.split(","),
+                                   hand_model, args.num_points, args.seed, args.max_demos,
+                                   progress=not args.quiet)
+    manifest = demo_data.read_manifest(args.demos)
+    if manifest.get("split") != SPLIT:
+        raise SystemExit(f"{args.demos} is a {manifest.get('split')!r} demo set; tuning uses {SPLIT!r} only")
+    log(f"{len(cases)} {SPLIT} demonstrations ({t_demos:.1f} s)")
+    params, cfg, src = bt.load_model(args.params, "dit", False, args.seed)
+    sampler_cfg = bt.sampler_config(args.sampler)
+    base = api.default_knobs()
+    fns = bt.build_methods(("hgd_1",) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
+                           sampler_cfg, hand_model, base)
+    cats = sorted({c.record.spec.category for c in cases})
+    meta = {"split": SPLIT, "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
+            "params": src, "model": cfg.to_dict(), "sampler": bt.dataclasses.asdict(sampler_cfg), "sim": args.sim,
+            "num_points": args.num_points, "seed": args.seed, "method": "hgd_1",
+            "demo_set": {"dir": args.demos, **{k: v for k, v in manifest.items()
+                                                if k in ("version", "digest", "seed", "num_demos", "split")}},
+            "num_cases": len(cases), "categories": cats, "tasks": sorted({c.record.spec.task for c in cases}),
+            "fixed": {k: float(v) for k, v in base.guidance._asdict().items() if k != "beta"},
+            "argv": sys.argv[1:] if argv is None else list(argv)}
+    res = {"meta": meta, "settings": [], "reference": [], "best": None}
+    if args.resume and os.path.exists(args.out):
+        old = json.load(open(args.out))
+        same = all(old["meta"].get(k) == meta[k] for k in ("demo_set", "seed", "sampler", "sim", "num_points",
+                                                              "num_cases", "params"))
+        if same:
+            res["settings"], res["reference"] = old.get("settings", []), old.get("reference", [])
+            log(f"resume: {len(res['settings'])} settings from {args.out}")
+        else:
+            log(f"resume: {args.out} is from another setup; starting afresh")
+
+    def save():
+        res["best"] = pick_best(res["settings"])
+        atomic_write_text(args.out, json.dumps(res, indent=1))
+        atomic_write_text(report, report_markdown(res))
+
+    if not args.no_demograsp and not res["reference"]:
+        t0 = time.perf_counter()
+        poses, times, extras, _ = bt.run_method(fns["demograsp"], cases, jax.random.PRNGKey(args.seed))
+        o, c, p, a, _ = bt.evaluate(cases, poses[None], args.sim)
+        res["reference"].append(entry("demograsp", None, cases, o[0], c[0], p[0], a[0], times, extras,
+                                      time.perf_counter() - t0))
+        r = res["reference"][-1]
+        log(f"demograsp (reference): success {r['success']:.1f}  sim {r['sim']:.1f}  "
+            f"compliant {r['compliant']:.1f}  collision {r['collision']:.1f}")
+        save()
+    done = {r["name"] for r in res["settings"]}
+    t_all = time.perf_counter()
+    for i, st in enumerate(settings):
+        name = setting_key(st)
+        if name in done:
+            continue
+        t0 = time.perf_counter()
+        kn = api.default_knobs(**st)  # traced float32 leaves: no recompile
+        # same key for every setting: the sequence benchmark_tog gives its first method
+        poses, times, extras, _ = bt.run_method(fns["hgd_1"], cases, jax.random.PRNGKey(args.seed), kn=kn)
+        o, c, p, a, _ = bt.evaluate(cases, poses[None], args.sim)
+        res["settings"].append(entry(name, st, cases, o[0], c[0], p[0], a[0], times, extras,
+                                     time.perf_counter() - t0))
+        done.add(name)
+        save()
+        r = res["settings"][-1]
+        log(f"[{i + 1}/{len(settings)}] {name}: success {r['success']:.1f}  sim {r['sim']:.1f}  compliant "
+            f"{r['compliant']:.1f}  collision {r['collision']:.1f}  ({r['seconds']:.0f} s)")
+    meta["seconds_total"] = time.perf_counter() - t_all
+    save()
+    if not args.quiet:
+        print(report_markdown(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,32 @@
+"""--guidance-scale / --beta of benchmark_tog reach the knobs; the sweep's grid and best pick (no runs)."""
+import numpy as np
+
+from experiments import benchmark_tog, tune_guidance
+from hgd_jax import api
+
+
+def test_benchmark_knob_options_reach_the_knobs():
+    dflt = benchmark_tog.knobs_from_args(benchmark_tog.parser().parse_args([]))
+    ref = api.default_knobs()
+    for a, b in zip(dflt.sampler + dflt.guidance, ref.sampler + ref.guidance):
+        assert float(a) == float(b)
+    kn = benchmark_tog.knobs_from_args(benchmark_tog.parser().parse_args(["--guidance-scale", "5", "--beta", "3"]))
+    assert float(kn.sampler.guidance_scale) == 5.0 and float(kn.guidance.beta) == 3.0
+    assert float(kn.sampler.step_size) == float(ref.sampler.step_size)
+    assert float(kn.guidance.tau_region) == float(ref.guidance.tau_region)
+    assert all(np.asarray(x).dtype == np.float32 for x in kn.sampler + kn.guidance)  # traced, no recompile
+
+
+def test_tune_grid_and_best():
+    args = tune_guidance.parser().parse_args(["--alphas", "5,10", "--betas", "3"])
+    g = tune_guidance.grid(args)
+    assert [s["guidance_scale"] for s in g] == [5.0, 10.0] and all(s["beta"] == 3.0 for s in g)
+    d = api.default_knobs()
+    want = {"guidance_scale": d.sampler.guidance_scale, "beta": d.guidance.beta,
+            "step_size": d.sampler.step_size, "noise_scale": d.sampler.noise_scale}
+    assert set(want) == set(tune_guidance.DEFAULT)
+    assert all(np.isclose(tune_guidance.DEFAULT[k], float(v)) for k, v in want.items())
+    rows = [{"name": "a", "success": 40.0, "collision": 20.0, "knobs": dict(tune_guidance.DEFAULT)},
+            {"name": "b", "success": 40.0, "collision": 10.0, "knobs": {**tune_guidance.DEFAULT, "beta": 3.0}},
+            {"name": "c", "success": 30.0, "collision": 0.0, "knobs": dict(tune_guidance.DEFAULT)}]
+    assert tune_guidance.pick_best(rows) == "b"
