@@ -150,3 +150,18 @@ def test_layout_padding():
     assert m_box.ngeom == m_mug.ngeom and list(m_box.geom_type) == list(m_mug.geom_type)
     # padding geoms add no mass
     assert m_box.body_mass[-1] == pytest.approx(150.0 * 0.04 * 0.04 * 0.08)
+
+
+def test_checkers_of_one_layout_share_one_compiled_function():
+    # two boxes of other sizes than BOX: new models, same layout -> no second compilation,
+    # and each checker still simulates its own object
+    cfg = sim.default_config(chunk_size=2)
+    small = CompoundObject("b1", "box", (Primitive("box", (0.02, 0.025, 0.04)),))
+    wide = CompoundObject("b2", "box", (Primitive("box", (0.06, 0.025, 0.04)),))  # 12 cm: wider than the hand opens
+    poses = np.stack([grasp(TOP_DOWN_X, [0, 0, 0])] * 2)
+    r_small = sim.make_checker([small], cfg).check(np.zeros(2, np.int64), poses)
+    n = protocol._chunk._cache_size()
+    r_wide = sim.make_checker([wide], cfg).check(np.zeros(2, np.int64), poses)
+    assert protocol._chunk._cache_size() == n
+    assert list(r_small.outcome) == [sim.SUCCESS] * 2
+    assert list(r_wide.outcome) == [sim.COLLISION] * 2

@@ -7,10 +7,12 @@ centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
 - ``default_config(**overrides) -> SimConfig`` - frozen settings (timestep, substeps,
   solver iterations, grip force, shake amplitude / frequency, thresholds, chunk size).
 - ``make_checker(objects, config=None) -> GraspChecker`` - pads the objects to one
-  geom layout, stacks their MJX models and jits the protocol once;
+  geom layout, stacks their MJX models and jits the protocol once (checkers whose objects
+  share a layout, config and chunk size share that compiled function);
   ``checker.check(obj_index (B,) int, poses (B, 4, 4)) -> GraspResult`` runs it in
   chunks of ``config.chunk_size`` grasps.
-- ``check_grasps(obj, poses, config=None) -> GraspResult`` - one object (compiles each call).
+- ``check_grasps(obj, poses, config=None) -> GraspResult`` - one object (compiles once per
+  layout, config and chunk size; later objects of that layout reuse it).
 - ``reference_check(obj, poses, config=None) -> GraspResult`` - the same protocol in
   plain MuJoCo (CPU, float64, one grasp at a time): the reference for MJX.
 - ``from_trimesh(mesh, ...) -> CompoundObject`` - any mesh as a few small convex hulls.

@@ -21,6 +21,8 @@ gathered per grasp by ``obj_index``, so one compilation checks many objects x gr
 """
 from __future__ import annotations
 
+import functools
+
 from typing import Sequence
 
 import jax
@@ -233,6 +235,45 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
     )
 
 
+def _without_hfield_bounds(mx, m: mujoco.MjModel):
+    """Zero the static per-geom bounding radii MJX keeps for height-field collisions only.
+
+    Our scenes have no height field, so MJX never reads them; as static (numpy) model data
+    they would otherwise make every object's model a different jit key and recompile."""
+    if np.any(np.asarray(m.geom_type) == mujoco.mjtGeom.mjGEOM_HFIELD):
+        return mx
+    return mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=np.zeros_like(mx._impl.geom_rbound_hfield)))
+
+
+class _ChunkStatic:
+    """The static part of a checker's compiled function (config, scene addresses, which
+    model leaves vary per object), hashable by value: checkers of objects with one layout
+    share one compiled function (``_chunk``'s jit cache) instead of compiling their own."""
+
+    def __init__(self, cfg: SimConfig, idx: SceneIndex, varies: tuple):
+        self.cfg, self.idx, self.varies = cfg, idx, varies
+        addr = tuple((k, tuple(np.asarray(v).ravel().tolist())) for k, v in sorted(vars(idx).items()))
+        self._key = (cfg, addr, varies)
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _ChunkStatic) and self._key == other._key
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _chunk(static: _ChunkStatic, model, d0, masks, obj_index, obj_pos, obj_quat, gdir):
+    """Outcomes of a chunk of grasps (B,) on the stacked ``model`` (the traced, batched check)."""
+    varies = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), static.varies)
+
+    def one(i, p, q, g):
+        m = jax.tree_util.tree_map(lambda x, v: x[i] if v else x, model, varies)
+        return _simulate_one(m, d0, static.idx, static.cfg, masks, p, q, g)
+
+    return jax.vmap(one)(obj_index, obj_pos, obj_quat, gdir)
+
+
 class GraspChecker:
     """Stacked same-structure MJX models of several objects and a jitted batched check.
 
@@ -247,7 +288,7 @@ class GraspChecker:
         self.layout = objects.Layout.union(self.objects)
         self.mj_models = [build_mj_model(o, cfg, self.layout) for o in self.objects]
         self.index = SceneIndex(self.mj_models[0])
-        mx = [mjx.put_model(m, impl="jax") for m in self.mj_models]
+        mx = [_without_hfield_bounds(mjx.put_model(m, impl="jax"), m) for m in self.mj_models]
         self.model, self._varies = stack_models(mx)
         template = mx[0]
         d0 = mjx.make_data(template, impl="jax")
@@ -258,17 +299,10 @@ class GraspChecker:
         in_r = np.isin(geom, self.index.right_geoms).any(1)
         self._masks = (jnp.asarray(in_l), jnp.asarray(in_r))
         self._d0 = jax.tree_util.tree_map(lambda x: x, d0)
-        self._fn = jax.jit(self._chunk_fn)
+        self._static = _ChunkStatic(cfg, self.index, tuple(jax.tree_util.tree_leaves(self._varies)))
 
-    def _chunk_fn(self, model, obj_index, obj_pos, obj_quat, gdir):
-        cfg, idx = self.config, self.index
-        varies = self._varies
-
-        def one(i, p, q, g):
-            m = jax.tree_util.tree_map(lambda x, v: x[i] if v else x, model, varies)
-            return _simulate_one(m, self._d0, idx, cfg, self._masks, p, q, g)
-
-        return jax.vmap(one)(obj_index, obj_pos, obj_quat, gdir)
+    def _fn(self, model, obj_index, obj_pos, obj_quat, gdir):
+        return _chunk(self._static, model, self._d0, self._masks, obj_index, obj_pos, obj_quat, gdir)
 
     def check(self, obj_index, poses, chunk_size: int | None = None) -> GraspResult:
         """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,).
@@ -306,5 +340,5 @@ def make_checker(objs: Sequence[CompoundObject], config: SimConfig | None = None
 
 
 def check_grasps(obj: CompoundObject, poses, config: SimConfig | None = None) -> GraspResult:
-    """Check grasps (B, 4, 4) on one object (builds and compiles a checker each call)."""
+    """Check grasps (B, 4, 4) on one object (builds a checker; compiles only for a new layout)."""
     return make_checker([obj], config).check(np.zeros(len(validate_poses(poses)), np.int64), poses)
