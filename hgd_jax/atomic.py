@@ -1,7 +1,8 @@
 """Atomic file writes: write to a temp file in the target's folder, fsync, ``os.replace``.
 
 A crash or interrupt never leaves a half-written file under the final name; the temp file
-is removed on failure.  One mechanism for checkpoints, dataset shards, manifests, demo
+is removed on failure.  The file gets the permissions a plain ``open(path, "w")`` would give
+(0666 minus the umask), not the temp file's private 0600.  One mechanism for checkpoints, dataset shards, manifests, demo
 sets, results and pictures.
 """
 from __future__ import annotations
@@ -22,12 +23,19 @@ def atomic_write(path, write: Callable[[BinaryIO], object]) -> str:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_bytes(path, data: bytes) -> str:
