@@ -45,12 +45,14 @@ def _flops(compiled) -> float | None:
         return None
 
 
-def _cloud(key, n):
+def random_cloud(key, n):
+    """A random ellipsoidal cloud (n, 3), metres (speed does not depend on the shape)."""
     x = jax.random.normal(key, (n, 3)) * jnp.array([0.04, 0.03, 0.08])
     return x
 
 
-def _targets(key, n_obj):
+def random_targets(key, n_obj):
+    """Random guidance targets, batched over n_obj objects."""
     k1, k2 = jax.random.split(key)
     return guidance.GraspTarget(0.02 * jax.random.normal(k1, (n_obj, 3)), se3.random_rotation(k2, (n_obj,)))
 
@@ -143,21 +145,21 @@ def main(argv=None):
                 def make_args(i, n_grasp=n_grasp):
                     k = jax.random.PRNGKey(i)
                     kc, kt, ks = jax.random.split(k, 3)
-                    tgt = jax.tree_util.tree_map(lambda x: x[0], _targets(kt, 1))
-                    return (params, _cloud(kc, args.points), ks, sampler_lib.default_knobs(), tgt,
+                    tgt = jax.tree_util.tree_map(lambda x: x[0], random_targets(kt, 1))
+                    return (params, random_cloud(kc, args.points), ks, sampler_lib.default_knobs(), tgt,
                             guidance.default_knobs(), jnp.eye(4))
                 fn = fn1
             else:
                 def make_args(i, n_obj=n_obj):
                     k = jax.random.PRNGKey(i)
                     kc, kt, ks = jax.random.split(k, 3)
-                    clouds = jax.vmap(lambda kk: _cloud(kk, args.points))(jax.random.split(kc, n_obj))
+                    clouds = jax.vmap(lambda kk: random_cloud(kk, args.points))(jax.random.split(kc, n_obj))
                     return (params, clouds, jax.random.split(ks, n_obj), sampler_lib.default_knobs(),
-                            _targets(kt, n_obj), guidance.default_knobs(), jnp.eye(4))
+                            random_targets(kt, n_obj), guidance.default_knobs(), jnp.eye(4))
                 fn = jax.vmap(fn1, in_axes=(None, 0, 0, None, 0, None, None))
             compiled, compile_s, times = time_case(fn, make_args, args.repeats)
             med = statistics.median(times)
-            fl = per_step_flops(params, cfg, n_grasp, _cloud(key, args.points))
+            fl = per_step_flops(params, cfg, n_grasp, random_cloud(key, args.points))
             flops = None if fl is None else n_obj * (fl[0] * sc.num_steps + fl[1])
             row = {
                 "backbone": bb, "kernel": kern, "objects": n_obj, "grasps": n_grasp, "median_s": med,

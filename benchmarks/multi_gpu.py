@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.latency import random_cloud, random_targets
 from hgd_jax import atomic, guidance, model as model_lib, sampler as sampler_lib, sampling, se3, trainer, training
 
 
@@ -63,7 +64,7 @@ def train_case(cfg, ds, devices, per_dev_objects, grasps, points, steps, repeats
         holder["s"], m = run(holder["s"], key)
         return m["loss"]
 
-    med = _timed(lambda: call(), lambda: (), repeats)
+    med = _timed(call, lambda: (), repeats)
     return dict(devices=len(devices), global_objects=per_dev_objects * len(devices), steps_per_s=steps / med,
                 samples_per_s=steps * per_dev_objects * len(devices) * grasps / med)
 
@@ -87,9 +88,8 @@ def sample_case(cfg, sc, params, devices, per_dev_objects, grasps, points, repea
     def args():
         k = jax.random.PRNGKey(next(counter))
         kc, kt, ks = jax.random.split(k, 3)
-        clouds = jax.random.normal(kc, (n_obj, points, 3)) * jnp.array([0.04, 0.03, 0.08])
-        tgt = guidance.GraspTarget(0.02 * jax.random.normal(kt, (n_obj, 3)), se3.random_rotation(kt, (n_obj,)))
-        return (params, clouds, jax.random.split(ks, n_obj), sampler_lib.default_knobs(), tgt,
+        clouds = jax.vmap(lambda kk: random_cloud(kk, points))(jax.random.split(kc, n_obj))
+        return (params, clouds, jax.random.split(ks, n_obj), sampler_lib.default_knobs(), random_targets(kt, n_obj),
                 guidance.default_knobs(), jnp.eye(4))
 
     med = _timed(fn, args, repeats)
