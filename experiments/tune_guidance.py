@@ -35,7 +35,16 @@ from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
 
-DEFAULT = {"guidance_scale": 20.0, "beta": 10.0, "step_size": 1e-3, "noise_scale": 0.5}  # library defaults
+def _library_defaults() -> dict:
+    """The swept knobs' library defaults (float32 values shown to 6 digits, as the grid is parsed)."""
+    kn = api.default_knobs()
+    return {n: float(f"{float(v):.6g}") for n, v in (("guidance_scale", kn.sampler.guidance_scale),
+                                                      ("beta", kn.guidance.beta),
+                                                      ("step_size", kn.sampler.step_size),
+                                                      ("noise_scale", kn.sampler.noise_scale))}
+
+
+DEFAULT = _library_defaults()  # {"guidance_scale": 20.0, "beta": 10.0, "step_size": 0.001, "noise_scale": 0.5}
 SPLIT = "val"
 
 
