@@ -48,10 +48,11 @@ from hgd_jax.objects.antipodal import grasp_poses, hand_contains
 from hgd_jax.objects.pointcloud import random_camera, sample_partial, sample_surface
 from hgd_jax.objects.procedural import make_object
 
-ALL_METHODS = ("hgd_1", "hgd_100", "hgd_hand_1", "hgd_hand_100", "ts_100", "ts_200", "ts_500", "ts_1000",
-               "demograsp", "rta_sv", "rta_mv", "mlp_1")
+ALL_METHODS = ("hgd_1", "hgd_100", "hgd_hand_1", "hgd_hand_100", "hgdc_1", "hgdc_100",
+               "ts_100", "ts_200", "ts_500", "ts_1000", "demograsp", "rta_sv", "rta_mv", "mlp_1")
 SMALL_METHODS = ("hgd_1", "hgd_8", "hgd_hand_1", "ts_8", "ts_16", "demograsp", "rta_sv", "rta_mv", "mlp_1")
 SMALL_CATEGORIES = ("knife", "mug", "bottle")
+DEFAULT_COLLISION_GAMMA = 30.0  # 1/m, hgdc_*: picked on the val split (experiments/results/tune_collision_cpu.md)
 PAPER = {  # the paper's Table I/II (success %, time s; RTX 3090)
     "demograsp": (27.85, None), "rta_sv": (59.06, None), "rta_mv": (71.47, 1.019),
     "ts_100": (71.18, 0.671), "ts_200": (75.35, 1.352), "ts_500": (78.12, 3.428), "ts_1000": (77.68, 6.793),
@@ -65,15 +66,19 @@ def label(m: str) -> str:
         return LABELS[m]
     kind, n = m.rsplit("_", 1)
     return {"hgd": f"HGDiffuser, {n} sample(s)", "hgd_hand": f"HGDiffuser hand init, {n} sample(s)",
+            "hgdc": f"HGDiffuser + collision term, {n} sample(s)",
             "ts": f"Ours-TS, {n} samples + filter"}[kind]
 
 
 def parse_method(m: str):
-    """-> (family, n): family in hgd, hgd_hand, ts, mlp, demograsp, rta_sv, rta_mv."""
+    """-> (family, n): family in hgd, hgd_hand, hgdc, ts, mlp, demograsp, rta_sv, rta_mv.
+
+    hgdc: HGDiffuser whose guidance adds gamma * L_collision (not in the paper; see
+    hgd_jax.guidance.penetration), gamma = --collision-gamma."""
     if m in ("demograsp", "rta_sv", "rta_mv"):
         return m, 1
     head, _, n = m.rpartition("_")
-    if head not in ("hgd", "hgd_hand", "ts", "mlp") or not n.isdigit() or int(n) < 1:
+    if head not in ("hgd", "hgd_hand", "hgdc", "ts", "mlp") or not n.isdigit() or int(n) < 1:
         raise ValueError(f"unknown method {m!r}; e.g. {', '.join(ALL_METHODS)}")
     return head, int(n)
 
@@ -184,23 +189,26 @@ def make_cases(records, num_points: int, seed: int, hand_model):
     return cases
 
 
-def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs):
+def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
+                  collision_gamma: float = DEFAULT_COLLISION_GAMMA):
     """method id -> fn(case, key) -> (pose (4, 4) numpy, extra dict); all jitted once."""
     fns = {}
+    knobs_c = knobs._replace(guidance=knobs.guidance._replace(gamma=jnp.float32(collision_gamma)))
     for m in methods:
         fam, n = parse_method(m)
-        if fam in ("hgd", "hgd_hand", "ts", "mlp"):
+        if fam in ("hgd", "hgd_hand", "hgdc", "ts", "mlp"):
             p, c = (params_mlp, cfg_mlp) if fam == "mlp" else (params, cfg)
             sc = api.SampleConfig(model=c, sampler=sampler_cfg, init="hand" if fam == "hgd_hand" else "prior",
                                   guided=fam != "ts", select="best")
             f = jax.jit(api.make_sample_fn(sc, n, 1))
 
-            def run(case, key, kn=None, f=f, p=p):  # kn: Knobs override (traced, no recompile)
+            def run(case, key, kn=None, f=f, p=p, base=knobs_c if fam == "hgdc" else knobs):
+                # kn: Knobs override (traced, no recompile)
                 r = f(p, jnp.asarray(case.cloud, jnp.float32), case.record.params_j, key,
-                      knobs if kn is None else kn, hand_model)
+                      base if kn is None else kn, hand_model)
                 g = np.asarray(r.grasps[0])
                 return g, {"loss": float(r.loss[0]), "region_distance": float(r.region_distance[0]),
-                           "angle": float(r.angle[0])}
+                           "angle": float(r.angle[0]), "penetration": float(r.penetration[0])}
             fns[m] = run
         elif fam == "demograsp":
             f = jax.jit(lambda cloud, mano: demograsp(cloud, mano, model=hand_model))
@@ -349,7 +357,8 @@ def run_benchmark(args) -> dict:
         (None, None, None)
     sampler_cfg = sampler_config(args.sampler)
     knobs = knobs_from_args(args)
-    fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs)
+    fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
+                        args.collision_gamma)
     key = jax.random.PRNGKey(args.seed)
     poses = np.zeros((len(methods), len(cases), 4, 4))
     times = np.zeros((len(methods), len(cases)))
@@ -488,6 +497,8 @@ def parser() -> argparse.ArgumentParser:
                     help="guidance scale alpha (default: hgd_jax.sampler.default_knobs, 20)")
     ap.add_argument("--beta", type=float, default=None,
                     help="weight of L_region [1/m] (default: hgd_jax.guidance.default_knobs, 10)")
+    ap.add_argument("--collision-gamma", type=float, default=DEFAULT_COLLISION_GAMMA,
+                    help="gamma [1/m] of the hgdc_* methods' collision term (chosen on the validation split)")
     ap.add_argument("--num-points", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmark_tog.json")

@@ -1,11 +1,12 @@
-"""Tune the guidance knobs of HGDiffuser-1-sample on the VALIDATION split (never the test split).
+"""Tune the guidance knobs of HGDiffuser on the VALIDATION split (never the test split).
 
     python -m experiments.tune_guidance --demos data_cache/demos_val_1 \
         --out experiments/results/tune_guidance_cpu.json
 
 For every setting of the grid (the product of ``--alphas`` x ``--betas`` x ``--step-sizes``
-x ``--noise-scales``) the ``hgd_1`` method of :mod:`experiments.benchmark_tog` (guided
-sampling from the prior, 1 chain) runs on every validation demonstration with the *same*
+x ``--noise-scales`` x ``--gammas``, the collision term's weight) the ``--method`` of
+:mod:`experiments.benchmark_tog` (default ``hgd_1``: guided sampling from the prior, 1 chain;
+``hgd_100``: 100 chains, the lowest guidance loss kept) runs on every validation demonstration with the *same*
 PRNG key sequence (the one benchmark_tog gives its first method), then every grasp is
 checked in simulation and for task compliance with benchmark_tog's own functions.  All
 knobs are traced, so the sampler is compiled once for the whole sweep.
@@ -41,10 +42,11 @@ def _library_defaults() -> dict:
     return {n: float(f"{float(v):.6g}") for n, v in (("guidance_scale", kn.sampler.guidance_scale),
                                                       ("beta", kn.guidance.beta),
                                                       ("step_size", kn.sampler.step_size),
-                                                      ("noise_scale", kn.sampler.noise_scale))}
+                                                      ("noise_scale", kn.sampler.noise_scale),
+                                                      ("gamma", kn.guidance.gamma))}
 
 
-DEFAULT = _library_defaults()  # {"guidance_scale": 20.0, "beta": 10.0, "step_size": 0.001, "noise_scale": 0.5}
+DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0}
 SPLIT = "val"
 
 
@@ -53,17 +55,19 @@ def _floats(s: str) -> list[float]:
 
 
 def setting_key(st: dict) -> str:
-    return f"a={st['guidance_scale']:g} b={st['beta']:g} step={st['step_size']:g} noise={st['noise_scale']:g}"
+    return (f"a={st['guidance_scale']:g} b={st['beta']:g} step={st['step_size']:g} noise={st['noise_scale']:g}"
+            f" g={st.get('gamma', 0.0):g}")
 
 
 def grid(args) -> list[dict]:
-    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n}
-            for a, b, s, n in itertools.product(_floats(args.alphas), _floats(args.betas),
-                                                _floats(args.step_sizes), _floats(args.noise_scales))]
+    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n, "gamma": g}
+            for a, b, s, n, g in itertools.product(_floats(args.alphas), _floats(args.betas), _floats(args.step_sizes),
+                                                   _floats(args.noise_scales), _floats(args.gammas))]
 
 
-def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float) -> dict:
-    s = bt.summarize_method("hgd_1" if st else name, cases, outcome, comp, pads, appr, times, extras)
+def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float,
+          method: str = "hgd_1") -> dict:
+    s = bt.summarize_method(method if st else name, cases, outcome, comp, pads, appr, times, extras)
     n = len(cases)
     out = {"name": name, "knobs": st, **{k: s[k] for k in ("n", "success", "sim", "compliant", "pads_on_part",
                                                             "approach_ok", "time_mean")},
@@ -81,7 +85,7 @@ def report_markdown(res: dict) -> str:
     rows = res["settings"]
     dflt = next((r for r in rows if r["knobs"] == DEFAULT), None)
     best = res.get("best")
-    out = [f"### Guidance-knob sweep, HGDiffuser 1 sample, {meta['split']} split "
+    out = [f"### Guidance-knob sweep, {bt.label(meta.get('method', 'hgd_1'))}, {meta['split']} split "
            f"({meta['num_cases']} demonstrations, {len(meta['categories'])} categories, {meta['backend']})", "",
            f"Checkpoint `{meta['params']}`; sampler {meta['sampler']['num_levels']} x "
            f"{meta['sampler']['steps_per_level']} + {meta['sampler']['refine_steps']}; sim: {meta['sim']}; "
@@ -89,20 +93,21 @@ def report_markdown(res: dict) -> str:
            f"`{str(meta['demo_set'].get('digest', ''))[:12]}`; seed {meta['seed']} (same key sequence for every "
            f"setting); tau_region {meta['fixed']['tau_region']:g} m, tau_direct {meta['fixed']['tau_direct']:g} rad.",
            "",
-           "| alpha | beta | step | noise | success % | sim % | compliant % | collision % | slipped % | "
+           "| alpha | beta | step | noise | gamma | success % | sim % | compliant % | collision % | slipped % | "
            "d success | median region dist (cm) | median angle (deg) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         k = r["knobs"]
         tag = (" (default)" if k == DEFAULT else "") + (" **best**" if best == r["name"] else "")
         d = "-" if dflt is None else f"{r['success'] - dflt['success']:+.1f}"
         out.append(f"| {k['guidance_scale']:g}{tag} | {k['beta']:g} | {k['step_size']:g} | {k['noise_scale']:g} | "
-                   f"{r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | {r['collision']:.1f} | "
+                   f"{k.get('gamma', 0.0):g} | {r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
+                   f"{r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | {d} | "
                    f"{100 * r.get('median_region_distance', np.nan):.2f} | "
                    f"{np.rad2deg(r.get('median_angle', np.nan)):.1f} |")
     for r in res.get("reference", []):
-        out.append(f"| {r['name']} (reference) | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
+        out.append(f"| {r['name']} (reference) | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
                    f"{r['compliant']:.1f} | {r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | - | - | - |")
     out += ["", "success = simulated success AND task-compliant; collision / slipped: simulated outcome shares. "
@@ -119,7 +124,7 @@ def pick_best(rows: list[dict]) -> str | None:
         return None
 
     def dist(k):  # closeness to the defaults, log scale
-        return sum(abs(np.log(k[n] / DEFAULT[n])) for n in DEFAULT)
+        return sum(abs(np.log(k[n] / DEFAULT[n])) if DEFAULT[n] else abs(np.log1p(k.get(n, 0.0))) for n in DEFAULT)
     return max(rows, key=lambda r: (round(r["success"], 6), -r["collision"], -dist(r["knobs"])))["name"]
 
 
@@ -133,6 +138,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-demos", type=int, default=None)
     ap.add_argument("--params", default=None, help="DiT checkpoint (default: the shipped one)")
     ap.add_argument("--sampler", choices=("paper", "small", "tiny"), default="paper")
+    ap.add_argument("--method", default="hgd_1", help="hgd_N (N chains, lowest guidance loss kept) or hgd_hand_N")
     ap.add_argument("--sim", choices=("mjx", "reference"), default="reference")
     ap.add_argument("--num-points", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
@@ -140,6 +146,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--betas", default="3,10", help="beta [1/m] (weight of L_region)")
     ap.add_argument("--step-sizes", default="1e-3")
     ap.add_argument("--noise-scales", default="0.5")
+    ap.add_argument("--gammas", default="0", help="weights of the collision term [1/m] (0: the paper's guidance)")
     ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
     ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
     ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")
@@ -169,12 +176,15 @@ def main(argv=None) -> dict:
     params, cfg, src = bt.load_model(args.params, "dit", False, args.seed)
     sampler_cfg = bt.sampler_config(args.sampler)
     base = api.default_knobs()
-    fns = bt.build_methods(("hgd_1",) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
+    fam, _ = bt.parse_method(args.method)
+    if fam not in ("hgd", "hgd_hand"):
+        raise SystemExit(f"--method must be a guided DiT method (hgd_N, hgd_hand_N), got {args.method!r}")
+    fns = bt.build_methods((args.method,) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
                            sampler_cfg, hand_model, base)
     cats = sorted({c.record.spec.category for c in cases})
     meta = {"split": SPLIT, "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
             "params": src, "model": cfg.to_dict(), "sampler": bt.dataclasses.asdict(sampler_cfg), "sim": args.sim,
-            "num_points": args.num_points, "seed": args.seed, "method": "hgd_1",
+            "num_points": args.num_points, "seed": args.seed, "method": args.method,
             "demo_set": {"dir": args.demos, **{k: v for k, v in manifest.items()
                                                 if k in ("version", "digest", "seed", "num_demos", "split")}},
             "num_cases": len(cases), "categories": cats, "tasks": sorted({c.record.spec.task for c in cases}),
@@ -184,7 +194,7 @@ def main(argv=None) -> dict:
     if args.resume and os.path.exists(args.out):
         old = json.load(open(args.out))
         same = all(old["meta"].get(k) == meta[k] for k in ("demo_set", "seed", "sampler", "sim", "num_points",
-                                                              "num_cases", "params"))
+                                                              "method", "num_cases", "params"))
         if same:
             res["settings"], res["reference"] = old.get("settings", []), old.get("reference", [])
             log(f"resume: {len(res['settings'])} settings from {args.out}")
@@ -215,10 +225,10 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         kn = api.default_knobs(**st)  # traced float32 leaves: no recompile
         # same key for every setting: the sequence benchmark_tog gives its first method
-        poses, times, extras, _ = bt.run_method(fns["hgd_1"], cases, jax.random.PRNGKey(args.seed), kn=kn)
+        poses, times, extras, _ = bt.run_method(fns[args.method], cases, jax.random.PRNGKey(args.seed), kn=kn)
         o, c, p, a, _ = bt.evaluate(cases, poses[None], args.sim)
         res["settings"].append(entry(name, st, cases, o[0], c[0], p[0], a[0], times, extras,
-                                     time.perf_counter() - t0))
+                                     time.perf_counter() - t0, args.method))
         done.add(name)
         save()
         r = res["settings"][-1]

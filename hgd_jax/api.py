@@ -99,7 +99,7 @@ class Knobs(NamedTuple):
     """Traced runtime knobs (float32 scalars): changing them does not recompile."""
 
     sampler: sampler_lib.SamplerKnobs  # step_size, noise_scale, guidance_scale
-    guidance: guidance.GuidanceKnobs  # beta [1/m], tau_region [m], tau_direct [rad]
+    guidance: guidance.GuidanceKnobs  # beta [1/m], tau_region [m], tau_direct [rad], gamma [1/m], collision_margin [m]
     contact: ContactParams  # contact_dist [m], max_angle [rad], touch_dist [m]
 
 
@@ -142,11 +142,14 @@ class SampleResult(NamedTuple):
 
     grasps (K, 4, 4): gripper -> object frame, metres.
     region_distance (K,): grasp centre to P_region [m]; angle (K,): symmetric geodesic angle
-      to D_direct [rad]; loss (K,): beta * ReLU(d - tau_region) + ReLU(angle - tau_direct).
+      to D_direct [rad]; loss (K,): beta * ReLU(d - tau_region) + ReLU(angle - tau_direct)
+      + gamma * penetration (the guidance loss; gamma = 0 by default, the paper's loss).
     index (K,) int32: each grasp's chain index among the num_grasps samples.
     target: :class:`hgd_jax.guidance.GraspTarget` (point P_region (3,) m, rot D_direct (3, 3)).
     source int32: 0 = P_region from contacts, 1 = fallback (object point nearest the palm
       centre); num_contacts int32.
+    penetration (K,): depth [m] of the deepest cloud point inside the open hand's boxes
+      (:func:`hgd_jax.guidance.penetration`); 0 = the open hand touches no cloud point.
     """
 
     grasps: jax.Array
@@ -157,6 +160,7 @@ class SampleResult(NamedTuple):
     target: guidance.GraspTarget
     source: jax.Array
     num_contacts: jax.Array
+    penetration: jax.Array
 
 
 def hand_pose(target: guidance.GraspTarget) -> jax.Array:
@@ -189,7 +193,8 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
         target = guidance.GraspTarget(demo.point, demo.rot)
         poses = grasp_fn(params, cloud, key, knobs.sampler, target, knobs.guidance, hand_pose(target))
         rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)
-        loss = guidance.constraint_loss(rot, trans, target, knobs.guidance)  # (B,)
+        pen = guidance.penetration(rot, trans, cloud, knobs.guidance.collision_margin)  # (B,) m
+        loss = guidance.constraint_loss(rot, trans, target, knobs.guidance) + knobs.guidance.gamma * pen  # (B,)
         vals = guidance.constraint_values(poses, target)
         index = jnp.arange(num_grasps, dtype=jnp.int32)
         if config.select == "best" or num_keep is not None:
@@ -197,7 +202,7 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
         if num_keep is not None:
             index = index[:num_keep]
         return SampleResult(poses[index], vals["region_distance"][index], vals["angle"][index], loss[index],
-                            index, target, demo.source, demo.num_contacts)
+                            index, target, demo.source, demo.num_contacts, pen[index])
 
     return fn
 

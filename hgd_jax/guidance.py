@@ -2,13 +2,19 @@
 
     L_region = ReLU(|c(H) - P_region| - tau_region)        c(H): grasp centre, metres
     L_direct = ReLU(d_sym(Rot(H), D_direct) - tau_direct)  d_sym: geodesic angle, rad
-    L        = beta * L_region + L_direct
+    L        = beta * L_region + L_direct                  (the paper's constraint loss)
+    L_guide  = L + gamma * L_collision                      (what the sampler follows)
+    L_collision = max over cloud points x, open-hand boxes b of depth_b(x)   [m]
 
 c(H) is the point between the finger pads, 0.1034 m along the approach axis (not the
 hand base).  Because the parallel jaw looks the same after a half turn about its
 approach axis, d_sym is the smaller geodesic distance of Rot(H) and Rot(H) @ Rz(pi) to
-D_direct.  All knobs are traced (:class:`GuidanceKnobs`), so changing them never
-recompiles.  Defaults: see :func:`default_knobs`.
+D_direct.  depth_b(x) is how far the object point x lies inside box b of the open hand
+(:data:`hgd_jax.gripper.OPEN_HAND_BOXES` grown by ``collision_margin``), 0 outside: its
+gradient pushes the hand out of the object along the shortest way (the deepest point's
+exit direction, a unit-size gradient like L_region's, whatever the cloud's density).  It
+is not in the paper; ``gamma = 0`` (the default) is the paper's guidance exactly.  All
+knobs are traced (:class:`GuidanceKnobs`), so changing them never recompiles.  Defaults: see :func:`default_knobs`.
 """
 from __future__ import annotations
 
@@ -31,16 +37,19 @@ class GuidanceKnobs(NamedTuple):
     beta: jax.Array  # weight of L_region [1/m]
     tau_region: jax.Array  # m
     tau_direct: jax.Array  # rad
+    gamma: jax.Array = 0.0  # weight of L_collision [1/m] (like beta); 0 = the paper
+    collision_margin: jax.Array = 0.0  # m, grows the hand's boxes for L_collision
 
 
-def default_knobs(beta: float = 10.0, tau_region: float = 0.01, tau_direct: float = 0.35) -> GuidanceKnobs:
+def default_knobs(beta: float = 10.0, tau_region: float = 0.01, tau_direct: float = 0.35,
+                  gamma: float = 0.0, collision_margin: float = 0.0) -> GuidanceKnobs:
     """beta = 10 /m makes 1 cm of region error weigh like 0.1 rad (5.7 deg) of orientation.
 
     tau_region = 1 cm and tau_direct = 0.35 rad (20 deg) leave the learned score free to
     pick a stable grasp inside a small neighbourhood of the demonstration; the evaluation
-    thresholds of the authors' code are looser (5 cm, 45 deg).
+    thresholds of the authors' code are looser (5 cm, 45 deg).  gamma = 0: no collision term.
     """
-    return GuidanceKnobs(jnp.float32(beta), jnp.float32(tau_region), jnp.float32(tau_direct))
+    return GuidanceKnobs(*(jnp.float32(v) for v in (beta, tau_region, tau_direct, gamma, collision_margin)))
 
 
 def symmetric_angle(rot: jax.Array, target: jax.Array) -> jax.Array:
@@ -62,6 +71,26 @@ def constraint_loss(rot: jax.Array, trans: jax.Array, target: GraspTarget, knobs
     l_region = jax.nn.relu(region_distance(rot, trans, target.point) - knobs.tau_region)
     l_direct = jax.nn.relu(symmetric_angle(rot, target.rot) - knobs.tau_direct)
     return knobs.beta * l_region + l_direct
+
+
+def penetration(rot: jax.Array, trans: jax.Array, cloud: jax.Array, margin=0.0) -> jax.Array:
+    """L_collision [m]: depth of the deepest cloud point inside the open hand's boxes.
+
+    rot (..., 3, 3), trans (..., 3) metres, object frame; cloud (N, 3) metres, object frame;
+    margin [m] grows every box.  -> (...); 0 when no point is inside the open hand.
+    """
+    local = jnp.einsum("...ji,...nj->...ni", rot, cloud - trans[..., None, :])  # (..., N, 3) R^T (x - t)
+    boxes = jnp.asarray(gripper.OPEN_HAND_BOXES, local.dtype)  # (5, 2, 3)
+    gap = boxes[:, 1] + margin - jnp.abs(local[..., None, :] - boxes[:, 0])  # (..., N, 5, 3)
+    depth = jax.nn.relu(jnp.min(gap, axis=-1))  # (..., N, 5) > 0 only inside
+    return jnp.max(depth, axis=(-2, -1))
+
+
+def guidance_loss(rot: jax.Array, trans: jax.Array, target: GraspTarget, cloud: jax.Array,
+                  knobs: GuidanceKnobs) -> jax.Array:
+    """L_guide = constraint_loss + gamma * penetration: what the guided sampler descends. (...)"""
+    return constraint_loss(rot, trans, target, knobs) + knobs.gamma * penetration(
+        rot, trans, cloud, knobs.collision_margin)
 
 
 def constraint_values(poses: jax.Array, target: GraspTarget) -> dict[str, jax.Array]:

@@ -35,7 +35,7 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_li
         score = diffusion.make_score_fn(params, feat, model_cfg, sampler_lib.level_times(sampler_cfg))
         if guided:
             def loss(rot, trans_n):
-                return guidance.constraint_loss(rot, diffusion.from_network(trans_n, norm), target, gknobs)
+                return guidance.guidance_loss(rot, diffusion.from_network(trans_n, norm), target, cloud, gknobs)
             score = sampler_lib.guided_score(score, loss, knobs.guidance_scale)
         key, k_init = jax.random.split(key)
         if init == "prior":

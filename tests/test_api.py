@@ -133,7 +133,9 @@ def test_result_shapes_rigid_and_constraint_values_consistent(params):
     np.testing.assert_allclose(r.angle, guidance.symmetric_angle(r.grasps[:, :3, :3], t.rot), atol=1e-5)
     gk = guidance.default_knobs()
     expect = gk.beta * np.maximum(r.region_distance - gk.tau_region, 0) + np.maximum(r.angle - gk.tau_direct, 0)
-    np.testing.assert_allclose(r.loss, expect, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(r.loss, expect, rtol=1e-5, atol=1e-6)  # gamma = 0: the paper's loss
+    pen = guidance.penetration(r.grasps[:, :3, :3], r.grasps[:, :3, 3], jnp.asarray(cloud))
+    np.testing.assert_allclose(r.penetration, pen, rtol=1e-5, atol=1e-7)
 
 
 def test_fallback_source_when_the_hand_is_far(params):

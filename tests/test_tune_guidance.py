@@ -21,12 +21,17 @@ def test_tune_grid_and_best():
     args = tune_guidance.parser().parse_args(["--alphas", "5,10", "--betas", "3"])
     g = tune_guidance.grid(args)
     assert [s["guidance_scale"] for s in g] == [5.0, 10.0] and all(s["beta"] == 3.0 for s in g)
+    assert all(s["gamma"] == 0.0 for s in g)  # the paper's guidance unless --gammas asks
+    g2 = tune_guidance.grid(tune_guidance.parser().parse_args(["--alphas", "5", "--betas", "3", "--gammas", "0,2"]))
+    assert [s["gamma"] for s in g2] == [0.0, 2.0]
     d = api.default_knobs()
     want = {"guidance_scale": d.sampler.guidance_scale, "beta": d.guidance.beta,
-            "step_size": d.sampler.step_size, "noise_scale": d.sampler.noise_scale}
+            "step_size": d.sampler.step_size, "noise_scale": d.sampler.noise_scale, "gamma": d.guidance.gamma}
     assert set(want) == set(tune_guidance.DEFAULT)
     assert all(np.isclose(tune_guidance.DEFAULT[k], float(v)) for k, v in want.items())
     rows = [{"name": "a", "success": 40.0, "collision": 20.0, "knobs": dict(tune_guidance.DEFAULT)},
             {"name": "b", "success": 40.0, "collision": 10.0, "knobs": {**tune_guidance.DEFAULT, "beta": 3.0}},
             {"name": "c", "success": 30.0, "collision": 0.0, "knobs": dict(tune_guidance.DEFAULT)}]
     assert tune_guidance.pick_best(rows) == "b"
+    rows.append({"name": "d", "success": 40.0, "collision": 10.0, "knobs": {**tune_guidance.DEFAULT, "gamma": 5.0}})
+    assert tune_guidance.pick_best(rows) == "b"  # tie: the one nearer the defaults

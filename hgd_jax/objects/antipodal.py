@@ -23,16 +23,7 @@ from hgd_jax.objects.geometry import ObjectSDF
 from hgd_jax.objects.pointcloud import _as_rng, _Surface
 from hgd_jax.shapes import CompoundObject
 
-# Open Franka hand as boxes (centre, half extents) in the gripper frame, metres: the palm,
-# and per finger the pad (inner face at |x| = 0.04) and the knuckle.  Same numbers as the
-# simulator's primitive hand (hgd_jax.sim.mjcf), used only to pre-filter candidates.
-GRIPPER_BOXES = np.array([
-    [[0.0, 0.0, 0.030], [0.102, 0.024, 0.026]],
-    [[0.0476, 0.0, 0.10365], [0.0076, 0.00875, 0.00825]],
-    [[-0.0476, 0.0, 0.10365], [0.0076, 0.00875, 0.00825]],
-    [[0.0575, 0.0, 0.0764], [0.0085, 0.011, 0.018]],
-    [[-0.0575, 0.0, 0.0764], [0.0085, 0.011, 0.018]],
-])
+GRIPPER_BOXES = gripper.OPEN_HAND_BOXES  # (5, 2, 3): palm, pads, knuckles (centre, half extents), m
 
 
 @dataclasses.dataclass(frozen=True)
