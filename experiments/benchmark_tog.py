@@ -50,7 +50,7 @@ from hgd_jax.objects.procedural import make_object
 
 ALL_METHODS = ("hgd_1", "hgd_100", "hgd_hand_1", "hgd_hand_100", "hgdc_1", "hgdc_100",
                "ts_100", "ts_200", "ts_500", "ts_1000", "demograsp", "rta_sv", "rta_mv", "mlp_1")
-SMALL_METHODS = ("hgd_1", "hgd_8", "hgd_hand_1", "ts_8", "ts_16", "demograsp", "rta_sv", "rta_mv", "mlp_1")
+SMALL_METHODS = ("hgd_1", "hgd_8", "hgd_hand_1", "hgdc_1", "ts_8", "ts_16", "demograsp", "rta_sv", "rta_mv", "mlp_1")
 SMALL_CATEGORIES = ("knife", "mug", "bottle")
 DEFAULT_COLLISION_GAMMA = 30.0  # 1/m, hgdc_*: picked on the val split (experiments/results/tune_collision_cpu.md)
 PAPER = {  # the paper's Table I/II (success %, time s; RTX 3090)
