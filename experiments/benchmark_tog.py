@@ -199,7 +199,7 @@ def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_m
         if fam in ("hgd", "hgd_hand", "hgdc", "ts", "mlp"):
             p, c = (params_mlp, cfg_mlp) if fam == "mlp" else (params, cfg)
             sc = api.SampleConfig(model=c, sampler=sampler_cfg, init="hand" if fam == "hgd_hand" else "prior",
-                                  guided=fam != "ts", select="best")
+                                  guided=fam != "ts", select="best", collision=fam == "hgdc")
             f = jax.jit(api.make_sample_fn(sc, n, 1))
 
             def run(case, key, kn=None, f=f, p=p, base=knobs_c if fam == "hgdc" else knobs):

@@ -138,7 +138,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-demos", type=int, default=None)
     ap.add_argument("--params", default=None, help="DiT checkpoint (default: the shipped one)")
     ap.add_argument("--sampler", choices=("paper", "small", "tiny"), default="paper")
-    ap.add_argument("--method", default="hgd_1", help="hgd_N (N chains, lowest guidance loss kept) or hgd_hand_N")
+    ap.add_argument("--method", default="hgd_1",
+                    help="hgd_N (N chains, lowest guidance loss kept), hgd_hand_N, or hgdc_N (+ collision term)")
     ap.add_argument("--sim", choices=("mjx", "reference"), default="reference")
     ap.add_argument("--num-points", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
@@ -177,8 +178,10 @@ def main(argv=None) -> dict:
     sampler_cfg = bt.sampler_config(args.sampler)
     base = api.default_knobs()
     fam, _ = bt.parse_method(args.method)
-    if fam not in ("hgd", "hgd_hand"):
-        raise SystemExit(f"--method must be a guided DiT method (hgd_N, hgd_hand_N), got {args.method!r}")
+    if fam not in ("hgd", "hgd_hand", "hgdc"):
+        raise SystemExit(f"--method must be a guided DiT method (hgd_N, hgd_hand_N, hgdc_N), got {args.method!r}")
+    if fam != "hgdc" and any(st["gamma"] != 0 for st in settings):
+        raise SystemExit("--gammas acts only with the collision term: use --method hgdc_N")
     fns = bt.build_methods((args.method,) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
                            sampler_cfg, hand_model, base)
     cats = sorted({c.record.spec.category for c in cases})

@@ -64,6 +64,9 @@ class SampleConfig:
       mean) or ``"hand"`` (every chain starts at the hand-derived pose: orientation D_direct,
       grasp centre -- 0.1034 m along the approach axis -- on P_region; the authors' code).
     guided: constraint guidance on (HGDiffuser) or off (plain unguided sampling, same call).
+    collision: also guide by ``gamma * penetration`` (knob ``gamma``, :mod:`hgd_jax.guidance`;
+      not in the paper; ~6x the CPU time per step at 100 grasps) and sort by it; off: the
+      paper's guidance, and ``gamma`` is ignored.
     mano_path: MANO ``.pkl`` (or its folder); None = ``$HGD_MANO_PATH`` if set, else the
       built-in hand.  side: ``"right"`` | ``"left"`` (left needs a MANO file).
     select: ``"none"`` (sampling order) or ``"best"`` (sorted by constraint loss, lowest
@@ -75,6 +78,7 @@ class SampleConfig:
     sampler: sampler_lib.SamplerConfig = sampler_lib.SamplerConfig()
     init: str = "prior"
     guided: bool = True
+    collision: bool = False
     mano_path: str | None = None
     side: str = "right"
     select: str = "none"
@@ -143,7 +147,7 @@ class SampleResult(NamedTuple):
     grasps (K, 4, 4): gripper -> object frame, metres.
     region_distance (K,): grasp centre to P_region [m]; angle (K,): symmetric geodesic angle
       to D_direct [rad]; loss (K,): beta * ReLU(d - tau_region) + ReLU(angle - tau_direct)
-      + gamma * penetration (the guidance loss; gamma = 0 by default, the paper's loss).
+      (+ gamma * penetration with ``config.collision``): the guidance loss.
     index (K,) int32: each grasp's chain index among the num_grasps samples.
     target: :class:`hgd_jax.guidance.GraspTarget` (point P_region (3,) m, rot D_direct (3, 3)).
     source int32: 0 = P_region from contacts, 1 = fallback (object point nearest the palm
@@ -185,7 +189,8 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
             raise ValueError(f"num_keep must be in [1, num_grasps={num_grasps}], got {num_keep}")
     init = "pose" if config.init == "hand" else "prior"
     grasp_fn = sampling.make_grasp_sampler(config.model, config.sampler, num_grasps, guided=config.guided,
-                                           init=init, prior_trans_std=config.prior_trans_std)
+                                           init=init, prior_trans_std=config.prior_trans_std,
+                                           collision=config.collision)
 
     def fn(params, cloud, mano, key, knobs: Knobs, hand):
         out = mano_lib.forward(hand, mano)
@@ -194,7 +199,9 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
         poses = grasp_fn(params, cloud, key, knobs.sampler, target, knobs.guidance, hand_pose(target))
         rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)
         pen = guidance.penetration(rot, trans, cloud, knobs.guidance.collision_margin)  # (B,) m
-        loss = guidance.constraint_loss(rot, trans, target, knobs.guidance) + knobs.guidance.gamma * pen  # (B,)
+        loss = guidance.constraint_loss(rot, trans, target, knobs.guidance)  # (B,)
+        if config.collision:
+            loss = loss + knobs.guidance.gamma * pen
         vals = guidance.constraint_values(poses, target)
         index = jnp.arange(num_grasps, dtype=jnp.int32)
         if config.select == "best" or num_keep is not None:

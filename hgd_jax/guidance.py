@@ -13,7 +13,9 @@ D_direct.  depth_b(x) is how far the object point x lies inside box b of the ope
 (:data:`hgd_jax.gripper.OPEN_HAND_BOXES` grown by ``collision_margin``), 0 outside: its
 gradient pushes the hand out of the object along the shortest way (the deepest point's
 exit direction, a unit-size gradient like L_region's, whatever the cloud's density).  It
-is not in the paper; ``gamma = 0`` (the default) is the paper's guidance exactly.  All
+is not in the paper: the sampler adds it only when built with ``collision=True``
+(``SampleConfig(collision=True)``); otherwise, or with ``gamma = 0``, the guidance is the
+paper's exactly.  All
 knobs are traced (:class:`GuidanceKnobs`), so changing them never recompiles.  Defaults: see :func:`default_knobs`.
 """
 from __future__ import annotations

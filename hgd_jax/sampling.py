@@ -17,11 +17,13 @@ from hgd_jax import diffusion, guidance, model as model_lib, se3, sampler as sam
 
 def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_lib.SamplerConfig,
                        num_grasps: int, *, guided: bool = True, init: str = "prior",
-                       prior_trans_std: float = 1.0):
+                       prior_trans_std: float = 1.0, collision: bool = False):
     """Build ``fn(params, cloud, key, knobs, target, gknobs, init_pose) -> poses (num_grasps, 4, 4)``.
 
     cloud (N, 3) metres; knobs: :class:`SamplerKnobs`; target: :class:`GraspTarget`
-    (ignored when not guided); gknobs: :class:`GuidanceKnobs`; init_pose: (4, 4) metres,
+    (ignored when not guided); gknobs: :class:`GuidanceKnobs` (``gamma`` acts only with
+    ``collision=True``: the guidance then also descends ``gamma * penetration``, not in the
+    paper and ~6x the CPU cost per step at 100 grasps); init_pose: (4, 4) metres,
     used when ``init == "pose"`` (every chain starts there, as the authors' code starts at
     the hand-derived pose) and ignored for ``init == "prior"``.
     """
@@ -35,7 +37,10 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_li
         score = diffusion.make_score_fn(params, feat, model_cfg, sampler_lib.level_times(sampler_cfg))
         if guided:
             def loss(rot, trans_n):
-                return guidance.guidance_loss(rot, diffusion.from_network(trans_n, norm), target, cloud, gknobs)
+                trans = diffusion.from_network(trans_n, norm)
+                if collision:
+                    return guidance.guidance_loss(rot, trans, target, cloud, gknobs)
+                return guidance.constraint_loss(rot, trans, target, gknobs)
             score = sampler_lib.guided_score(score, loss, knobs.guidance_scale)
         key, k_init = jax.random.split(key)
         if init == "prior":

@@ -136,6 +136,11 @@ def test_result_shapes_rigid_and_constraint_values_consistent(params):
     np.testing.assert_allclose(r.loss, expect, rtol=1e-5, atol=1e-6)  # gamma = 0: the paper's loss
     pen = guidance.penetration(r.grasps[:, :3, :3], r.grasps[:, :3, 3], jnp.asarray(cloud))
     np.testing.assert_allclose(r.penetration, pen, rtol=1e-5, atol=1e-7)
+    # with the collision switch, gamma * penetration joins the reported (and sorted-by) loss
+    rc = api.sample(params, cloud, p, key=jax.random.PRNGKey(1), num_grasps=NG,
+                    config=dataclasses.replace(CFG, collision=True), knobs=api.default_knobs(gamma=30.0))
+    paper = guidance.constraint_loss(rc.grasps[:, :3, :3], rc.grasps[:, :3, 3], rc.target, gk)
+    np.testing.assert_allclose(rc.loss, paper + 30.0 * rc.penetration, rtol=1e-5, atol=1e-6)
 
 
 def test_fallback_source_when_the_hand_is_far(params):

@@ -81,7 +81,7 @@ def test_collision_guidance_pulls_the_hand_out_of_the_object():
     cloud = box_cloud([0.02, 0.02, 0.07])
     rot, _ = top_down()
     target = guidance.GraspTarget(jnp.zeros(3), rot)
-    run = jax.jit(sampling.make_grasp_sampler(cfg, sampler.SamplerConfig(), 16))  # the paper's schedule
+    run = jax.jit(sampling.make_grasp_sampler(cfg, sampler.SamplerConfig(), 16, collision=True))  # paper schedule
     key = jax.random.PRNGKey(4)
     pens = {}
     for gamma in (0.0, 30.0):
@@ -94,3 +94,16 @@ def test_collision_guidance_pulls_the_hand_out_of_the_object():
         assert float(jnp.median(vals["region_distance"])) < 0.04  # and near the demonstrated point
     assert np.median(pens[0.0]) > 0.015  # the palm 2.3 cm deep in the top face
     assert np.median(pens[30.0]) < 0.1 * np.median(pens[0.0])
+
+
+def test_without_the_collision_switch_gamma_is_ignored():
+    cfg = model.small_config()
+    params = model.init(jax.random.PRNGKey(0), cfg)
+    cloud = box_cloud([0.02, 0.02, 0.07], n=256)
+    rot, _ = top_down()
+    target = guidance.GraspTarget(jnp.zeros(3), rot)
+    run = jax.jit(sampling.make_grasp_sampler(cfg, sampler.small_sampler_config(), 4))  # the paper's guidance
+    a = run(params, cloud, jax.random.PRNGKey(1), sampler.default_knobs(), target, guidance.default_knobs(), jnp.eye(4))
+    b = run(params, cloud, jax.random.PRNGKey(1), sampler.default_knobs(), target,
+            guidance.default_knobs(gamma=30.0), jnp.eye(4))
+    np.testing.assert_array_equal(a, b)
