@@ -103,7 +103,7 @@ class Knobs(NamedTuple):
     """Traced runtime knobs (float32 scalars): changing them does not recompile."""
 
     sampler: sampler_lib.SamplerKnobs  # step_size, noise_scale, guidance_scale
-    guidance: guidance.GuidanceKnobs  # beta [1/m], tau_region [m], tau_direct [rad], gamma [1/m], collision_margin [m]
+    guidance: guidance.GuidanceKnobs  # beta, gamma [1/m], tau_region, collision_margin [m], tau_direct [rad]
     contact: ContactParams  # contact_dist [m], max_angle [rad], touch_dist [m]
 
 

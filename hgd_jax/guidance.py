@@ -15,8 +15,8 @@ gradient pushes the hand out of the object along the shortest way (the deepest p
 exit direction, a unit-size gradient like L_region's, whatever the cloud's density).  It
 is not in the paper: the sampler adds it only when built with ``collision=True``
 (``SampleConfig(collision=True)``); otherwise, or with ``gamma = 0``, the guidance is the
-paper's exactly.  All
-knobs are traced (:class:`GuidanceKnobs`), so changing them never recompiles.  Defaults: see :func:`default_knobs`.
+paper's exactly.  All knobs are traced (:class:`GuidanceKnobs`), so changing them never
+recompiles.  Defaults: see :func:`default_knobs`.
 """
 from __future__ import annotations
 
