@@ -273,6 +273,13 @@ def sampler_config(name: str) -> sampler_lib.SamplerConfig:
     return sampler_lib.SamplerConfig(num_levels=3, steps_per_level=1, refine_steps=2)
 
 
+def demo_set_meta(demo_dir: str) -> dict:
+    """The record of a demo set that result files carry: its dir and manifest identity."""
+    manifest = demo_data.read_manifest(demo_dir)
+    return {"dir": demo_dir, **{k: v for k, v in manifest.items()
+                                if k in ("version", "digest", "seed", "num_demos", "split")}}
+
+
 def load_cases(demo_dir: str, split: str, per_cat: int, demo_seed: int, cats, tasks, hand_model, num_points: int,
                seed: int, max_demos=None, progress: bool = True):
     """(cases, seconds for the demo set) for the demo set at demo_dir (written if missing)."""
@@ -372,8 +379,7 @@ def run_benchmark(args) -> dict:
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
                     "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
                     "num_points": args.num_points,
-                    "demo_set": {"dir": demo_dir, **{k: v for k, v in demo_data.read_manifest(demo_dir).items()
-                                                     if k in ("version", "digest", "seed", "num_demos")}},
+                    "demo_set": demo_set_meta(demo_dir),
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
                     "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed,
                     "seconds": {"demos": t_demos, "sim": t_sim}},

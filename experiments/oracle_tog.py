@@ -127,13 +127,10 @@ def main(argv=None) -> dict:
                              builtin_hand(), args.num_points, args.seed, args.max_demos, progress=not args.quiet)
     t0 = time.perf_counter()
     rows = oracle(cases, args.num_candidates, args.sim_per_demo, args.sim, args.seed, progress=not args.quiet)
-    from hgd_jax.demos import dataset as demo_data
-    manifest = demo_data.read_manifest(args.demos)
     meta = {"split": args.split, "sim": args.sim, "num_candidates": args.num_candidates,
             "sim_per_demo": args.sim_per_demo, "seed": args.seed, "backend": jax.default_backend(),
             "seconds": time.perf_counter() - t0, "argv": sys.argv[1:] if argv is None else list(argv),
-            "demo_set": {"dir": args.demos, **{k: v for k, v in manifest.items()
-                                                if k in ("version", "digest", "seed", "num_demos", "split")}}}
+            "demo_set": bt.demo_set_meta(args.demos)}
     res = {"meta": meta, "summary": summarize(rows), "rows": rows}
     atomic_write_text(args.out, json.dumps(res, indent=1))
     atomic_write_text(report, report_markdown(res))

@@ -188,8 +188,7 @@ def main(argv=None) -> dict:
     meta = {"split": SPLIT, "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
             "params": src, "model": cfg.to_dict(), "sampler": bt.dataclasses.asdict(sampler_cfg), "sim": args.sim,
             "num_points": args.num_points, "seed": args.seed, "method": args.method,
-            "demo_set": {"dir": args.demos, **{k: v for k, v in manifest.items()
-                                                if k in ("version", "digest", "seed", "num_demos", "split")}},
+            "demo_set": bt.demo_set_meta(args.demos),
             "num_cases": len(cases), "categories": cats, "tasks": sorted({c.record.spec.task for c in cases}),
             "fixed": {k: float(v) for k, v in base.guidance._asdict().items() if k != "beta"},
             "argv": sys.argv[1:] if argv is None else list(argv)}
