@@ -1,19 +1,22 @@
 #!/usr/bin/env bash
 # Second bounded GPU call (< 600 s): the task-oriented benchmark with the trained
 # checkpoints (carried in data_cache/ckpt) on the carried demo set, then per-step profiles.
-# env: EVAL_S (run the sampler ablation first, under this timeout), TOG_S, TOG_ARGS, CK.
+# env: SIM=1 (simulator throughput first), EVAL_S (then the sampler ablation, under this timeout),
+#   TOG_S, TOG_ARGS, CK, END_S (skip the Pallas and profile stages once this many seconds have passed).
 set -u
 T0=$(date +%s)
 . benchmarks/gpu_env.sh
 . benchmarks/gpu_stages.sh
 mkdir -p $R/plots
 CK=${CK:-data_cache/ckpt}
+[ -n "${SIM:-}" ] && stage_sim
 [ -n "${EVAL_S:-}" ] && stage_eval $CK $EVAL_S
 el tog
 timeout ${TOG_S:-420} python -m experiments.benchmark_tog --params $CK/dit_params.npz --params-mlp $CK/mlp_params.npz \
   --objects-per-category 1 --demos data_cache/demos_test_1 ${TOG_ARGS:-} --quiet \
   --out $R/benchmark_tog.json --report $R/benchmark_tog.md --plots $R/plots > $R/tog.log 2>&1; tail -25 $R/tog.log | cut -c1-300
 pack
+[ $(( $(date +%s) - T0 )) -gt ${END_S:-480} ] && { el done; exit 0; }
 el pallas  # fused Pallas DiT forward vs XLA, same card, same call
 timeout ${PALLAS_S:-100} python -m benchmarks.latency --model paper --backbone dit --kernel both --grasps 1,10,100 --objects "" \
   --out $R/latency-pallas.json > $R/latency-pallas.log 2>&1; tail -9 $R/latency-pallas.log | cut -c1-300

@@ -32,6 +32,6 @@ stage_train() {  # $1: seconds of training per backbone (both in parallel); para
       --out /tmp/runs/$bb > $R/train_$bb.log 2>&1 &
   done
   wait
-  for bb in dit mlp; do tail -2 $R/train_$bb.log; cp /tmp/runs/$bb/params.npz $OUT/${bb}_params.npz; cp /tmp/runs/$bb/log.csv $R/${bb}_log.csv; done
+  for bb in dit mlp; do tail -2 $R/train_$bb.log; cp /tmp/runs/$bb/params.npz $OUT/${bb}_params.npz; cp /tmp/runs/$bb/state.npz $OUT/${bb}_state.npz; cp /tmp/runs/$bb/log.csv $R/${bb}_log.csv; done
   pack
 }

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Bounded GPU call for what the first calls left out: simulator throughput, the per-step
+# profile (plain and with command buffers), end-to-end latency with command buffers, the
+# sampler ablation with carried checkpoints, then the 32 objects x 100 grasps latency row.
+#   carry: ["wheels", "data_cache/ckpt"]; env: END_S (default 450), CK (default data_cache/ckpt)
+set -u
+T0=$(date +%s)
+. benchmarks/gpu_env.sh
+. benchmarks/gpu_stages.sh
+CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+left() { echo $(( ${END_S:-450} - ($(date +%s) - T0) )); }
+gpu_info
+stage_sim
+el profile
+timeout 70 python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_f32.json > $R/prof.log 2>&1
+grep -E "^\||device|Error" $R/prof.log | head -12; pack
+el latency-cmdbuf
+timeout 60 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
+  --out $R/latency-dit-cmdbuf.json > $R/latency-cmdbuf.log 2>&1; tail -5 $R/latency-cmdbuf.log | cut -c1-200; pack
+[ $(left) -gt 40 ] && stage_eval ${CK:-data_cache/ckpt} $(( $(left) - 45 ))
+el latency-objects
+[ $(left) -gt 20 ] && timeout $(left) python -m benchmarks.latency --model paper --backbone dit --grasps "" --objects 32x100 \
+  --out $R/latency-dit-objects.json > $R/latency-objects.log 2>&1; tail -3 $R/latency-objects.log | cut -c1-200; pack
+el done
