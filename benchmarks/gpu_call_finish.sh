@@ -12,10 +12,10 @@ left() { echo $(( ${END_S:-450} - ($(date +%s) - T0) )); }
 gpu_info
 stage_sim
 el profile
-timeout 70 python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_f32.json > $R/prof.log 2>&1
+[ $(left) -gt 70 ] && timeout 70 python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_f32.json > $R/prof.log 2>&1
 grep -E "^\||device|Error" $R/prof.log | head -12; pack
 el latency-cmdbuf
-timeout 60 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
+[ $(left) -gt 60 ] && timeout 60 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
   --out $R/latency-dit-cmdbuf.json > $R/latency-cmdbuf.log 2>&1; tail -5 $R/latency-cmdbuf.log | cut -c1-200; pack
 [ $(left) -gt 40 ] && stage_eval ${CK:-data_cache/ckpt} $(( $(left) - 45 ))
 el latency-objects
