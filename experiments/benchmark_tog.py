@@ -88,18 +88,20 @@ def parse_method(m: str):
 
 def load_model(path: str | None, backbone: str, small: bool, seed: int):
     """(params, ModelConfig, source) from a parameter file, the shipped checkpoint
-    (``hgd_jax.load_pretrained(backbone)`` when it exists), or a fresh untrained model."""
+    (``hgd_jax.load_pretrained(backbone)``, or ``backbone + "-small"`` when ``small``), or a
+    fresh untrained model."""
     if path:
         params, cfg, _ = checkpoint.load_params(path)
         return params, cfg, path
     import hgd_jax
     loader = getattr(hgd_jax, "load_pretrained", None)
+    name = f"{backbone}-small" if small else backbone
     if loader is not None:
         try:
-            out = loader(backbone)
-            return out[0], out[1], f"hgd_jax.load_pretrained({backbone!r})"
+            out = loader(name)
+            return out[0], out[1], f"hgd_jax.load_pretrained({name!r})"
         except Exception as e:  # noqa: BLE001 - no shipped checkpoint: fall back loudly below
-            print(f"note: hgd_jax.load_pretrained({backbone!r}) unavailable: {e}", file=sys.stderr)
+            print(f"note: hgd_jax.load_pretrained({name!r}) unavailable: {e}", file=sys.stderr)
     cfg = model_lib.small_config(backbone=backbone) if small else model_lib.ModelConfig(backbone=backbone)
     bar = "!" * 78
     print(f"{bar}\n!! WARNING: no checkpoint for the {backbone} model: using an UNTRAINED model.\n"

@@ -3,7 +3,7 @@
     python -m experiments.demo [--params P.npz] [--category mug --task use] [--out demo.png]
 
 Loads the shipped checkpoint (``hgd_jax.load_pretrained()`` when it exists, else
-``--params``, else an untrained small model with a loud warning), builds a built-in test
+``--params``, else an untrained model with a loud warning), builds a built-in test
 object and its synthetic demonstration (:mod:`hgd_jax.demos`), samples task-oriented
 grasps with guided diffusion (:func:`hgd_jax.api.sample`), checks them in simulation
 (MJX on a GPU, plain MuJoCo on a CPU by default), scores task compliance
@@ -45,7 +45,7 @@ def main(argv=None) -> dict:
     t_all = time.perf_counter()
     if a.sim == "auto":
         a.sim = "reference" if jax.default_backend() == "cpu" else "mjx"
-    params, cfg, src = load_model(a.params, "dit", small=a.params is None, seed=a.seed)
+    params, cfg, src = load_model(a.params, "dit", small=False, seed=a.seed)
     obj = make_object(a.category, a.object_seed)
     tp = task_part(a.category, a.task)
     hand = builtin_hand()

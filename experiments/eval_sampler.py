@@ -55,7 +55,7 @@ def load_backbones(args):
     out = {}
     for name, path in (("dit", args.params), ("mlp", args.params_mlp)):
         if path is None:
-            path = pretrained.pretrained_path(name)
+            path = pretrained.pretrained_path(f"{name}-small" if args.small else name)
             if not os.path.exists(path):
                 if name == "dit" and not args.small:
                     raise SystemExit(f"no DiT parameters: pass --params (no shipped file at {path})")

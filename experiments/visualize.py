@@ -56,7 +56,7 @@ def main(argv=None) -> dict:
         grasps = np.load(a.grasps).reshape(-1, 4, 4)
     elif a.num_grasps > 0:
         from experiments.benchmark_tog import load_model
-        p, cfg, _ = load_model(a.params, "dit", small=a.params is None, seed=a.seed)
+        p, cfg, _ = load_model(a.params, "dit", small=False, seed=a.seed)
         sc = api.SampleConfig(model=cfg, sampler=sampler_lib.small_sampler_config(), select="best")
         r = api.sample(p, cl.points, mano, key=jax.random.PRNGKey(a.seed), num_grasps=a.num_grasps, config=sc,
                        hand=hand)

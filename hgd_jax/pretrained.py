@@ -1,9 +1,15 @@
 """Shipped pretrained score networks (trained by ``python -m experiments.train --config paper``).
 
 Files live in ``hgd_jax/assets/`` as portable parameter files (see :mod:`hgd_jax.checkpoint`):
-``hgd_dit.npz`` (the DiT backbone, default) and ``hgd_mlp.npz`` (the "w/o DiT" ablation).
-They were trained on this project's procedural objects with MJX-labelled grasps, not on
-ACRONYM: see docs/results.md for how well they do and on what.
+
+- ``"dit"`` (default): the paper-size DiT (depth 4, width 128, 30 gripper points, 1024-point
+  clouds), trained 180 s (6.5k steps) on one H100; ``"mlp"``: the paper-size "w/o DiT"
+  ablation, trained the same 180 s (15k steps).
+- ``"dit-small"`` / ``"mlp-small"``: small models trained on the 2-core CPU (fast on a CPU,
+  used by the ``--small`` smoke runs).
+
+All were trained on this project's procedural objects with simulator-labelled grasps, not
+on ACRONYM: see docs/results.md for how well they do and on what.
 """
 from __future__ import annotations
 
@@ -12,7 +18,8 @@ import os
 from hgd_jax import checkpoint
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
-FILES = {"dit": "hgd_dit.npz", "mlp": "hgd_mlp.npz"}
+FILES = {"dit": "hgd_dit.npz", "mlp": "hgd_mlp.npz",
+         "dit-small": "hgd_dit_small.npz", "mlp-small": "hgd_mlp_small.npz"}
 
 
 def pretrained_path(backbone: str = "dit") -> str:
@@ -27,5 +34,5 @@ def load_pretrained(backbone: str = "dit"):
     if not os.path.exists(path):
         raise FileNotFoundError(
             f"no shipped checkpoint at {path}; train one with `python -m experiments.train --config paper "
-            f"--backbone {backbone}` and pass its params.npz instead")
+            f"--backbone {backbone.split('-')[0]}` and pass its params.npz instead")
     return checkpoint.load_params(path)

@@ -10,10 +10,13 @@ from hgd_jax import se3, sampler, sampling
 from hgd_jax.objects import make_object, sample_surface
 
 
-@pytest.mark.parametrize("backbone", ["dit", "mlp"])
-def test_shipped_checkpoint_loads_and_samples(backbone):
-    params, cfg, meta = hgd_jax.load_pretrained(backbone)
+@pytest.mark.parametrize("name", ["dit", "mlp", "dit-small", "mlp-small"])
+def test_shipped_checkpoint_loads_and_samples(name):
+    params, cfg, meta = hgd_jax.load_pretrained(name)
+    backbone = name.split("-")[0]
     assert cfg.backbone == backbone and meta["ema"] is True and meta["step"] > 0
+    paper_size = (cfg.width, cfg.depth, cfg.num_points, cfg.vn.knn) == (128, 4, 30, 16)
+    assert paper_size != name.endswith("-small"), (name, cfg)  # the default is the paper-size model
     cloud = sample_surface(make_object("hammer", 2_000_000), 256).points
     poses = sampling.sample_grasps(params, cloud, jax.random.PRNGKey(0), model_cfg=cfg,
                                    sampler_cfg=sampler.small_sampler_config(), num_grasps=4)
