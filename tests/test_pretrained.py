@@ -31,3 +31,9 @@ def test_shipped_checkpoint_loads_and_samples(name):
 def test_unknown_backbone_is_rejected():
     with pytest.raises(ValueError, match="backbone"):
         hgd_jax.load_pretrained("cnn")
+
+
+@pytest.mark.parametrize("name", ["dit", "mlp", "dit-small", "mlp-small"])
+def test_shipped_checkpoint_is_at_most_20_mb(name):
+    import os
+    assert os.path.getsize(hgd_jax.pretrained_path(name)) <= 20 * 2**20
