@@ -2,7 +2,7 @@
 # Bounded GPU call for what the first calls left out: simulator throughput, the per-step
 # profile (plain and with command buffers), end-to-end latency with command buffers, the
 # sampler ablation with carried checkpoints, then the 32 objects x 100 grasps latency row.
-#   carry: ["wheels", "data_cache/ckpt"]; env: END_S (default 450), CK (default data_cache/ckpt)
+#   carry: ["wheels"]; env: END_S (default 450), CK (checkpoint folder; default: the shipped ones)
 set -u
 T0=$(date +%s)
 . benchmarks/gpu_env.sh
@@ -17,7 +17,7 @@ grep -E "^\||device|Error" $R/prof.log | head -12; pack
 el latency-cmdbuf
 [ $(left) -gt 60 ] && timeout 60 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
   --out $R/latency-dit-cmdbuf.json > $R/latency-cmdbuf.log 2>&1; tail -5 $R/latency-cmdbuf.log | cut -c1-200; pack
-[ $(left) -gt 40 ] && stage_eval ${CK:-data_cache/ckpt} $(( $(left) - 45 ))
+[ $(left) -gt 40 ] && stage_eval ${CK:-shipped} $(( $(left) - 45 ))
 el latency-objects
 [ $(left) -gt 20 ] && timeout $(left) python -m benchmarks.latency --model paper --backbone dit --grasps "" --objects 32x100 \
   --out $R/latency-dit-objects.json > $R/latency-objects.log 2>&1; tail -3 $R/latency-objects.log | cut -c1-200; pack

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Second bounded GPU call (< 600 s): the task-oriented benchmark with the trained
-# checkpoints (carried in data_cache/ckpt) on the carried demo set, then per-step profiles.
+# checkpoints (the shipped ones, or CK=folder carried along) on the carried demo set, then per-step profiles.
 # env: SIM=1 (simulator throughput first), EVAL_S (then the sampler ablation, under this timeout),
 #   TOG_S, TOG_ARGS, CK, END_S (skip the Pallas and profile stages once this many seconds have passed).
 set -u
@@ -8,11 +8,12 @@ T0=$(date +%s)
 . benchmarks/gpu_env.sh
 . benchmarks/gpu_stages.sh
 mkdir -p $R/plots
-CK=${CK:-data_cache/ckpt}
+CK=${CK:-shipped}  # or a folder with dit_params.npz and mlp_params.npz (carry it)
+P=""; [ "$CK" != shipped ] && P="--params $CK/dit_params.npz --params-mlp $CK/mlp_params.npz"
 [ -n "${SIM:-}" ] && stage_sim
 [ -n "${EVAL_S:-}" ] && stage_eval $CK $EVAL_S
 el tog
-timeout ${TOG_S:-420} python -m experiments.benchmark_tog --params $CK/dit_params.npz --params-mlp $CK/mlp_params.npz \
+timeout ${TOG_S:-420} python -m experiments.benchmark_tog $P \
   --objects-per-category 1 --demos data_cache/demos_test_1 ${TOG_ARGS:-} --quiet \
   --out $R/benchmark_tog.json --report $R/benchmark_tog.md --plots $R/plots > $R/tog.log 2>&1; tail -25 $R/tog.log | cut -c1-300
 pack
