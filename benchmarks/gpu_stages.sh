@@ -18,10 +18,12 @@ stage_sim() {
   timeout 75 python -m benchmarks.sim_throughput --batch-sizes 4096 --grid 100x100 --agree-grasps 300 --agree-chunk 512 --out "$R/sim-throughput.json" > "$R/sim.log" 2>&1; tail -8 "$R/sim.log"
   pack
 }
-stage_eval() {  # $1: folder with dit_params.npz and mlp_params.npz ("shipped": load_pretrained's); $2: timeout (s)
+ckpt_args() {  # $1: "shipped" (load_pretrained's) or a folder with dit_params.npz and mlp_params.npz
+  if [ "$1" != shipped ]; then echo "--params $1/dit_params.npz --params-mlp $1/mlp_params.npz"; fi
+}
+stage_eval() {  # $1: checkpoints (see ckpt_args); $2: timeout (s)
   el eval
-  local P=""; [ "$1" != shipped ] && P="--params $1/dit_params.npz --params-mlp $1/mlp_params.npz"
-  timeout $2 python -m experiments.eval_sampler $P \
+  timeout $2 python -m experiments.eval_sampler $(ckpt_args $1) \
     --objects-per-category 1 --grasps 32 --out $R/eval_sampler.json > $R/eval.log 2>&1; tail -6 $R/eval.log
   pack
 }
