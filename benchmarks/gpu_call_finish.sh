@@ -14,6 +14,9 @@ stage_sim
 el profile
 [ $(left) -gt 70 ] && timeout 70 python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_f32.json > $R/prof.log 2>&1
 grep -E "^\||device|Error" $R/prof.log | head -12; pack
+el latency-plain  # same-call baseline for the command-buffer ratio (the card may differ from earlier calls)
+[ $(left) -gt 100 ] && timeout 45 python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
+  --out $R/latency-dit-plain.json > $R/latency-plain.log 2>&1; tail -4 $R/latency-plain.log | cut -c1-200
 el latency-cmdbuf
 [ $(left) -gt 60 ] && timeout 60 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
   --out $R/latency-dit-cmdbuf.json > $R/latency-cmdbuf.log 2>&1; tail -5 $R/latency-cmdbuf.log | cut -c1-200; pack
