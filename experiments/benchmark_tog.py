@@ -61,6 +61,11 @@ LABELS = {"demograsp": "DemoGrasp", "rta_sv": "Two-stage antipodal, 1 view (RTAG
           "rta_mv": "Two-stage antipodal, 4 views (RTAGrasp-MV stand-in)", "mlp_1": "HGDiffuser w/o DiT (MLP), 1"}
 
 
+FAILURE_LABELS = {"success": "success", "demo_region_off_part": "demo's P_region off its part",
+                  "held_pads_off_part": "held, a pad off the part", "held_approach_off": "held, approach > 45 deg",
+                  "not_held_compliant": "compliant, not held", "not_held_not_compliant": "neither"}
+
+
 def label(m: str) -> str:
     if m in LABELS:
         return LABELS[m]
@@ -316,7 +321,9 @@ def run_method(fn, cases, key, **kw):
 
 def evaluate(cases, poses, sim: str):
     """Simulation outcome and task compliance of poses (M, C, 4, 4).
-    -> (outcome, compliant, pads_on_part, approach_ok), each (M, C); seconds of simulation."""
+    -> (outcome, compliant, pads_on_part, approach_ok, region_ok, pad_parts), (M, C) each but
+    pad_parts (M, C, 2) part labels ('-': none); seconds of simulation.  region_ok is the
+    authors' looser criterion (:func:`hgd_jax.metrics.region_criterion`)."""
     t2 = time.perf_counter()
     outcome = simulate(cases, poses, sim)
     t_sim = time.perf_counter() - t2
@@ -324,19 +331,55 @@ def evaluate(cases, poses, sim: str):
     comp = np.zeros((M, len(cases)), bool)
     pads_ok = np.zeros_like(comp)
     appr_ok = np.zeros_like(comp)
+    region_ok = np.zeros_like(comp)
+    pad_parts = np.full((M, len(cases), 2), "-", object)
     for ci, case in enumerate(cases):
-        c = metrics.task_compliance(case.obj, poses[:, ci], case.record.part, np.asarray(case.target.rot))
+        rot = np.asarray(case.target.rot)
+        c = metrics.task_compliance(case.obj, poses[:, ci], case.record.part, rot)
         comp[:, ci], pads_ok[:, ci], appr_ok[:, ci] = c.compliant, c.pads_on_part, c.approach_ok
-    return outcome, comp, pads_ok, appr_ok, t_sim
+        region_ok[:, ci] = metrics.region_criterion(poses[:, ci], np.asarray(case.target.point), rot)
+        names = np.array(list(case.obj.parts) + ["-"], object)
+        pad_parts[:, ci] = names[c.pad_parts]  # -1 -> "-"
+    return outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim
 
 
-def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extras) -> dict:
-    """The result entry of one method (1-d rows over the cases)."""
+def failure_breakdown(held, pads_ok, appr_ok, region_on_part) -> dict:
+    """Counts of why grasps (1-d rows) are not task-oriented successes, one reason each, in
+    this order: the demo's own P_region is off its part (the generator's flag), held but
+    the pads off the part, held but the approach off, not held though compliant, neither."""
+    held, pads_ok, appr_ok = (np.asarray(x, bool) for x in (held, pads_ok, appr_ok))
+    bad_demo = ~np.asarray(region_on_part, bool)
+    ok = held & pads_ok & appr_ok
+    rest = ~ok & ~bad_demo
+    comp = pads_ok & appr_ok
+    return {"success": int(ok.sum()), "demo_region_off_part": int((~ok & bad_demo).sum()),
+            "held_pads_off_part": int((rest & held & ~pads_ok).sum()),
+            "held_approach_off": int((rest & held & pads_ok & ~appr_ok).sum()),
+            "not_held_compliant": int((rest & ~held & comp).sum()),
+            "not_held_not_compliant": int((rest & ~held & ~comp).sum())}
+
+
+def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extras, region_ok=None,
+                     pad_parts=None, poses=None) -> dict:
+    """The result entry of one method (1-d rows over the cases; pad_parts (C, 2), poses (C, 4, 4))."""
     from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
     cats_of = [c.record.spec.category for c in cases]
     s = metrics.summarize(outcome == SUCCESS, comp, cats_of)
+    region_ok = np.zeros_like(comp) if region_ok is None else np.asarray(region_ok, bool)
+    on_part = [bool(c.record.meta.get("region_on_part", True)) for c in cases]
+    per_case = [{} for _ in cases]
+    for ci in range(len(cases)):
+        per_case[ci]["region_ok"] = bool(region_ok[ci])
+        per_case[ci]["demo_region_on_part"] = on_part[ci]
+        if pad_parts is not None:
+            per_case[ci]["pad_parts"] = [str(x) for x in pad_parts[ci]]
+        if poses is not None:
+            per_case[ci]["pose"] = [round(float(x), 6) for x in np.asarray(poses[ci])[:3].ravel()]
     return {
         "label": label(m), **{k: s[k] for k in ("n", "sim", "compliant", "success")},
+        "success_authors": 100.0 * float(((outcome == SUCCESS) & region_ok).mean()),
+        "region_ok": 100.0 * float(region_ok.mean()),
+        "failures": failure_breakdown(outcome == SUCCESS, pads_ok, appr_ok, on_part),
         "pads_on_part": 100.0 * float(pads_ok.mean()), "approach_ok": 100.0 * float(appr_ok.mean()),
         "time_mean": float(times.mean()), "time_median": float(np.median(times)),
         "outcomes": {OUTCOME_NAMES[k]: int((outcome == k).sum()) for k in range(len(OUTCOME_NAMES))},
@@ -344,7 +387,7 @@ def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extr
         "per_category_detail": s["per_group"],
         "cases": [{"object": c.record.spec.object_name, "task": c.record.spec.task, "part": c.record.part,
                    "outcome": int(outcome[ci]), "compliant": bool(comp[ci]),
-                   "time": float(times[ci]), **(extras[ci] or {})} for ci, c in enumerate(cases)]}
+                   "time": float(times[ci]), **(extras[ci] or {}), **per_case[ci]} for ci, c in enumerate(cases)]}
 
 
 def run_benchmark(args) -> dict:
@@ -375,7 +418,7 @@ def run_benchmark(args) -> dict:
     from tqdm import tqdm
     for mi, m in enumerate(tqdm(methods, desc="methods", disable=args.quiet)):
         poses[mi], times[mi], extras[mi], key = run_method(fns[m], cases, key)
-    outcome, comp, pads_ok, appr_ok, t_sim = evaluate(cases, poses, args.sim)
+    outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = evaluate(cases, poses, args.sim)
     cats_of = [c.record.spec.category for c in cases]
     res = {"meta": {"small": small, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
@@ -389,7 +432,7 @@ def run_benchmark(args) -> dict:
            "methods": {}}
     for mi, m in enumerate(methods):
         res["methods"][m] = summarize_method(m, cases, outcome[mi], comp[mi], pads_ok[mi], appr_ok[mi],
-                                             times[mi], extras[mi])
+                                             times[mi], extras[mi], region_ok[mi], pad_parts[mi], poses[mi])
     return res
 
 
@@ -420,11 +463,13 @@ def report_markdown(res: dict) -> str:
            + f"; sim: {meta['sim']}; sampler {meta['sampler']['num_levels']} x {meta['sampler']['steps_per_level']}"
            f" + {meta['sampler']['refine_steps']}; demo set v{meta['demo_set'].get('version')} "
            f"`{str(meta['demo_set'].get('digest', ''))[:12]}`.", "",
-           "| method | success % | sim % | compliant % | time / object (s) | paper success % | paper time (s) |",
-           "|---|---|---|---|---|---|---|"]
+           "| method | success % | sim % | compliant % | success, authors' criterion % | time / object (s) "
+           "| paper success % | paper time (s) |",
+           "|---|---|---|---|---|---|---|---|"]
     for m, r in meth.items():
         p = res["paper"].get(m, {})
         out.append(f"| {r['label']} | {_f(r['success'])} | {_f(r['sim'])} | {_f(r['compliant'])} | "
+                   f"{_f(r.get('success_authors'))} | "
                    f"{_f(r['time_mean'], 3)} | {_f(p.get('success'), 2)} | {_f(p.get('time'), 3)} |")
     counts = sorted({parse_method(m)[1] for m in meth if parse_method(m)[0] in ("ts", "hgd")})
     if counts:
@@ -434,12 +479,19 @@ def report_markdown(res: dict) -> str:
             ts, hg = meth.get(f"ts_{n}"), meth.get(f"hgd_{n}")
             out.append(f"| {n} | {_f(ts and ts['success'])} | {_f(ts and ts['time_mean'], 3)} | "
                        f"{_f(hg and hg['success'])} | {_f(hg and hg['time_mean'], 3)} |")
+    if all("failures" in r for r in meth.values()):
+        keys = list(next(iter(meth.values()))["failures"])
+        out += ["", "| why not a success (count of demos) | " + " | ".join(meth) + " |", "|---" * (len(meth) + 1) + "|"]
+        out += [f"| {FAILURE_LABELS.get(k, k)} | " + " | ".join(str(meth[m]["failures"][k]) for m in meth) + " |"
+                for k in keys]
     cats = meta["categories"]
     out += ["", "| category | " + " | ".join(meth) + " |", "|---" * (len(meth) + 1) + "|"]
     for c in cats:
         out.append(f"| {c} | " + " | ".join(_f(meth[m]["per_category"].get(c)) for m in meth) + " |")
     out += ["", "success = simulated success AND task-compliant (both pads on the demonstrated part, approach "
-            "within 45 deg of the demonstrated wrist approach); time per object, jitted, after warm-up."]
+            "within 45 deg of the demonstrated wrist approach); authors' criterion = simulated success AND grasp "
+            "centre within 5 cm of P_region AND approach within 45 deg (the authors' evaluation, no part labels, "
+            "what the paper's numbers used); time per object, jitted, after warm-up."]
     return "\n".join(out) + "\n"
 
 

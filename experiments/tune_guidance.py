@@ -211,7 +211,7 @@ def main(argv=None) -> dict:
     if not args.no_demograsp and not res["reference"]:
         t0 = time.perf_counter()
         poses, times, extras, _ = bt.run_method(fns["demograsp"], cases, jax.random.PRNGKey(args.seed))
-        o, c, p, a, _ = bt.evaluate(cases, poses[None], args.sim)
+        o, c, p, a, *_ = bt.evaluate(cases, poses[None], args.sim)
         res["reference"].append(entry("demograsp", None, cases, o[0], c[0], p[0], a[0], times, extras,
                                       time.perf_counter() - t0))
         r = res["reference"][-1]
@@ -228,7 +228,7 @@ def main(argv=None) -> dict:
         kn = api.default_knobs(**st)  # traced float32 leaves: no recompile
         # same key for every setting: the sequence benchmark_tog gives its first method
         poses, times, extras, _ = bt.run_method(fns[args.method], cases, jax.random.PRNGKey(args.seed), kn=kn)
-        o, c, p, a, _ = bt.evaluate(cases, poses[None], args.sim)
+        o, c, p, a, *_ = bt.evaluate(cases, poses[None], args.sim)
         res["settings"].append(entry(name, st, cases, o[0], c[0], p[0], a[0], times, extras,
                                      time.perf_counter() - t0, args.method))
         done.add(name)

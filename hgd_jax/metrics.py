@@ -17,7 +17,12 @@ reaches the centre without touching anything touches no part.  The parallel jaw 
 the same after a half turn about its approach axis: the half turn swaps the two pads and
 keeps z, so neither (a) nor (b) changes (the verdict is symmetric by construction).
 
-Report the two parts separately and their product (:func:`summarize`).  Units: metres,
+Report the two parts separately and their product (:func:`summarize`).
+
+:func:`region_criterion` is the looser check of the authors' evaluation (FACTS.md): the
+grasp centre within 5 cm of P_region and the approach within 45 deg, no part labels.
+Benchmarks report it next to the part-label metric, so our numbers can be set beside the
+paper's (which used that criterion); it is not the task-oriented success of this module.  Units: metres,
 radians, object frame; poses (G, 4, 4) map gripper-frame points to object-frame points.
 """
 from __future__ import annotations
@@ -27,9 +32,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hgd_jax import gripper
 from hgd_jax.objects.geometry import ObjectSDF
 from hgd_jax.shapes import CompoundObject
 
+GRASP_CENTER_Z = float(gripper.GRASP_CENTER[2])  # m, the point between the pads
 PAD_OPEN_X = 0.04  # m, inner pad face when open (per finger)
 PAD_HALF_Y = 0.00875  # m
 PAD_Z = (0.0954, 0.1119)  # m, pad extent along the approach axis
@@ -37,11 +44,13 @@ PAD_Z = (0.0954, 0.1119)  # m, pad extent along the approach axis
 
 @dataclasses.dataclass(frozen=True)
 class MetricConfig:
-    """max_angle: approach tolerance [rad] (45 deg, the authors' threshold); contact_tol:
+    """max_angle: approach tolerance [rad] (45 deg, the authors' threshold); max_distance:
+    grasp centre to P_region for :func:`region_criterion` [m] (5 cm, the authors'); contact_tol:
     a pad touches a primitive when its signed distance falls below this [m]; sweep_step:
     closing resolution [m]; pad_grid: (ny, nz) points over each pad face."""
 
     max_angle: float = float(np.pi / 4)
+    max_distance: float = 0.05
     contact_tol: float = 0.001
     sweep_step: float = 0.001
     pad_grid: tuple[int, int] = (3, 5)
@@ -113,6 +122,17 @@ def task_compliance(obj: CompoundObject, poses, part: str, demo_rot, config: Met
     ang = approach_angle(poses, demo_rot)
     ok = ang <= cfg.max_angle
     return Compliance(pads, on, ang, ok, on & ok)
+
+
+def region_criterion(poses, point, demo_rot, config: MetricConfig | None = None) -> np.ndarray:
+    """The authors' compliance check (G,) bool for grasps (G, 4, 4): grasp centre (between
+    the pads, 0.1034 m along +z) within ``max_distance`` of `point` (3,) P_region and the
+    approach within ``max_angle`` of `demo_rot`'s (D_direct (3, 3)).  No part labels."""
+    cfg = MetricConfig() if config is None else config
+    poses = np.asarray(poses, float).reshape(-1, 4, 4)
+    centre = poses[:, :3, 3] + poses[:, :3, 2] * GRASP_CENTER_Z
+    dist = np.linalg.norm(centre - np.asarray(point, float), axis=-1)
+    return (dist <= cfg.max_distance) & (approach_angle(poses, demo_rot) <= cfg.max_angle)
 
 
 def task_success(sim_success, compliant) -> np.ndarray:

@@ -15,7 +15,22 @@ def test_benchmark_small_runs_and_writes_every_method(tmp_path):
         assert r["n"] == 1 and 0.0 <= r["success"] <= min(r["sim"], r["compliant"]) <= 100.0
         assert r["time_mean"] > 0 and set(r["per_category"]) == {"knife"}
         assert sum(r["outcomes"].values()) == 1
+        assert 0.0 <= r["success_authors"] <= r["sim"] and sum(r["failures"].values()) == 1
+        assert (r["failures"]["success"] == 1) == (r["success"] == 100.0)
+        case = r["cases"][0]
+        assert len(case["pose"]) == 12 and len(case["pad_parts"]) == 2 and isinstance(case["region_ok"], bool)
     md = rep.read_text()
-    assert "| method |" in md and "| samples |" in md and "| category |" in md
+    assert "| method |" in md and "| samples |" in md and "| category |" in md and "| why not a success" in md
     assert (tmp_path / "tog_success_vs_time.png").stat().st_size > 1000
     assert (tmp_path / "tog_per_category.png").stat().st_size > 1000
+
+
+def test_failure_breakdown_gives_each_demo_one_reason():
+    held = [1, 1, 1, 0, 0, 1, 0]
+    pads = [1, 0, 1, 1, 0, 1, 1]
+    appr = [1, 1, 0, 1, 1, 1, 1]
+    demo_on_part = [1, 1, 1, 1, 1, 1, 0]
+    f = benchmark_tog.failure_breakdown(held, pads, appr, demo_on_part)
+    assert f == {"success": 2, "demo_region_off_part": 1, "held_pads_off_part": 1, "held_approach_off": 1,
+                 "not_held_compliant": 1, "not_held_not_compliant": 1}
+    assert sum(f.values()) == len(held)

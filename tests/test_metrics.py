@@ -98,3 +98,27 @@ def test_summarize_reports_both_parts_and_product():
     assert s["per_group"]["a"]["success"] == 50.0 and s["per_group"]["b"]["success"] == pytest.approx(100 / 3)
     with pytest.raises(ValueError):
         metrics.summarize(sim, comp[:3])
+
+
+@pytest.mark.parametrize("shift, angle, ok", [(0.0, 0.0, True), (0.045, 0.0, True), (0.06, 0.0, False),
+                                              (0.0, np.deg2rad(40), True), (0.0, np.deg2rad(50), False)])
+def test_region_criterion_is_5cm_and_45deg_without_part_labels(knife, shift, angle, ok):
+    _, hc, _ = knife
+    target = hc + np.array([0.0, 0.0, 0.01])
+    g = _pose(_rot_y(angle) @ TOP, target + np.array([shift, 0.0, 0.0]))
+    assert metrics.region_criterion(g[None], target, TOP).tolist() == [ok]
+    flipped = g.copy()
+    flipped[:3, :3] = g[:3, :3] @ gripper.HALF_TURN_Z  # the gripper's half turn changes nothing
+    assert metrics.region_criterion(flipped[None], target, TOP).tolist() == [ok]
+
+
+def test_region_criterion_passes_a_grasp_the_part_metric_rejects(knife):
+    """A grasp on the blade 4 cm from the target: close enough for the authors'
+    criterion, off the handle for the task-compliance metric."""
+    obj, hc, size = knife
+    b = object_bounds(obj)
+    blade_pt = np.array([0.6 * b[1, 0], 0.0, b[1, 2] - 0.008])
+    target = blade_pt + np.array([-0.04, 0.0, 0.0])
+    g = _pose(TOP, blade_pt)[None]
+    assert metrics.region_criterion(g, target, TOP)[0]
+    assert not metrics.task_compliance(obj, g, "handle", TOP).compliant[0]
