@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Bounded GPU call for what the first calls left out: simulator throughput, the per-step
-# profile (plain and with command buffers), end-to-end latency with command buffers, the
-# sampler ablation with carried checkpoints, then the 32 objects x 100 grasps latency row.
-#   carry: ["wheels"]; env: END_S (default 450), CK (checkpoint folder; default: the shipped ones)
+# Bounded GPU call for what the first calls left out, most wanted first: simulator
+# throughput, the sampler ablation with the shipped (or CK) checkpoints on MJX, the
+# 32 objects x 100 grasps latency row, the per-step profile, then end-to-end latency plain
+# and with command buffers (same call, so the ratio is on one card).
+#   carry: ["wheels"]; env: END_S (default 450), EVAL_S (default 150), CK (checkpoint folder; default: the shipped ones)
 set -u
 T0=$(date +%s)
 . benchmarks/gpu_env.sh
@@ -11,6 +12,11 @@ CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 left() { echo $(( ${END_S:-450} - ($(date +%s) - T0) )); }
 gpu_info
 stage_sim
+EV=${EVAL_S:-150}; [ $EV -gt $(( $(left) - 10 )) ] && EV=$(( $(left) - 10 ))
+[ $EV -gt 30 ] && stage_eval ${CK:-shipped} $EV
+el latency-objects
+[ $(left) -gt 40 ] && timeout 60 python -m benchmarks.latency --model paper --backbone dit --grasps "" --objects 32x100 \
+  --out $R/latency-dit-objects.json > $R/latency-objects.log 2>&1; tail -3 $R/latency-objects.log | cut -c1-200; pack
 el profile
 [ $(left) -gt 70 ] && timeout 70 python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_f32.json > $R/prof.log 2>&1
 grep -E "^\||device|Error" $R/prof.log | head -12; pack
@@ -18,10 +24,6 @@ el latency-plain  # same-call baseline for the command-buffer ratio (the card ma
 [ $(left) -gt 100 ] && timeout 45 python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
   --out $R/latency-dit-plain.json > $R/latency-plain.log 2>&1; tail -4 $R/latency-plain.log | cut -c1-200
 el latency-cmdbuf
-[ $(left) -gt 60 ] && timeout 60 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
+[ $(left) -gt 55 ] && timeout 55 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
   --out $R/latency-dit-cmdbuf.json > $R/latency-cmdbuf.log 2>&1; tail -5 $R/latency-cmdbuf.log | cut -c1-200; pack
-[ $(left) -gt 40 ] && stage_eval ${CK:-shipped} $(( $(left) - 45 ))
-el latency-objects
-[ $(left) -gt 20 ] && timeout $(left) python -m benchmarks.latency --model paper --backbone dit --grasps "" --objects 32x100 \
-  --out $R/latency-dit-objects.json > $R/latency-objects.log 2>&1; tail -3 $R/latency-objects.log | cut -c1-200; pack
 el done
