@@ -403,6 +403,7 @@ def run_benchmark(args) -> dict:
                                           f"{per_cat}_{args.demo_seed}")
     cases, t_demos = load_cases(demo_dir, "test", per_cat, args.demo_seed, cats, tasks, hand_model,
                                 args.num_points, args.seed, args.max_demos, progress=not args.quiet)
+    demo_meta = demo_set_meta(demo_dir)  # now: the set read, whatever happens to the folder later
     params, cfg, src = load_model(args.params, "dit", small, args.seed)
     need_mlp = any(parse_method(m)[0] == "mlp" for m in methods)
     params_mlp, cfg_mlp, src_mlp = load_model(args.params_mlp, "mlp", small, args.seed + 1) if need_mlp else \
@@ -424,7 +425,7 @@ def run_benchmark(args) -> dict:
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
                     "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
                     "num_points": args.num_points,
-                    "demo_set": demo_set_meta(demo_dir),
+                    "demo_set": demo_meta,
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
                     "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed,
                     "seconds": {"demos": t_demos, "sim": t_sim}},

@@ -115,3 +115,25 @@ def test_demo_set_round_trip_through_the_oakink_reader(tmp_path, demos, hand):
 def test_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         CFG.steps = 3
+
+
+def test_load_or_write_never_narrows_or_overwrites_a_set(tmp_path, hand):
+    """A run asking for a subset reads it from the bigger set (the manifest stays whole); one
+    asking for more extends the set; a set made with another config is refused, not rewritten."""
+    from hgd_jax.demos import load_or_write
+    from hgd_jax.demos.dataset import read_manifest
+    m = write_demo_set(tmp_path, "test", 1, 0, ["knife"], ["use", "handover"], model=hand, config=CFG,
+                       progress=False)
+    sub = load_or_write(tmp_path, "test", 1, 0, ["knife"], ["handover"], model=hand, config=CFG, progress=False)
+    assert [(r.spec.category, r.spec.task) for r in sub] == [("knife", "handover")]
+    assert read_manifest(tmp_path)["digest"] == m["digest"]  # untouched
+    more = load_or_write(tmp_path, "test", 1, 0, ["knife", "mug"], ["use"], model=hand, config=CFG, progress=False)
+    assert [(r.spec.category, r.spec.task) for r in more] == [("knife", "use"), ("mug", "use")]
+    grown = read_manifest(tmp_path)
+    assert grown["num_demos"] == 4 and set(grown["categories"]) == {"knife", "mug"}  # union, knife reused
+    knife_use = [e for e in grown["entries"] if e["category"] == "knife" and e["task"] == "use"][0]
+    assert knife_use["sha256"] == [e for e in m["entries"] if e["task"] == "use"][0]["sha256"]
+    with pytest.raises(ValueError, match="other settings"):
+        load_or_write(tmp_path, "test", 1, 0, ["knife"], ["use"], model=hand,
+                      config=dataclasses.replace(CFG, steps=81), progress=False)
+    assert read_manifest(tmp_path)["digest"] == grown["digest"]

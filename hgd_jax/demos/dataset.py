@@ -167,20 +167,38 @@ def read_demo_set(root, verify: bool = True) -> list[DemoRecord]:
 
 def load_or_write(root, split: str = "test", per_category: int = 1, seed: int = 0, categories=None, tasks=None,
                   **kwargs) -> list[DemoRecord]:
-    """Read the set at `root` when it has exactly these settings, else (re)write it first."""
+    """The demonstrations of these settings from the set at `root`, generating what is missing.
+
+    Never narrows or overwrites a set: when `root` already holds a set of the same split,
+    seed, generator and config, the records asked for are read from it (a subset of
+    categories, tasks or objects per category is just filtered) or, if some are missing,
+    the set is first extended to the union (existing files are reused).  A set written with
+    other settings raises ValueError (use another directory).  Order: :func:`demo_specs`.
+    """
     cats = all_categories() if categories is None else tuple(categories)
     tasks = TASKS if tasks is None else tuple(tasks)
+    cfg = kwargs.get("config") or DemoConfig()
+    want = demo_specs(split, per_category, seed, cats, tasks)
     try:
         m = read_manifest(root)
-        want = (split, int(per_category), int(seed), list(cats), list(tasks), GENERATOR_VERSION)
-        have = (m["split"], m["per_category"], m["seed"], m["categories"], m["tasks"], m["generator_version"])
-        cfg = kwargs.get("config") or DemoConfig()
-        if want == have and m["config"] == json.loads(json.dumps(dataclasses.asdict(cfg))):
-            return read_demo_set(root)
-    except (FileNotFoundError, ValueError, KeyError):
-        pass
-    write_demo_set(root, split, per_category, seed, cats, tasks, **kwargs)
-    return read_demo_set(root)
+    except FileNotFoundError:
+        m = None
+    if m is not None:
+        fixed_want = (split, int(seed), GENERATOR_VERSION, json.loads(json.dumps(dataclasses.asdict(cfg))))
+        fixed_have = (m.get("split"), m.get("seed"), m.get("generator_version"), m.get("config"))
+        if fixed_want != fixed_have:
+            raise ValueError(f"the demo set at {root} was written with other settings (split, seed, generator "
+                             f"version, config: {fixed_have[:3]} ...; asked for {fixed_want[:3]} ...): pass another "
+                             "directory rather than overwrite it")
+        have = {e["path"].rsplit("/", 1)[0] for e in m["entries"]}
+        if any(s.relpath not in have for s in want):
+            cats = tuple(dict.fromkeys(list(m["categories"]) + list(cats)))
+            tasks = tuple(dict.fromkeys(list(m["tasks"]) + list(tasks)))
+            write_demo_set(root, split, max(int(per_category), int(m["per_category"])), seed, cats, tasks, **kwargs)
+    else:
+        write_demo_set(root, split, per_category, seed, cats, tasks, **kwargs)
+    by_path = {r.spec.relpath: r for r in read_demo_set(root)}
+    return [by_path[s.relpath] for s in want]
 
 
 def main(argv=None) -> None:
