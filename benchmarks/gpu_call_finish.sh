@@ -3,7 +3,7 @@
 # throughput, the sampler ablation with the shipped (or CK) checkpoints on MJX, the
 # 32 objects x 100 grasps latency row, the per-step profile, then end-to-end latency plain
 # and with command buffers (same call, so the ratio is on one card).
-#   carry: ["wheels"]; env: END_S (default 450), EVAL_S (default 150), CK (checkpoint folder; default: the shipped ones)
+#   carry: ["wheels"]; env: END_S (default 450), EVAL_S (default 240), SIM_S (default 140), CK (checkpoint folder; default: the shipped ones)
 set -u
 T0=$(date +%s)
 . benchmarks/gpu_env.sh
@@ -12,7 +12,7 @@ CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 left() { echo $(( ${END_S:-450} - ($(date +%s) - T0) )); }
 gpu_info
 stage_sim
-EV=${EVAL_S:-150}; [ $EV -gt $(( $(left) - 10 )) ] && EV=$(( $(left) - 10 ))
+EV=${EVAL_S:-240}; [ $EV -gt $(( $(left) - 10 )) ] && EV=$(( $(left) - 10 ))
 [ $EV -gt 30 ] && stage_eval ${CK:-shipped} $EV
 el latency-objects
 [ $(left) -gt 40 ] && timeout 60 python -m benchmarks.latency --model paper --backbone dit --grasps "" --objects 32x100 \

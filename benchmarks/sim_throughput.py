@@ -38,7 +38,9 @@ def _grid(s: str) -> tuple[int, int]:
     return int(o), int(g)
 
 
-def throughput(args, cfg) -> dict:
+def throughput(args, cfg, sink=lambda part: None) -> dict:
+    """Trials/s per batch size, then the OBJECTSxGRASPS grid's wall time.  `sink` gets the
+    partial result after each row, so a run cut short still leaves its finished rows."""
     n_obj, n_grasp = _grid(args.grid)
     objs = scenes.demo_objects(n_obj, seed=1, kind=args.objects)
     t0 = time.perf_counter()
@@ -47,6 +49,7 @@ def throughput(args, cfg) -> dict:
     pool = np.concatenate([scenes.sample_grasps(o, n_grasp, seed=i) for i, o in enumerate(objs)])
     pool_idx = np.repeat(np.arange(n_obj), n_grasp)
     rows = []
+    part = dict(objects=args.objects, n_objects=n_obj, build_s=build_s, rows=rows)
     for b in args.batch_sizes:
         sel = np.arange(b * args.repeats) % len(pool)
         t0 = time.perf_counter()
@@ -59,6 +62,7 @@ def throughput(args, cfg) -> dict:
                          outcomes=np.bincount(res.outcome, minlength=5).tolist()))
         print(f"  batch {b:6d}: {len(sel) / dt:10.1f} trials/s  ({len(sel)} grasps in {dt:.2f} s, "
               f"compile {compile_s:.1f} s)", flush=True)
+        sink(part)
     best = max(rows, key=lambda r: r["trials_per_s"])["batch"]
     t0 = time.perf_counter()
     res = checker.check(pool_idx, pool, chunk_size=best)
@@ -120,7 +124,7 @@ def main(argv=None):
                   config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__})
     save = lambda: atomic.atomic_write_text(out, json.dumps(report, indent=1))  # after each part
     if not args.skip_throughput:
-        report["throughput"] = throughput(args, cfg)
+        report["throughput"] = throughput(args, cfg, lambda part: (report.__setitem__("throughput", part), save()))
         save()
     if args.agree_grasps > 0:
         report["agreement"] = agreement(args, cfg)
