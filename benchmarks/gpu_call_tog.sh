@@ -12,7 +12,7 @@ CK=${CK:-shipped}  # or a folder with dit_params.npz and mlp_params.npz (carry i
 [ -n "${SIM:-}" ] && stage_sim
 [ -n "${EVAL_S:-}" ] && stage_eval $CK $EVAL_S
 el tog
-timeout ${TOG_S:-420} python -m experiments.benchmark_tog $(ckpt_args $CK) \
+timeout ${TOG_S:-420} $JAX_CACHE python -m experiments.benchmark_tog $(ckpt_args $CK) \
   --objects-per-category 1 --demos data_cache/demos_test_1 ${TOG_ARGS:-} --quiet \
   --out $R/benchmark_tog.json --report $R/benchmark_tog.md --plots $R/plots > $R/tog.log 2>&1; tail -25 $R/tog.log | cut -c1-300
 pack

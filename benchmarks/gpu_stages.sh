@@ -21,9 +21,13 @@ stage_sim() {
 ckpt_args() {  # $1: "shipped" (load_pretrained's) or a folder with dit_params.npz and mlp_params.npz
   if [ "$1" != shipped ]; then echo "--params $1/dit_params.npz --params-mlp $1/mlp_params.npz"; fi
 }
+# The MJX checker's compile (tens of seconds for the 32 stacked test objects) is the same program in
+# the ablation and the task-oriented benchmark: a persistent cache lets the second process reuse it.
+# Only these stages use it, so the latency stages' compile times stay cold-compile times.
+JAX_CACHE="env JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2"
 stage_eval() {  # $1: checkpoints (see ckpt_args); $2: timeout (s)
   el eval
-  timeout $2 python -m experiments.eval_sampler $(ckpt_args $1) \
+  timeout $2 $JAX_CACHE python -m experiments.eval_sampler $(ckpt_args $1) \
     --objects-per-category 1 --grasps 32 --out $R/eval_sampler.json > $R/eval.log 2>&1; tail -6 $R/eval.log
   pack
 }
