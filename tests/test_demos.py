@@ -137,3 +137,7 @@ def test_load_or_write_never_narrows_or_overwrites_a_set(tmp_path, hand):
         load_or_write(tmp_path, "test", 1, 0, ["knife"], ["use"], model=hand,
                       config=dataclasses.replace(CFG, steps=81), progress=False)
     assert read_manifest(tmp_path)["digest"] == grown["digest"]
+    # no config given: the set's own (CFG, not the default DemoConfig) is used, nothing regenerated
+    again = load_or_write(tmp_path, "test", 1, 0, ["mug"], ["use"], model=hand, progress=False)
+    assert again[0].meta["sha256"] == more[1].meta["sha256"]
+    assert read_manifest(tmp_path)["digest"] == grown["digest"]

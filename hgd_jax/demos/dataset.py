@@ -173,16 +173,20 @@ def load_or_write(root, split: str = "test", per_category: int = 1, seed: int = 
     seed, generator and config, the records asked for are read from it (a subset of
     categories, tasks or objects per category is just filtered) or, if some are missing,
     the set is first extended to the union (existing files are reused).  A set written with
-    other settings raises ValueError (use another directory).  Order: :func:`demo_specs`.
+    other settings raises ValueError (use another directory).  Without ``config=``, an
+    existing set's own generator config (its manifest) is taken, so a set written with
+    other generator settings is read as it is.  Order: :func:`demo_specs`.
     """
     cats = all_categories() if categories is None else tuple(categories)
     tasks = TASKS if tasks is None else tuple(tasks)
-    cfg = kwargs.get("config") or DemoConfig()
-    want = demo_specs(split, per_category, seed, cats, tasks)
     try:
         m = read_manifest(root)
     except FileNotFoundError:
         m = None
+    if kwargs.get("config") is None and m is not None and isinstance(m.get("config"), dict):
+        kwargs["config"] = DemoConfig(**m["config"])
+    cfg = kwargs.get("config") or DemoConfig()
+    want = demo_specs(split, per_category, seed, cats, tasks)
     if m is not None:
         fixed_want = (split, int(seed), GENERATOR_VERSION, json.loads(json.dumps(dataclasses.asdict(cfg))))
         fixed_have = (m.get("split"), m.get("seed"), m.get("generator_version"), m.get("config"))
@@ -212,6 +216,8 @@ def main(argv=None) -> None:
     ap.add_argument("--categories", default=None, help="comma-separated (default all)")
     ap.add_argument("--tasks", default=None, help="comma-separated (default use,hold,liftup,handover)")
     ap.add_argument("--mano", default=None, help="MANO_RIGHT.pkl (default: built-in hand)")
+    ap.add_argument("--max-tries", type=int, default=None,
+                    help=f"candidates per demo (default {DemoConfig().max_tries}; 4 rebuilds the sets of sessions 1-4)")
     a = ap.parse_args(argv)
     model = None
     hand = "builtin"
@@ -219,7 +225,8 @@ def main(argv=None) -> None:
         model, hand = mano_lib.hand_model(a.mano), os.path.basename(a.mano)
     m = write_demo_set(a.out, a.split, a.per_category, a.seed,
                        None if a.categories is None else a.categories.split(","),
-                       None if a.tasks is None else a.tasks.split(","), model=model, hand_name=hand)
+                       None if a.tasks is None else a.tasks.split(","), model=model, hand_name=hand,
+                       config=DemoConfig() if a.max_tries is None else DemoConfig(max_tries=a.max_tries))
     on = np.mean([e["region_on_part"] for e in m["entries"]])
     print(f"{m['num_demos']} demos -> {a.out} (digest {m['digest'][:12]}; P_region on the part: {100 * on:.0f} %)")
 
