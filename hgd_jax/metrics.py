@@ -22,8 +22,10 @@ Report the two parts separately and their product (:func:`summarize`).
 :func:`region_criterion` is the looser check of the authors' evaluation (FACTS.md): the
 grasp centre within 5 cm of P_region and the approach within 45 deg, no part labels.
 Benchmarks report it next to the part-label metric, so our numbers can be set beside the
-paper's (which used that criterion); it is not the task-oriented success of this module.  Units: metres,
-radians, object frame; poses (G, 4, 4) map gripper-frame points to object-frame points.
+paper's (which used that criterion); it is not the task-oriented success of this module.
+
+Units: metres, radians, object frame; poses (G, 4, 4) map gripper-frame points to
+object-frame points.
 """
 from __future__ import annotations
 
@@ -36,7 +38,6 @@ from hgd_jax import gripper
 from hgd_jax.objects.geometry import ObjectSDF
 from hgd_jax.shapes import CompoundObject
 
-GRASP_CENTER_Z = float(gripper.GRASP_CENTER[2])  # m, the point between the pads
 PAD_OPEN_X = 0.04  # m, inner pad face when open (per finger)
 PAD_HALF_Y = 0.00875  # m
 PAD_Z = (0.0954, 0.1119)  # m, pad extent along the approach axis
@@ -130,7 +131,7 @@ def region_criterion(poses, point, demo_rot, config: MetricConfig | None = None)
     approach within ``max_angle`` of `demo_rot`'s (D_direct (3, 3)).  No part labels."""
     cfg = MetricConfig() if config is None else config
     poses = np.asarray(poses, float).reshape(-1, 4, 4)
-    centre = poses[:, :3, 3] + poses[:, :3, 2] * GRASP_CENTER_Z
+    centre = np.asarray(gripper.grasp_center(poses), float)  # (G, 3)
     dist = np.linalg.norm(centre - np.asarray(point, float), axis=-1)
     return (dist <= cfg.max_distance) & (approach_angle(poses, demo_rot) <= cfg.max_angle)
 
