@@ -3,7 +3,7 @@
 # throughput, the sampler ablation with the shipped (or CK) checkpoints on MJX, the
 # 32 objects x 100 grasps latency row, the per-step profile, then end-to-end latency plain
 # and with command buffers (same call, so the ratio is on one card).
-#   carry: ["wheels"]; env: END_S (default 450), EVAL_S (default 240), SIM_S (default 140), CK (checkpoint folder; default: the shipped ones)
+#   carry: ["wheels"]; env: END_S (default 450), EVAL_S (default 240), SIM_S (default 200), CK (checkpoint folder; default: the shipped ones)
 set -u
 T0=$(date +%s)
 . benchmarks/gpu_env.sh

@@ -124,7 +124,10 @@ def main(argv=None):
                   config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__})
     save = lambda: atomic.atomic_write_text(out, json.dumps(report, indent=1))  # after each part
     if not args.skip_throughput:
-        report["throughput"] = throughput(args, cfg, lambda part: (report.__setitem__("throughput", part), save()))
+        def save_part(part):
+            report["throughput"] = part
+            save()
+        report["throughput"] = throughput(args, cfg, save_part)
         save()
     if args.agree_grasps > 0:
         report["agreement"] = agreement(args, cfg)
