@@ -365,20 +365,17 @@ def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extr
     from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
     cats_of = [c.record.spec.category for c in cases]
     s = metrics.summarize(outcome == SUCCESS, comp, cats_of)
-    region_ok = np.zeros_like(comp) if region_ok is None else np.asarray(region_ok, bool)
     on_part = [bool(c.record.meta.get("region_on_part", True)) for c in cases]
-    per_case = [{} for _ in cases]
-    for ci in range(len(cases)):
-        per_case[ci]["region_ok"] = bool(region_ok[ci])
-        per_case[ci]["demo_region_on_part"] = on_part[ci]
-        if pad_parts is not None:
-            per_case[ci]["pad_parts"] = [str(x) for x in pad_parts[ci]]
-        if poses is not None:
-            per_case[ci]["pose"] = [round(float(x), 6) for x in np.asarray(poses[ci])[:3].ravel()]
+    per_case = [{"demo_region_on_part": on_part[ci],
+                 **({} if region_ok is None else {"region_ok": bool(region_ok[ci])}),
+                 **({} if pad_parts is None else {"pad_parts": [str(x) for x in pad_parts[ci]]}),
+                 **({} if poses is None else {"pose": [round(float(x), 6) for x in np.asarray(poses[ci])[:3].ravel()]})}
+                for ci in range(len(cases))]
+    authors = None if region_ok is None else np.asarray(region_ok, bool)
     return {
         "label": label(m), **{k: s[k] for k in ("n", "sim", "compliant", "success")},
-        "success_authors": 100.0 * float(((outcome == SUCCESS) & region_ok).mean()),
-        "region_ok": 100.0 * float(region_ok.mean()),
+        "success_authors": None if authors is None else 100.0 * float(((outcome == SUCCESS) & authors).mean()),
+        "region_ok": None if authors is None else 100.0 * float(authors.mean()),
         "failures": failure_breakdown(outcome == SUCCESS, pads_ok, appr_ok, on_part),
         "pads_on_part": 100.0 * float(pads_ok.mean()), "approach_ok": 100.0 * float(appr_ok.mean()),
         "time_mean": float(times.mean()), "time_median": float(np.median(times)),
