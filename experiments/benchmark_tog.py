@@ -53,6 +53,7 @@ ALL_METHODS = ("hgd_1", "hgd_100", "hgd_hand_1", "hgd_hand_100", "hgdc_1", "hgdc
 SMALL_METHODS = ("hgd_1", "hgd_8", "hgd_hand_1", "hgdc_1", "ts_8", "ts_16", "demograsp", "rta_sv", "rta_mv", "mlp_1")
 SMALL_CATEGORIES = ("knife", "mug", "bottle")
 DEFAULT_COLLISION_GAMMA = 30.0  # 1/m, hgdc_*: picked on the val split (experiments/results/tune_collision_cpu.md)
+DEFAULT_PAD_WEIGHT = 0.03  # hgdp_*: weight of L_pads, best on the val split (+1.6 points, noise: tune_pads_cpu.md)
 PAPER = {  # the paper's Table I/II (success %, time s; RTX 3090)
     "demograsp": (27.85, None), "rta_sv": (59.06, None), "rta_mv": (71.47, 1.019),
     "ts_100": (71.18, 0.671), "ts_200": (75.35, 1.352), "ts_500": (78.12, 3.428), "ts_1000": (77.68, 6.793),
@@ -61,6 +62,7 @@ LABELS = {"demograsp": "DemoGrasp", "rta_sv": "Two-stage antipodal, 1 view (RTAG
           "rta_mv": "Two-stage antipodal, 4 views (RTAGrasp-MV stand-in)", "mlp_1": "HGDiffuser w/o DiT (MLP), 1"}
 
 
+SAMPLER_FAMILIES = ("hgd", "hgd_hand", "hgdc", "hgdp", "ts", "mlp")  # methods run by hgd_jax.api
 FAILURE_LABELS = {"success": "success", "demo_region_off_part": "demo's P_region off its part",
                   "held_pads_off_part": "held, a pad off the part", "held_approach_off": "held, approach > 45 deg",
                   "not_held_compliant": "compliant, not held", "not_held_not_compliant": "neither"}
@@ -72,18 +74,20 @@ def label(m: str) -> str:
     kind, n = m.rsplit("_", 1)
     return {"hgd": f"HGDiffuser, {n} sample(s)", "hgd_hand": f"HGDiffuser hand init, {n} sample(s)",
             "hgdc": f"HGDiffuser + collision term, {n} sample(s)",
+            "hgdp": f"HGDiffuser + pad-contact term, {n} sample(s)",
             "ts": f"Ours-TS, {n} samples + filter"}[kind]
 
 
 def parse_method(m: str):
-    """-> (family, n): family in hgd, hgd_hand, hgdc, ts, mlp, demograsp, rta_sv, rta_mv.
+    """-> (family, n): family in hgd, hgd_hand, hgdc, hgdp, ts, mlp, demograsp, rta_sv, rta_mv.
 
     hgdc: HGDiffuser whose guidance adds gamma * L_collision (not in the paper; see
-    hgd_jax.guidance.penetration), gamma = --collision-gamma."""
+    hgd_jax.guidance.penetration), gamma = --collision-gamma.  hgdp: adds pad_weight * L_pads
+    (not in the paper; hgd_jax.guidance.pads_off_contacts), pad_weight = --pad-weight."""
     if m in ("demograsp", "rta_sv", "rta_mv"):
         return m, 1
     head, _, n = m.rpartition("_")
-    if head not in ("hgd", "hgd_hand", "hgdc", "ts", "mlp") or not n.isdigit() or int(n) < 1:
+    if head not in SAMPLER_FAMILIES or not n.isdigit() or int(n) < 1:
         raise ValueError(f"unknown method {m!r}; e.g. {', '.join(ALL_METHODS)}")
     return head, int(n)
 
@@ -197,19 +201,20 @@ def make_cases(records, num_points: int, seed: int, hand_model):
 
 
 def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
-                  collision_gamma: float = DEFAULT_COLLISION_GAMMA):
+                  collision_gamma: float = DEFAULT_COLLISION_GAMMA, pad_weight: float = DEFAULT_PAD_WEIGHT):
     """method id -> fn(case, key) -> (pose (4, 4) numpy, extra dict); all jitted once."""
     fns = {}
-    knobs_c = knobs._replace(guidance=knobs.guidance._replace(gamma=jnp.float32(collision_gamma)))
+    family_knobs = {"hgdc": knobs._replace(guidance=knobs.guidance._replace(gamma=jnp.float32(collision_gamma))),
+                    "hgdp": knobs._replace(guidance=knobs.guidance._replace(pad_weight=jnp.float32(pad_weight)))}
     for m in methods:
         fam, n = parse_method(m)
-        if fam in ("hgd", "hgd_hand", "hgdc", "ts", "mlp"):
+        if fam in SAMPLER_FAMILIES:
             p, c = (params_mlp, cfg_mlp) if fam == "mlp" else (params, cfg)
             sc = api.SampleConfig(model=c, sampler=sampler_cfg, init="hand" if fam == "hgd_hand" else "prior",
-                                  guided=fam != "ts", select="best", collision=fam == "hgdc")
+                                  guided=fam != "ts", select="best", collision=fam == "hgdc", pads=fam == "hgdp")
             f = jax.jit(api.make_sample_fn(sc, n, 1))
 
-            def run(case, key, kn=None, f=f, p=p, base=knobs_c if fam == "hgdc" else knobs):
+            def run(case, key, kn=None, f=f, p=p, base=family_knobs.get(fam, knobs)):
                 # kn: Knobs override (traced, no recompile)
                 r = f(p, jnp.asarray(case.cloud, jnp.float32), case.record.params_j, key,
                       base if kn is None else kn, hand_model)
@@ -408,7 +413,7 @@ def run_benchmark(args) -> dict:
     sampler_cfg = sampler_config(args.sampler)
     knobs = knobs_from_args(args)
     fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
-                        args.collision_gamma)
+                        args.collision_gamma, args.pad_weight)
     key = jax.random.PRNGKey(args.seed)
     poses = np.zeros((len(methods), len(cases), 4, 4))
     times = np.zeros((len(methods), len(cases)))
@@ -557,6 +562,8 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of L_region [1/m] (default: hgd_jax.guidance.default_knobs, 10)")
     ap.add_argument("--collision-gamma", type=float, default=DEFAULT_COLLISION_GAMMA,
                     help="gamma [1/m] of the hgdc_* methods' collision term (chosen on the validation split)")
+    ap.add_argument("--pad-weight", type=float, default=DEFAULT_PAD_WEIGHT,
+                    help="weight of the hgdp_* methods' pad-contact term (hgd_jax.guidance.pads_off_contacts)")
     ap.add_argument("--num-points", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmark_tog.json")

@@ -43,10 +43,11 @@ def _library_defaults() -> dict:
                                                       ("beta", kn.guidance.beta),
                                                       ("step_size", kn.sampler.step_size),
                                                       ("noise_scale", kn.sampler.noise_scale),
-                                                      ("gamma", kn.guidance.gamma))}
+                                                      ("gamma", kn.guidance.gamma),
+                                                      ("pad_weight", kn.guidance.pad_weight))}
 
 
-DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0}
+DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0, "pad_weight": 0}
 SPLIT = "val"
 
 
@@ -56,13 +57,14 @@ def _floats(s: str) -> list[float]:
 
 def setting_key(st: dict) -> str:
     return (f"a={st['guidance_scale']:g} b={st['beta']:g} step={st['step_size']:g} noise={st['noise_scale']:g}"
-            f" g={st.get('gamma', 0.0):g}")
+            f" g={st.get('gamma', 0.0):g}" + (f" p={st['pad_weight']:g}" if st.get("pad_weight", 0.0) else ""))
 
 
 def grid(args) -> list[dict]:
-    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n, "gamma": g}
-            for a, b, s, n, g in itertools.product(_floats(args.alphas), _floats(args.betas), _floats(args.step_sizes),
-                                                   _floats(args.noise_scales), _floats(args.gammas))]
+    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n, "gamma": g, "pad_weight": w}
+            for a, b, s, n, g, w in itertools.product(_floats(args.alphas), _floats(args.betas), _floats(args.step_sizes),
+                                                      _floats(args.noise_scales), _floats(args.gammas),
+                                                      _floats(args.pad_weights))]
 
 
 def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float,
@@ -93,21 +95,21 @@ def report_markdown(res: dict) -> str:
            f"`{str(meta['demo_set'].get('digest', ''))[:12]}`; seed {meta['seed']} (same key sequence for every "
            f"setting); tau_region {meta['fixed']['tau_region']:g} m, tau_direct {meta['fixed']['tau_direct']:g} rad.",
            "",
-           "| alpha | beta | step | noise | gamma | success % | sim % | compliant % | collision % | slipped % | "
+           "| alpha | beta | step | noise | gamma | pad weight | success % | sim % | compliant % | collision % | slipped % | "
            "d success | median region dist (cm) | median angle (deg) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         k = r["knobs"]
         tag = (" (default)" if k == DEFAULT else "") + (" **best**" if best == r["name"] else "")
         d = "-" if dflt is None else f"{r['success'] - dflt['success']:+.1f}"
         out.append(f"| {k['guidance_scale']:g}{tag} | {k['beta']:g} | {k['step_size']:g} | {k['noise_scale']:g} | "
-                   f"{k.get('gamma', 0.0):g} | {r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
+                   f"{k.get('gamma', 0.0):g} | {k.get('pad_weight', 0.0):g} | {r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
                    f"{r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | {d} | "
                    f"{100 * r.get('median_region_distance', np.nan):.2f} | "
                    f"{np.rad2deg(r.get('median_angle', np.nan)):.1f} |")
     for r in res.get("reference", []):
-        out.append(f"| {r['name']} (reference) | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
+        out.append(f"| {r['name']} (reference) | - | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
                    f"{r['compliant']:.1f} | {r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | - | - | - |")
     out += ["", "success = simulated success AND task-compliant; collision / slipped: simulated outcome shares. "
@@ -139,7 +141,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--params", default=None, help="DiT checkpoint (default: the shipped one)")
     ap.add_argument("--sampler", choices=("paper", "small", "tiny"), default="paper")
     ap.add_argument("--method", default="hgd_1",
-                    help="hgd_N (N chains, lowest guidance loss kept), hgd_hand_N, or hgdc_N (+ collision term)")
+                    help="hgd_N (N chains, lowest guidance loss kept), hgd_hand_N, hgdc_N (+ collision term) "
+                         "or hgdp_N (+ pad-contact term)")
     ap.add_argument("--sim", choices=("mjx", "reference"), default="reference")
     ap.add_argument("--num-points", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
@@ -148,6 +151,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--step-sizes", default="1e-3")
     ap.add_argument("--noise-scales", default="0.5")
     ap.add_argument("--gammas", default="0", help="weights of the collision term [1/m] (0: the paper's guidance)")
+    ap.add_argument("--pad-weights", default="0", help="weights of the pad-contact term (hgdp_N; 0: the paper's guidance)")
     ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
     ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
     ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")
@@ -178,10 +182,12 @@ def main(argv=None) -> dict:
     sampler_cfg = bt.sampler_config(args.sampler)
     base = api.default_knobs()
     fam, _ = bt.parse_method(args.method)
-    if fam not in ("hgd", "hgd_hand", "hgdc"):
-        raise SystemExit(f"--method must be a guided DiT method (hgd_N, hgd_hand_N, hgdc_N), got {args.method!r}")
+    if fam not in ("hgd", "hgd_hand", "hgdc", "hgdp"):
+        raise SystemExit(f"--method must be a guided DiT method (hgd_N, hgd_hand_N, hgdc_N, hgdp_N), got {args.method!r}")
     if fam != "hgdc" and any(st["gamma"] != 0 for st in settings):
         raise SystemExit("--gammas acts only with the collision term: use --method hgdc_N")
+    if fam != "hgdp" and any(st["pad_weight"] != 0 for st in settings):
+        raise SystemExit("--pad-weights acts only with the pad-contact term: use --method hgdp_N")
     fns = bt.build_methods((args.method,) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
                            sampler_cfg, hand_model, base)
     cats = sorted({c.record.spec.category for c in cases})

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax import gripper, guidance, model as model_lib, sampler as sampler_lib, sampling, se3, validation
-from hgd_jax.hand.contacts import ContactParams, default_config as default_contact_params
+from hgd_jax.hand.contacts import ContactParams, contacts, default_config as default_contact_params
 from hgd_jax.hand import mano as mano_lib  # the module (hgd_jax.hand re-exports functions by other names)
 from hgd_jax.hand.targets import demo_to_target
 
@@ -67,6 +67,9 @@ class SampleConfig:
     collision: also guide by ``gamma * penetration`` (knob ``gamma``, :mod:`hgd_jax.guidance`;
       not in the paper; ~6x the CPU time per step at 100 grasps) and sort by it; off: the
       paper's guidance, and ``gamma`` is ignored.
+    pads: also guide by ``pad_weight * pads_off_contacts`` (knob ``pad_weight``; the fraction of cloud
+      points between the closing pads that the demonstrated hand does not touch; not in the
+      paper, no part labels) and sort by it; off: ``pad_weight`` is ignored.
     mano_path: MANO ``.pkl`` (or its folder); None = ``$HGD_MANO_PATH`` if set, else the
       built-in hand.  side: ``"right"`` | ``"left"`` (left needs a MANO file).
     select: ``"none"`` (sampling order) or ``"best"`` (sorted by constraint loss, lowest
@@ -79,6 +82,7 @@ class SampleConfig:
     init: str = "prior"
     guided: bool = True
     collision: bool = False
+    pads: bool = False
     mano_path: str | None = None
     side: str = "right"
     select: str = "none"
@@ -147,7 +151,8 @@ class SampleResult(NamedTuple):
     grasps (K, 4, 4): gripper -> object frame, metres.
     region_distance (K,): grasp centre to P_region [m]; angle (K,): symmetric geodesic angle
       to D_direct [rad]; loss (K,): beta * ReLU(d - tau_region) + ReLU(angle - tau_direct)
-      (+ gamma * penetration with ``config.collision``): the guidance loss.
+      (+ gamma * penetration with ``config.collision``, + pad_weight * pads_off_contacts with
+      ``config.pads``): the guidance loss.
     index (K,) int32: each grasp's chain index among the num_grasps samples.
     target: :class:`hgd_jax.guidance.GraspTarget` (point P_region (3,) m, rot D_direct (3, 3)).
     source int32: 0 = P_region from contacts, 1 = fallback (object point nearest the palm
@@ -190,18 +195,18 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
     init = "pose" if config.init == "hand" else "prior"
     grasp_fn = sampling.make_grasp_sampler(config.model, config.sampler, num_grasps, guided=config.guided,
                                            init=init, prior_trans_std=config.prior_trans_std,
-                                           collision=config.collision)
+                                           collision=config.collision, pads=config.pads)
 
     def fn(params, cloud, mano, key, knobs: Knobs, hand):
         out = mano_lib.forward(hand, mano)
         demo = demo_to_target(out, cloud, knobs.contact)
-        target = guidance.GraspTarget(demo.point, demo.rot)
+        touched = contacts(out, cloud, knobs.contact).mask.astype(cloud.dtype) if config.pads else None  # (N,)
+        target = guidance.GraspTarget(demo.point, demo.rot, touched)
         poses = grasp_fn(params, cloud, key, knobs.sampler, target, knobs.guidance, hand_pose(target))
         rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)
         pen = guidance.penetration(rot, trans, cloud, knobs.guidance.collision_margin)  # (B,) m
-        loss = guidance.constraint_loss(rot, trans, target, knobs.guidance)  # (B,)
-        if config.collision:
-            loss = loss + knobs.guidance.gamma * pen
+        loss = guidance.guidance_loss(rot, trans, target, cloud, knobs.guidance,
+                                      collision=config.collision, pads=config.pads)  # (B,)
         vals = guidance.constraint_values(poses, target)
         index = jnp.arange(num_grasps, dtype=jnp.int32)
         if config.select == "best" or num_keep is not None:

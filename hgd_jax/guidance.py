@@ -3,8 +3,9 @@
     L_region = ReLU(|c(H) - P_region| - tau_region)        c(H): grasp centre, metres
     L_direct = ReLU(d_sym(Rot(H), D_direct) - tau_direct)  d_sym: geodesic angle, rad
     L        = beta * L_region + L_direct                  (the paper's constraint loss)
-    L_guide  = L + gamma * L_collision                      (what the sampler follows)
+    L_guide  = L + gamma * L_collision + pad_weight * L_pads    (what the sampler follows)
     L_collision = max over cloud points x, open-hand boxes b of depth_b(x)   [m]
+    L_pads   = 1 - sum_x w(x) k(x) / sum_x w(x)              (fraction, 0..1)
 
 c(H) is the point between the finger pads, 0.1034 m along the approach axis (not the
 hand base).  Because the parallel jaw looks the same after a half turn about its
@@ -17,6 +18,15 @@ is not in the paper: the sampler adds it only when built with ``collision=True``
 (``SampleConfig(collision=True)``); otherwise, or with ``gamma = 0``, the guidance is the
 paper's exactly.  All knobs are traced (:class:`GuidanceKnobs`), so changing them never
 recompiles.  Defaults: see :func:`default_knobs`.
+
+L_pads (not in the paper either; ``SampleConfig(pads=True)``) asks the jaws to close on
+what the human touched: w(x) is a soft indicator (sigmoid edges, width ``pad_softness``)
+that cloud point x lies in the slab the finger pads sweep while closing (|x| < 0.04 m,
+|y| < 8.75 mm, z 95.4..111.9 mm, gripper frame) and k(x) in {0, 1} says whether the
+demonstration's hand touches x (:func:`hgd_jax.hand.contacts.contacts`, carried in
+``GraspTarget.contacts``).  It uses the demonstration only -- no part labels -- and is the
+differentiable stand-in for the benchmark's "both pads on the demonstrated part".  An
+empty slab (grasp in the air) gives 1 and no gradient; L_region then does the work.
 """
 from __future__ import annotations
 
@@ -24,6 +34,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hgd_jax import gripper, se3
 
@@ -33,6 +44,7 @@ class GraspTarget(NamedTuple):
 
     point: jax.Array  # (3,) P_region, metres
     rot: jax.Array  # (3, 3) D_direct, a gripper orientation
+    contacts: jax.Array | None = None  # (N,) 1 where the hand touches cloud point n; L_pads only
 
 
 class GuidanceKnobs(NamedTuple):
@@ -41,17 +53,22 @@ class GuidanceKnobs(NamedTuple):
     tau_direct: jax.Array  # rad
     gamma: jax.Array = 0.0  # weight of L_collision [1/m] (like beta); 0 = the paper
     collision_margin: jax.Array = 0.0  # m, grows the hand's boxes for L_collision
+    pad_weight: jax.Array = 0.0  # weight of L_pads (a fraction, like L_direct's radians); 0 = the paper
+    pad_softness: jax.Array = 0.003  # m, width of the pad slab's soft edges in L_pads
 
 
 def default_knobs(beta: float = 10.0, tau_region: float = 0.01, tau_direct: float = 0.35,
-                  gamma: float = 0.0, collision_margin: float = 0.0) -> GuidanceKnobs:
+                  gamma: float = 0.0, collision_margin: float = 0.0, pad_weight: float = 0.0,
+                  pad_softness: float = 0.003) -> GuidanceKnobs:
     """beta = 10 /m makes 1 cm of region error weigh like 0.1 rad (5.7 deg) of orientation.
 
     tau_region = 1 cm and tau_direct = 0.35 rad (20 deg) leave the learned score free to
     pick a stable grasp inside a small neighbourhood of the demonstration; the evaluation
-    thresholds of the authors' code are looser (5 cm, 45 deg).  gamma = 0: no collision term.
+    thresholds of the authors' code are looser (5 cm, 45 deg).  gamma = 0: no collision term;
+    pad_weight = 0: no pad term.
     """
-    return GuidanceKnobs(*(jnp.float32(v) for v in (beta, tau_region, tau_direct, gamma, collision_margin)))
+    return GuidanceKnobs(*(jnp.float32(v) for v in (beta, tau_region, tau_direct, gamma, collision_margin,
+                                                    pad_weight, pad_softness)))
 
 
 def symmetric_angle(rot: jax.Array, target: jax.Array) -> jax.Array:
@@ -88,11 +105,34 @@ def penetration(rot: jax.Array, trans: jax.Array, cloud: jax.Array, margin=0.0) 
     return jnp.max(depth, axis=(-2, -1))
 
 
+PAD_SLAB = np.array([[0.0, 0.0, 0.10365], [0.04, 0.00875, 0.00825]])  # (centre, half extents) m, gripper frame
+
+
+def pads_off_contacts(rot: jax.Array, trans: jax.Array, cloud: jax.Array, contacts: jax.Array,
+                      softness=0.003) -> jax.Array:
+    """L_pads: the (soft) fraction of cloud points in the closing pads' slab that the hand
+    does not touch.  rot (..., 3, 3), trans (..., 3) m, cloud (N, 3) m, object frame;
+    contacts (N,) in [0, 1]; softness [m].  -> (...) in [0, 1]; 1 for an empty slab."""
+    local = jnp.einsum("...ji,...nj->...ni", rot, cloud - trans[..., None, :])  # (..., N, 3) R^T (x - t)
+    slab = jnp.asarray(PAD_SLAB, local.dtype)
+    inside = jax.nn.sigmoid((slab[1] - jnp.abs(local - slab[0])) / softness)  # (..., N, 3)
+    w = jnp.prod(inside, axis=-1)  # (..., N)
+    touched = jnp.sum(w * jnp.asarray(contacts, w.dtype), -1)  # (...)
+    return 1.0 - touched / (jnp.sum(w, -1) + 1e-3)
+
+
 def guidance_loss(rot: jax.Array, trans: jax.Array, target: GraspTarget, cloud: jax.Array,
-                  knobs: GuidanceKnobs) -> jax.Array:
-    """L_guide = constraint_loss + gamma * penetration: what the guided sampler descends. (...)"""
-    return constraint_loss(rot, trans, target, knobs) + knobs.gamma * penetration(
-        rot, trans, cloud, knobs.collision_margin)
+                  knobs: GuidanceKnobs, *, collision: bool = True, pads: bool = False) -> jax.Array:
+    """L_guide = constraint_loss (+ gamma * penetration) (+ pad_weight * pads_off_contacts):
+    what the guided sampler descends. (...)  collision / pads (static) switch the terms on."""
+    loss = constraint_loss(rot, trans, target, knobs)
+    if collision:
+        loss = loss + knobs.gamma * penetration(rot, trans, cloud, knobs.collision_margin)
+    if pads:
+        if target.contacts is None:
+            raise ValueError("pads=True needs target.contacts (N,): which cloud points the hand touches")
+        loss = loss + knobs.pad_weight * pads_off_contacts(rot, trans, cloud, target.contacts, knobs.pad_softness)
+    return loss
 
 
 def constraint_values(poses: jax.Array, target: GraspTarget) -> dict[str, jax.Array]:

@@ -17,13 +17,14 @@ from hgd_jax import diffusion, guidance, model as model_lib, se3, sampler as sam
 
 def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_lib.SamplerConfig,
                        num_grasps: int, *, guided: bool = True, init: str = "prior",
-                       prior_trans_std: float = 1.0, collision: bool = False):
+                       prior_trans_std: float = 1.0, collision: bool = False, pads: bool = False):
     """Build ``fn(params, cloud, key, knobs, target, gknobs, init_pose) -> poses (num_grasps, 4, 4)``.
 
     cloud (N, 3) metres; knobs: :class:`SamplerKnobs`; target: :class:`GraspTarget`
     (ignored when not guided); gknobs: :class:`GuidanceKnobs` (``gamma`` acts only with
     ``collision=True``: the guidance then also descends ``gamma * penetration``, not in the
-    paper and ~6x the CPU cost per step at 100 grasps); init_pose: (4, 4) metres,
+    paper and ~6x the CPU cost per step at 100 grasps; ``pad_weight`` likewise only with
+    ``pads=True``: ``pad_weight * pads_off_contacts``, which needs ``target.contacts``); init_pose: (4, 4) metres,
     used when ``init == "pose"`` (every chain starts there, as the authors' code starts at
     the hand-derived pose) and ignored for ``init == "prior"``.
     """
@@ -38,9 +39,7 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_li
         if guided:
             def loss(rot, trans_n):
                 trans = diffusion.from_network(trans_n, norm)
-                if collision:
-                    return guidance.guidance_loss(rot, trans, target, cloud, gknobs)
-                return guidance.constraint_loss(rot, trans, target, gknobs)
+                return guidance.guidance_loss(rot, trans, target, cloud, gknobs, collision=collision, pads=pads)
             score = sampler_lib.guided_score(score, loss, knobs.guidance_scale)
         key, k_init = jax.random.split(key)
         if init == "prior":

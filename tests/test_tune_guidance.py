@@ -24,9 +24,14 @@ def test_tune_grid_and_best():
     assert all(s["gamma"] == 0.0 for s in g)  # the paper's guidance unless --gammas asks
     g2 = tune_guidance.grid(tune_guidance.parser().parse_args(["--alphas", "5", "--betas", "3", "--gammas", "0,2"]))
     assert [s["gamma"] for s in g2] == [0.0, 2.0]
+    assert all(s["pad_weight"] == 0.0 for s in g2)
+    g3 = tune_guidance.grid(tune_guidance.parser().parse_args(["--alphas", "5", "--betas", "3", "--pad-weights", "0,0.1"]))
+    assert [s["pad_weight"] for s in g3] == [0.0, 0.1]
+    assert tune_guidance.setting_key(g3[0]) != tune_guidance.setting_key(g3[1])
     d = api.default_knobs()
     want = {"guidance_scale": d.sampler.guidance_scale, "beta": d.guidance.beta,
-            "step_size": d.sampler.step_size, "noise_scale": d.sampler.noise_scale, "gamma": d.guidance.gamma}
+            "step_size": d.sampler.step_size, "noise_scale": d.sampler.noise_scale, "gamma": d.guidance.gamma,
+            "pad_weight": d.guidance.pad_weight}
     assert set(want) == set(tune_guidance.DEFAULT)
     assert all(np.isclose(tune_guidance.DEFAULT[k], float(v)) for k, v in want.items())
     rows = [{"name": "a", "success": 40.0, "collision": 20.0, "knobs": dict(tune_guidance.DEFAULT)},
