@@ -14,6 +14,7 @@ gpu_info
 stage_sim
 EV=${EVAL_S:-240}; [ $EV -gt $(( $(left) - 10 )) ] && EV=$(( $(left) - 10 ))
 [ $EV -gt 30 ] && stage_eval ${CK:-shipped} $EV
+save_jax_cache  # the checker's compile, for benchmark_tog in the next call
 el latency-objects
 [ $(left) -gt 40 ] && timeout 60 python -m benchmarks.latency --model paper --backbone dit --grasps "" --objects 32x100 \
   --out $R/latency-dit-objects.json > $R/latency-objects.log 2>&1; tail -3 $R/latency-objects.log | cut -c1-200; pack

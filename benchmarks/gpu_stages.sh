@@ -24,7 +24,16 @@ ckpt_args() {  # $1: "shipped" (load_pretrained's) or a folder with dit_params.n
 # The MJX checker's compile (tens of seconds for the 32 stacked test objects) is the same program in
 # the ablation and the task-oriented benchmark: a persistent cache lets the second process reuse it.
 # Only these stages use it, so the latency stages' compile times stay cold-compile times.
+# A later call (a fresh machine) can reuse it too: save_jax_cache puts it under $OUT, and a carried
+# data_cache/jax_cache.tgz is unpacked first (a different card or JAX version simply misses).
 JAX_CACHE="env JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2"
+[ -f data_cache/jax_cache.tgz ] && tar xzf data_cache/jax_cache.tgz -C /tmp && echo "jax cache: $(ls /tmp/jax_cache | wc -l) entries carried"
+save_jax_cache() {
+  [ -d /tmp/jax_cache ] || return 0
+  tar czf /tmp/jax_cache.tgz -C /tmp jax_cache
+  [ $(stat -c %s /tmp/jax_cache.tgz) -lt 15000000 ] && cp /tmp/jax_cache.tgz "$OUT/jax_cache.tgz"
+  ls -la /tmp/jax_cache.tgz
+}
 stage_eval() {  # $1: checkpoints (see ckpt_args); $2: timeout (s)
   el eval
   timeout $2 $JAX_CACHE python -m experiments.eval_sampler $(ckpt_args $1) \
