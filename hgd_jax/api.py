@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax import gripper, guidance, model as model_lib, sampler as sampler_lib, sampling, se3, validation
-from hgd_jax.hand.contacts import ContactParams, contacts, default_config as default_contact_params
+from hgd_jax.hand.contacts import ContactParams, default_config as default_contact_params
 from hgd_jax.hand import mano as mano_lib  # the module (hgd_jax.hand re-exports functions by other names)
 from hgd_jax.hand.targets import demo_to_target
 
@@ -200,7 +200,7 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
     def fn(params, cloud, mano, key, knobs: Knobs, hand):
         out = mano_lib.forward(hand, mano)
         demo = demo_to_target(out, cloud, knobs.contact)
-        touched = contacts(out, cloud, knobs.contact).mask.astype(cloud.dtype) if config.pads else None  # (N,)
+        touched = demo.contact_mask.astype(cloud.dtype) if config.pads else None  # (N,)
         target = guidance.GraspTarget(demo.point, demo.rot, touched)
         poses = grasp_fn(params, cloud, key, knobs.sampler, target, knobs.guidance, hand_pose(target))
         rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)

@@ -68,6 +68,7 @@ def test_box_touching_palm_default_rule(flat):
     assert mask[is_face].all()
     assert np.all(cloud[mask, 1] >= PALM_Y + 0.001 - 0.021)  # within 20 mm along the palm normal
     assert int(t.source) == SOURCE_CONTACTS and int(t.num_contacts) == mask.sum()
+    np.testing.assert_array_equal(np.asarray(t.contact_mask), mask)
     np.testing.assert_allclose(np.asarray(t.point)[[0, 2]], [CX, CZ], atol=2e-3)
     np.testing.assert_allclose(t.point, cloud[mask].mean(0), atol=1e-6)
 

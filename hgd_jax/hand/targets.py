@@ -42,12 +42,13 @@ HAND_TO_GRIPPER = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]
 class GraspTarget(NamedTuple):
     """point (3,) P_region [m, object frame]; rot (3, 3) D_direct (gripper orientation in
     the object frame); source int32 (0 contacts, 1 fallback: point nearest the palm
-    centre); num_contacts int32."""
+    centre); num_contacts int32; contact_mask (N,) bool, the cloud points in contact."""
 
     point: jax.Array
     rot: jax.Array
     source: jax.Array
     num_contacts: jax.Array
+    contact_mask: jax.Array
 
 
 def hand_to_gripper_offset(palm_normal=(0.0, -1.0, 0.0), finger_axis=(-1.0, 0.0, 0.0)) -> jax.Array:
@@ -94,4 +95,4 @@ def demo_to_target(hand: HandOutput | ManoParams, cloud: jax.Array, params: Cont
     has = c.count > 0
     point = jnp.where(has, c.centre, fallback)  # (3,)
     source = jnp.where(has, SOURCE_CONTACTS, SOURCE_FALLBACK).astype(jnp.int32)
-    return GraspTarget(point, wrist_orientation(h), source, c.count)
+    return GraspTarget(point, wrist_orientation(h), source, c.count, c.mask)
