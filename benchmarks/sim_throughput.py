@@ -5,8 +5,10 @@
         --agree-grasps 300                                 # GPU
 
 Trials per second = grasps / wall time of ``checker.check`` (after a warm-up call that
-compiles that chunk size); the grid run times one call checking O objects x G grasps
-(random boxes - the primitive fast path - unless --objects mixed).  Agreement runs the
+compiles that chunk size); the grid run times checking O objects x G grasps twice (random
+boxes - the primitive fast path - unless --objects mixed): the first call, which compiles
+again when the last chunk is of a new size (``check`` pads only up to the grasp count), and
+a second, warm one (``seconds_warm``, and ``trials_per_s`` from it).  Agreement runs the
 same grasps (``scenes.sample_grasps``) on ``scenes.demo_objects('mixed')`` through MJX
 and ``reference_check`` (plain MuJoCo, CPU).  Writes JSON to --out.
 """
@@ -66,12 +68,16 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     best = max(rows, key=lambda r: r["trials_per_s"])["batch"]
     t0 = time.perf_counter()
     res = checker.check(pool_idx, pool, chunk_size=best)
-    grid_s = time.perf_counter() - t0
-    print(f"  grid {n_obj} objects x {n_grasp} grasps: {grid_s:.2f} s at chunk {best}", flush=True)
+    grid_s = time.perf_counter() - t0  # what a first call costs: a last chunk of a new size compiles
+    t0 = time.perf_counter()
+    checker.check(pool_idx, pool, chunk_size=best)
+    grid_warm_s = time.perf_counter() - t0
+    print(f"  grid {n_obj} objects x {n_grasp} grasps: {grid_s:.2f} s first call, {grid_warm_s:.2f} s again "
+          f"(chunk {best})", flush=True)
     return dict(objects=args.objects, n_objects=n_obj, layout=list(checker.layout.counts), build_s=build_s,
                 contacts_per_env=checker.n_contacts, rows=rows,
                 grid=dict(n_objects=n_obj, n_grasps=n_grasp, chunk=best, seconds=grid_s,
-                          trials_per_s=n_obj * n_grasp / grid_s,
+                          seconds_warm=grid_warm_s, trials_per_s=n_obj * n_grasp / grid_warm_s,
                           outcomes=np.bincount(res.outcome, minlength=5).tolist()))
 
 
@@ -138,7 +144,7 @@ def main(argv=None):
             print(f"| {r['batch']} | {r['trials_per_s']:.1f} | {r['grasps']} | {r['seconds']:.2f} |")
         g = report["throughput"]["grid"]
         print(f"| grid {g['n_objects']}x{g['n_grasps']} | {g['trials_per_s']:.1f} | {g['n_objects'] * g['n_grasps']} "
-              f"| {g['seconds']:.2f} |")
+              f"| {g['seconds_warm']:.2f} (first call {g['seconds']:.2f}) |")
     print(f"wrote {out}")
 
 
