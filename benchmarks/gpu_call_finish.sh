@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Bounded GPU call for what the first calls left out, most wanted first: simulator
-# throughput, the sampler ablation with the shipped (or CK) checkpoints on MJX, the
-# 32 objects x 100 grasps latency row, the per-step profile, then end-to-end latency plain
-# and with command buffers (same call, so the ratio is on one card).
+# Bounded GPU call for what the first calls left out, most wanted first: the sampler ablation
+# with the shipped (or CK) checkpoints on MJX, the 32 objects x 100 grasps latency row, the
+# per-step profile, end-to-end latency plain and with command buffers (same call, so the ratio
+# is on one card), then simulator throughput at larger batches (SIM=0 skips it).
 #   carry: ["wheels"]; env: END_S (default 450), EVAL_S (default 240), SIM_S (default 200), CK (checkpoint folder; default: the shipped ones)
 set -u
 T0=$(date +%s)
@@ -11,7 +11,6 @@ T0=$(date +%s)
 CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 left() { echo $(( ${END_S:-450} - ($(date +%s) - T0) )); }
 gpu_info
-stage_sim
 EV=${EVAL_S:-240}; [ $EV -gt $(( $(left) - 10 )) ] && EV=$(( $(left) - 10 ))
 [ $EV -gt 30 ] && stage_eval ${CK:-shipped} $EV
 save_jax_cache  # the checker's compile, for benchmark_tog in the next call
@@ -27,4 +26,5 @@ el latency-plain  # same-call baseline for the command-buffer ratio (the card ma
 el latency-cmdbuf
 [ $(left) -gt 55 ] && timeout 55 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
   --out $R/latency-dit-cmdbuf.json > $R/latency-cmdbuf.log 2>&1; tail -5 $R/latency-cmdbuf.log | cut -c1-200; pack
+[ "${SIM:-1}" != 0 ] && [ $(left) -gt 60 ] && SIM_S=$(( $(left) - 10 )) stage_sim
 el done

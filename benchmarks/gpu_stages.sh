@@ -15,7 +15,9 @@ stage_latency() {
 }
 stage_sim() {
   el sim
-  timeout ${SIM_S:-200} python -m benchmarks.sim_throughput --batch-sizes 4096 16384 --grid 100x100 --agree-grasps 300 --agree-chunk 512 --out "$R/sim-throughput.json" > "$R/sim.log" 2>&1; tail -8 "$R/sim.log"
+  # SIM_ARGS: session 6 measured batch 16384, the grid and the agreement on an H100; larger batches are next
+  timeout ${SIM_S:-200} python -m benchmarks.sim_throughput ${SIM_ARGS:---batch-sizes 32768 65536 --grid 100x100 --agree-grasps 0} \
+    --out "$R/sim-throughput.json" > "$R/sim.log" 2>&1; tail -8 "$R/sim.log"
   pack
 }
 ckpt_args() {  # $1: "shipped" (load_pretrained's) or a folder with dit_params.npz and mlp_params.npz
