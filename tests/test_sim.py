@@ -55,6 +55,17 @@ def test_outcomes(result):
     assert list(result.outcome) == list(EXPECTED), names
 
 
+@pytest.mark.parametrize("n", [5, 7])
+def test_smaller_batches_reuse_the_compiled_chunk(checker, result, n):
+    # fewer grasps than the chunk (8) run padded to the next power of two (8): no new
+    # compilation, and the padding does not change the real grasps' outcomes
+    size = protocol._chunk._cache_size()
+    r = checker.check(IDX[:n], POSES[:n])
+    assert protocol._chunk._cache_size() == size
+    assert list(r.outcome) == list(EXPECTED[:n])
+    np.testing.assert_allclose(r.displacement_shaking, result.displacement_shaking[:n], atol=1e-6)
+
+
 def test_held_grasp_is_quiet(result):
     # a centred antipodal grasp barely moves the box and the fingers rest on its faces
     assert result.displacement_closing[0] < 0.005

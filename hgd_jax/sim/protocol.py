@@ -308,7 +308,9 @@ class GraspChecker:
         """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,).
 
         Runs in chunks of ``chunk_size`` (default ``config.chunk_size``) grasps; the last
-        chunk is padded, so each chunk size compiles once.
+        chunk is padded, so each chunk size compiles once.  Fewer grasps than a chunk run
+        as one chunk padded to the next power of two (at most ``chunk_size``), so calls with
+        varying small batch sizes share a few compiled shapes instead of one per size.
         """
         p = validate_poses(poses)
         oi = np.asarray(obj_index)
@@ -320,7 +322,8 @@ class GraspChecker:
             raise ValueError(f"obj_index must lie in [0, {len(self.objects)})")
         pos, quat = start_object_pose(p)
         gdir = gravity_dir_gripper(p, self.config)
-        n, c = len(p), min(int(chunk_size or self.config.chunk_size), len(p))
+        n, c = len(p), int(chunk_size or self.config.chunk_size)
+        c = min(c, 1 << max(n - 1, 0).bit_length())  # next power of two >= n, at most the chunk size
         outs = []
         for s in range(0, n, c):
             sl = slice(s, min(s + c, n))
