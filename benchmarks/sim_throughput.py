@@ -7,8 +7,8 @@
 Trials per second = grasps / wall time of ``checker.check`` (after a warm-up call that
 compiles that chunk size); the grid run times checking O objects x G grasps twice (random
 boxes - the primitive fast path - unless --objects mixed): the first call, which compiles
-again when the last chunk is of a new size (``check`` pads only up to the grasp count), and
-a second, warm one (``seconds_warm``, and ``trials_per_s`` from it).  Agreement runs the
+again when its chunk is of a new shape, and a second, warm one (``seconds_warm``, and
+``trials_per_s`` from it).  Agreement runs the
 same grasps (``scenes.sample_grasps``) on ``scenes.demo_objects('mixed')`` through MJX
 and ``reference_check`` (plain MuJoCo, CPU).  Writes JSON to --out.
 """
@@ -68,7 +68,7 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     best = max(rows, key=lambda r: r["trials_per_s"])["batch"]
     t0 = time.perf_counter()
     res = checker.check(pool_idx, pool, chunk_size=best)
-    grid_s = time.perf_counter() - t0  # what a first call costs: a last chunk of a new size compiles
+    grid_s = time.perf_counter() - t0  # what a first call costs: a chunk of a new shape compiles
     t0 = time.perf_counter()
     checker.check(pool_idx, pool, chunk_size=best)
     grid_warm_s = time.perf_counter() - t0

@@ -62,7 +62,8 @@ LABELS = {"demograsp": "DemoGrasp", "rta_sv": "Two-stage antipodal, 1 view (RTAG
           "rta_mv": "Two-stage antipodal, 4 views (RTAGrasp-MV stand-in)", "mlp_1": "HGDiffuser w/o DiT (MLP), 1"}
 
 
-SAMPLER_FAMILIES = ("hgd", "hgd_hand", "hgdc", "hgdp", "ts", "mlp")  # methods run by hgd_jax.api
+GUIDED_DIT_FAMILIES = ("hgd", "hgd_hand", "hgdc", "hgdp")  # guided sampling with the DiT checkpoint
+SAMPLER_FAMILIES = GUIDED_DIT_FAMILIES + ("ts", "mlp")  # methods run by hgd_jax.api
 FAILURE_LABELS = {"success": "success", "demo_region_off_part": "demo's P_region off its part",
                   "held_pads_off_part": "held, a pad off the part", "held_approach_off": "held, approach > 45 deg",
                   "not_held_compliant": "compliant, not held", "not_held_not_compliant": "neither"}

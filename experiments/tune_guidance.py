@@ -182,7 +182,7 @@ def main(argv=None) -> dict:
     sampler_cfg = bt.sampler_config(args.sampler)
     base = api.default_knobs()
     fam, _ = bt.parse_method(args.method)
-    if fam not in ("hgd", "hgd_hand", "hgdc", "hgdp"):
+    if fam not in bt.GUIDED_DIT_FAMILIES:
         raise SystemExit(f"--method must be a guided DiT method (hgd_N, hgd_hand_N, hgdc_N, hgdp_N), got {args.method!r}")
     if fam != "hgdc" and any(st["gamma"] != 0 for st in settings):
         raise SystemExit("--gammas acts only with the collision term: use --method hgdc_N")

@@ -206,7 +206,9 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
         rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)
         pen = guidance.penetration(rot, trans, cloud, knobs.guidance.collision_margin)  # (B,) m
         loss = guidance.guidance_loss(rot, trans, target, cloud, knobs.guidance,
-                                      collision=config.collision, pads=config.pads)  # (B,)
+                                      collision=False, pads=config.pads)  # (B,)
+        if config.collision:  # the same term as guidance_loss's, from the penetration already at hand
+            loss = loss + knobs.guidance.gamma * pen
         vals = guidance.constraint_values(poses, target)
         index = jnp.arange(num_grasps, dtype=jnp.int32)
         if config.select == "best" or num_keep is not None:
