@@ -44,10 +44,12 @@ def _library_defaults() -> dict:
                                                       ("step_size", kn.sampler.step_size),
                                                       ("noise_scale", kn.sampler.noise_scale),
                                                       ("gamma", kn.guidance.gamma),
-                                                      ("pad_weight", kn.guidance.pad_weight))}
+                                                      ("pad_weight", kn.guidance.pad_weight),
+                                                      ("refine_guidance", kn.sampler.refine_guidance))}
 
 
-DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0, "pad_weight": 0}
+DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0,
+#                                   "pad_weight": 0, "refine_guidance": 1}
 SPLIT = "val"
 
 
@@ -57,14 +59,17 @@ def _floats(s: str) -> list[float]:
 
 def setting_key(st: dict) -> str:
     return (f"a={st['guidance_scale']:g} b={st['beta']:g} step={st['step_size']:g} noise={st['noise_scale']:g}"
-            f" g={st.get('gamma', 0.0):g}" + (f" p={st['pad_weight']:g}" if st.get("pad_weight", 0.0) else ""))
+            f" g={st.get('gamma', 0.0):g}" + (f" p={st['pad_weight']:g}" if st.get("pad_weight", 0.0) else "")
+            + (f" r={st['refine_guidance']:g}" if st.get("refine_guidance", 1.0) != 1.0 else ""))
 
 
 def grid(args) -> list[dict]:
-    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n, "gamma": g, "pad_weight": w}
-            for a, b, s, n, g, w in itertools.product(_floats(args.alphas), _floats(args.betas), _floats(args.step_sizes),
-                                                      _floats(args.noise_scales), _floats(args.gammas),
-                                                      _floats(args.pad_weights))]
+    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n, "gamma": g, "pad_weight": w,
+             "refine_guidance": r}
+            for a, b, s, n, g, w, r in itertools.product(_floats(args.alphas), _floats(args.betas),
+                                                         _floats(args.step_sizes), _floats(args.noise_scales),
+                                                         _floats(args.gammas), _floats(args.pad_weights),
+                                                         _floats(args.refine_guidances))]
 
 
 def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float,
@@ -95,21 +100,22 @@ def report_markdown(res: dict) -> str:
            f"`{str(meta['demo_set'].get('digest', ''))[:12]}`; seed {meta['seed']} (same key sequence for every "
            f"setting); tau_region {meta['fixed']['tau_region']:g} m, tau_direct {meta['fixed']['tau_direct']:g} rad.",
            "",
-           "| alpha | beta | step | noise | gamma | pad weight | success % | sim % | compliant % | collision % | slipped % | "
-           "d success | median region dist (cm) | median angle (deg) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| alpha | beta | step | noise | gamma | pad weight | refine alpha x | success % | sim % | compliant % | "
+           "collision % | slipped % | d success | median region dist (cm) | median angle (deg) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         k = r["knobs"]
         tag = (" (default)" if k == DEFAULT else "") + (" **best**" if best == r["name"] else "")
         d = "-" if dflt is None else f"{r['success'] - dflt['success']:+.1f}"
         out.append(f"| {k['guidance_scale']:g}{tag} | {k['beta']:g} | {k['step_size']:g} | {k['noise_scale']:g} | "
-                   f"{k.get('gamma', 0.0):g} | {k.get('pad_weight', 0.0):g} | {r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
+                   f"{k.get('gamma', 0.0):g} | {k.get('pad_weight', 0.0):g} | {k.get('refine_guidance', 1.0):g} | "
+                   f"{r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
                    f"{r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | {d} | "
                    f"{100 * r.get('median_region_distance', np.nan):.2f} | "
                    f"{np.rad2deg(r.get('median_angle', np.nan)):.1f} |")
     for r in res.get("reference", []):
-        out.append(f"| {r['name']} (reference) | - | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
+        out.append(f"| {r['name']} (reference) | - | - | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
                    f"{r['compliant']:.1f} | {r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | - | - | - |")
     out += ["", "success = simulated success AND task-compliant; collision / slipped: simulated outcome shares. "
@@ -126,7 +132,8 @@ def pick_best(rows: list[dict]) -> str | None:
         return None
 
     def dist(k):  # closeness to the defaults, log scale
-        return sum(abs(np.log(k[n] / DEFAULT[n])) if DEFAULT[n] else abs(np.log1p(k.get(n, 0.0))) for n in DEFAULT)
+        return sum(abs(np.log((k.get(n, DEFAULT[n]) + 1e-3) / (DEFAULT[n] + 1e-3))) if DEFAULT[n]
+                   else abs(np.log1p(k.get(n, 0.0))) for n in DEFAULT)
     return max(rows, key=lambda r: (round(r["success"], 6), -r["collision"], -dist(r["knobs"])))["name"]
 
 
@@ -152,6 +159,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--noise-scales", default="0.5")
     ap.add_argument("--gammas", default="0", help="weights of the collision term [1/m] (0: the paper's guidance)")
     ap.add_argument("--pad-weights", default="0", help="weights of the pad-contact term (hgdp_N; 0: the paper's guidance)")
+    ap.add_argument("--refine-guidances", default="1",
+                    help="alpha's multiplier in the noise-free refine steps (1: the paper; 0: unguided refine)")
     ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
     ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
     ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")

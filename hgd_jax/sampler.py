@@ -65,10 +65,21 @@ class SamplerKnobs(NamedTuple):
     step_size: jax.Array  # c at sigma_min (authors: 1e-3)
     noise_scale: jax.Array  # multiplies sqrt(c) z (authors: 0.5)
     guidance_scale: jax.Array  # alpha (authors' code: 20)
+    refine_guidance: jax.Array  # alpha's multiplier in the noise-free refine steps (paper: 1)
 
 
-def default_knobs(step_size: float = 1e-3, noise_scale: float = 0.5, guidance_scale: float = 20.0) -> SamplerKnobs:
-    return SamplerKnobs(jnp.float32(step_size), jnp.float32(noise_scale), jnp.float32(guidance_scale))
+def default_knobs(step_size: float = 1e-3, noise_scale: float = 0.5, guidance_scale: float = 20.0,
+                  refine_guidance: float = 1.0) -> SamplerKnobs:
+    return SamplerKnobs(jnp.float32(step_size), jnp.float32(noise_scale), jnp.float32(guidance_scale),
+                        jnp.float32(refine_guidance))
+
+
+def guidance_schedule(cfg: SamplerConfig, knobs: SamplerKnobs):
+    """``scale(level) -> ()``: alpha on the annealed levels, ``alpha * refine_guidance`` in the
+    refine steps (level index ``cfg.num_levels``), for :func:`guided_score`."""
+    def scale(level):
+        return knobs.guidance_scale * jnp.where(level.index >= cfg.num_levels, knobs.refine_guidance, 1.0)
+    return scale
 
 
 def tangent_grad(loss_fn: Callable[[jax.Array, jax.Array], jax.Array]):
@@ -85,11 +96,15 @@ def tangent_grad(loss_fn: Callable[[jax.Array, jax.Array], jax.Array]):
 
 
 def guided_score(score_fn: ScoreFn, loss_fn, guidance_scale) -> ScoreFn:
-    """Compose a score with guidance: s(H, t) - alpha * grad L(H)."""
+    """Compose a score with guidance: s(H, t) - alpha * grad L(H).
+
+    ``guidance_scale``: alpha, a scalar or a function of the :class:`NoiseLevel`
+    (e.g. :func:`guidance_schedule`)."""
     g = tangent_grad(loss_fn)
+    alpha = guidance_scale if callable(guidance_scale) else (lambda level: guidance_scale)
 
     def score(rot, trans, level):
-        return score_fn(rot, trans, level) - guidance_scale * g(rot, trans)
+        return score_fn(rot, trans, level) - alpha(level) * g(rot, trans)
 
     return score
 

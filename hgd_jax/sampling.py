@@ -40,7 +40,7 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_li
             def loss(rot, trans_n):
                 trans = diffusion.from_network(trans_n, norm)
                 return guidance.guidance_loss(rot, trans, target, cloud, gknobs, collision=collision, pads=pads)
-            score = sampler_lib.guided_score(score, loss, knobs.guidance_scale)
+            score = sampler_lib.guided_score(score, loss, sampler_lib.guidance_schedule(sampler_cfg, knobs))
         key, k_init = jax.random.split(key)
         if init == "prior":
             rot0, trans0 = sampler_lib.prior_init(k_init, num_grasps, prior_trans_std)

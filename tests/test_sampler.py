@@ -1,4 +1,6 @@
 """Langevin sampler: guidance alone reaches the target, determinism, no retrace, vmap, init modes."""
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -157,3 +159,32 @@ def test_bad_init_pose_and_sizes_raise():
         sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(0), model_cfg=CFG, num_grasps=0)
     with pytest.raises(ValueError):
         sampler.SamplerConfig(num_levels=0)
+
+
+@pytest.mark.parametrize("refine_guidance", [0.0, 1.0])
+def test_refine_guidance_scales_guidance_in_the_refine_steps_only(refine_guidance):
+    """With the zero score and no noise in refine, refine_guidance=0 makes the refine steps
+    the identity (same grasps as no refine at all); 1 (the paper) keeps pulling."""
+    target, gk = _target(0), guidance.default_knobs(tau_region=0.0, tau_direct=0.0)
+    cfg = sampler.SamplerConfig(num_levels=6, steps_per_level=2, refine_steps=20)
+
+    def make(c):
+        langevin = sampler.make_langevin_sampler(c)
+
+        def fn(key, knobs):
+            norm = diffusion.normalize_cloud(_cloud(), 8.0)
+            loss = lambda r, t: guidance.constraint_loss(r, diffusion.from_network(t, norm), target, gk)
+            score = sampler.guided_score(sampler.zero_score, loss, sampler.guidance_schedule(c, knobs))
+            rot0, tr0 = sampler.prior_init(jax.random.PRNGKey(9), 8)
+            return langevin(score, rot0, tr0, key, knobs)
+        return jax.jit(fn)
+
+    knobs = sampler.default_knobs(refine_guidance=refine_guidance)
+    rot, tr = make(cfg)(jax.random.PRNGKey(1), knobs)
+    rot_n, tr_n = make(dataclasses.replace(cfg, refine_steps=0))(jax.random.PRNGKey(1), knobs)
+    chex.assert_tree_all_finite((rot, tr))
+    moved = float(jnp.max(jnp.abs(tr - tr_n))) + float(jnp.max(jnp.abs(rot - rot_n)))
+    if refine_guidance == 0.0:
+        assert moved < 1e-6
+    else:
+        assert moved > 1e-3

@@ -28,10 +28,14 @@ def test_tune_grid_and_best():
     g3 = tune_guidance.grid(tune_guidance.parser().parse_args(["--alphas", "5", "--betas", "3", "--pad-weights", "0,0.1"]))
     assert [s["pad_weight"] for s in g3] == [0.0, 0.1]
     assert tune_guidance.setting_key(g3[0]) != tune_guidance.setting_key(g3[1])
+    g4 = tune_guidance.grid(tune_guidance.parser().parse_args(["--alphas", "5", "--betas", "3",
+                                                               "--refine-guidances", "1,0"]))
+    assert [s["refine_guidance"] for s in g4] == [1.0, 0.0]
+    assert tune_guidance.setting_key(g4[0]) != tune_guidance.setting_key(g4[1])
     d = api.default_knobs()
     want = {"guidance_scale": d.sampler.guidance_scale, "beta": d.guidance.beta,
             "step_size": d.sampler.step_size, "noise_scale": d.sampler.noise_scale, "gamma": d.guidance.gamma,
-            "pad_weight": d.guidance.pad_weight}
+            "pad_weight": d.guidance.pad_weight, "refine_guidance": d.sampler.refine_guidance}
     assert set(want) == set(tune_guidance.DEFAULT)
     assert all(np.isclose(tune_guidance.DEFAULT[k], float(v)) for k, v in want.items())
     rows = [{"name": "a", "success": 40.0, "collision": 20.0, "knobs": dict(tune_guidance.DEFAULT)},
@@ -40,3 +44,6 @@ def test_tune_grid_and_best():
     assert tune_guidance.pick_best(rows) == "b"
     rows.append({"name": "d", "success": 40.0, "collision": 10.0, "knobs": {**tune_guidance.DEFAULT, "gamma": 5.0}})
     assert tune_guidance.pick_best(rows) == "b"  # tie: the one nearer the defaults
+    rows.append({"name": "e", "success": 40.0, "collision": 10.0,
+                 "knobs": {**tune_guidance.DEFAULT, "refine_guidance": 0.0}})
+    assert tune_guidance.pick_best(rows) == "b"  # a zero knob is far from its default, not a crash
