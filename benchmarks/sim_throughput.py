@@ -5,7 +5,11 @@
         --agree-grasps 300                                 # GPU
 
 Trials per second = grasps / wall time of ``checker.check`` (after a warm-up call that
-compiles that chunk size); the grid run times checking O objects x G grasps twice (random
+compiles that chunk size).  ``check`` prescreens: grasps whose open hand already penetrates
+the object (``collision``, decided by one ``mjx.forward``) skip the protocol, so trials/s
+depends on the grasps' collision share, which each row records (``collision_share``), with
+``protocol_runs_per_s`` (the grasps that ran the whole 325-step protocol, per second);
+``--compare-full`` also times each batch with ``prescreen=False``.  The grid run times checking O objects x G grasps twice (random
 boxes - the primitive fast path - unless --objects mixed): the first call, which compiles
 again when its chunk is of a new shape, and a second, warm one (``seconds_warm``, and
 ``trials_per_s`` from it).  Agreement runs the
@@ -55,17 +59,24 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     for b in args.batch_sizes:
         sel = np.arange(b * args.repeats) % len(pool)
         t0 = time.perf_counter()
-        checker.check(pool_idx[sel[:b]], pool[sel[:b]], chunk_size=b)  # compile this chunk size
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        res = checker.check(pool_idx[sel], pool[sel], chunk_size=b)
-        dt = time.perf_counter() - t0
-        rows.append(dict(batch=b, grasps=len(sel), seconds=dt, trials_per_s=len(sel) / dt, compile_s=compile_s,
-                         outcomes=np.bincount(res.outcome, minlength=5).tolist()))
-        print(f"  batch {b:6d}: {len(sel) / dt:10.1f} trials/s  ({len(sel)} grasps in {dt:.2f} s, "
-              f"compile {compile_s:.1f} s)", flush=True)
-        sink(part)
-    best = max(rows, key=lambda r: r["trials_per_s"])["batch"]
+        checker.check(pool_idx[sel], pool[sel], chunk_size=b)  # compile the chunk sizes the timed calls use
+        compile_s = time.perf_counter() - t0  # compile + one run
+        for prescreen in (True, False) if args.compare_full else (True,):
+            if not prescreen:  # its chunk (b) may not be among those the prescreened warm-up compiled
+                checker.check(pool_idx[sel[:b]], pool[sel[:b]], chunk_size=b, prescreen=False)
+            t0 = time.perf_counter()
+            res = checker.check(pool_idx[sel], pool[sel], chunk_size=b, prescreen=prescreen)
+            dt = time.perf_counter() - t0
+            free = int((res.outcome != sim.COLLISION).sum())
+            rows.append(dict(batch=b, prescreen=prescreen, grasps=len(sel), seconds=dt, trials_per_s=len(sel) / dt,
+                             protocol_runs_per_s=(free if prescreen else len(sel)) / dt,
+                             collision_share=1.0 - free / len(sel), compile_s=compile_s,
+                             outcomes=np.bincount(res.outcome, minlength=5).tolist()))
+            print(f"  batch {b:6d}{'' if prescreen else ' (no prescreen)'}: {len(sel) / dt:10.1f} trials/s  "
+                  f"({len(sel)} grasps in {dt:.2f} s, {100 * (1 - free / len(sel)):.0f} % collisions, "
+                  f"compile {compile_s:.1f} s)", flush=True)
+            sink(part)
+    best = max((r for r in rows if r["prescreen"]), key=lambda r: r["trials_per_s"])["batch"]
     t0 = time.perf_counter()
     res = checker.check(pool_idx, pool, chunk_size=best)
     grid_s = time.perf_counter() - t0  # what a first call costs: a chunk of a new shape compiles
@@ -106,6 +117,26 @@ def agreement(args, cfg) -> dict:
                 reference_trials_per_s=len(idx) / ref_s)
 
 
+def config_overrides(pairs: list[str]) -> dict:
+    """``["solver_iterations=4", "condim=3"]`` -> typed :class:`SimConfig` overrides."""
+    fields = sim.SimConfig.__dataclass_fields__
+    out = {}
+    for p in pairs:
+        k, sep, v = p.partition("=")
+        if not sep or k not in fields:
+            raise SystemExit(f"--set wants FIELD=VALUE with a SimConfig field, got {p!r}; fields: {sorted(fields)}")
+        default = getattr(sim.default_config(), k)
+        if isinstance(default, bool):
+            out[k] = v.lower() in ("1", "true")
+        elif isinstance(default, tuple):
+            out[k] = tuple(float(x) for x in v.split(","))
+        elif default is None or isinstance(default, float):
+            out[k] = float(v)
+        else:
+            out[k] = int(v)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     cpu = jax.devices()[0].platform == "cpu"
@@ -117,9 +148,14 @@ def main(argv=None):
     ap.add_argument("--agree-objects", type=int, default=6)
     ap.add_argument("--agree-chunk", type=int, default=64 if cpu else 512)
     ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--compare-full", action="store_true",
+                    help="also time every batch with prescreen=False (every grasp, collisions too, through the "
+                         "whole protocol): the ratio on the same card")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="SimConfig overrides, e.g. solver_iterations=4 (the JSON records the whole config)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    cfg = sim.default_config()
+    cfg = sim.default_config(**config_overrides(args.set))
     dev = _device_name()
     out = args.out or os.path.join("benchmarks", "results", f"sim-throughput-{dev}.json")
     print(f"device {jax.devices()[0]} ({dev}); jax {jax.__version__}, mujoco {mujoco.__version__}; "
@@ -139,9 +175,12 @@ def main(argv=None):
         report["agreement"] = agreement(args, cfg)
     save()
     if "throughput" in report:
-        print("\n| batch | trials/s | grasps | seconds |\n|---|---|---|---|")
+        print("\n| batch | prescreen | trials/s | protocol runs/s | collisions | grasps | seconds |\n"
+              "|---|---|---|---|---|---|---|")
         for r in report["throughput"]["rows"]:
-            print(f"| {r['batch']} | {r['trials_per_s']:.1f} | {r['grasps']} | {r['seconds']:.2f} |")
+            print(f"| {r['batch']} | {'yes' if r['prescreen'] else 'no'} | {r['trials_per_s']:.1f} | "
+                  f"{r['protocol_runs_per_s']:.1f} | {100 * r['collision_share']:.0f} % | {r['grasps']} | "
+                  f"{r['seconds']:.2f} |")
         g = report["throughput"]["grid"]
         print(f"| grid {g['n_objects']}x{g['n_grasps']} | {g['trials_per_s']:.1f} | {g['n_objects'] * g['n_grasps']} "
               f"| {g['seconds_warm']:.2f} (first call {g['seconds']:.2f}) |")

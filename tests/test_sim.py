@@ -60,10 +60,31 @@ def test_smaller_batches_reuse_the_compiled_chunk(checker, result, n):
     # fewer grasps than the chunk (8) run padded to the next power of two (8): no new
     # compilation, and the padding does not change the real grasps' outcomes
     size = protocol._chunk._cache_size()
-    r = checker.check(IDX[:n], POSES[:n])
+    r = checker.check(IDX[:n], POSES[:n], prescreen=False)
     assert protocol._chunk._cache_size() == size
     assert list(r.outcome) == list(EXPECTED[:n])
     np.testing.assert_allclose(r.displacement_shaking, result.displacement_shaking[:n], atol=1e-6)
+
+
+def test_prescreen_gives_the_same_results(checker, result):
+    # the default check runs only the 7 non-colliding grasps through the protocol
+    full = checker.check(IDX, POSES, prescreen=False)
+    assert list(full.outcome) == list(result.outcome)
+    for name in sim.GraspResult._fields:
+        np.testing.assert_allclose(getattr(full, name), getattr(result, name), atol=1e-6, err_msg=name)
+
+
+def test_collisions_skip_the_protocol(checker, monkeypatch):
+    calls = []
+    run = checker._fn
+    monkeypatch.setattr(checker, "_fn", lambda *a: calls.append(len(a[1])) or run(*a))
+    coll = np.repeat(POSES[2:3], 3, 0)  # palm through the box, three times
+    r = checker.check(np.zeros(3, int), coll)
+    assert calls == [] and list(r.outcome) == [sim.COLLISION] * 3
+    assert np.all(r.penetration > sim.default_config().collision_depth) and np.all(r.displacement_shaking == 0)
+    r = checker.check(IDX, POSES)
+    assert calls == [8]  # one padded chunk for the 7 free grasps
+    assert r.outcome.dtype == np.int32 and checker.check(IDX[:0], POSES[:0]).outcome.shape == (0,)
 
 
 def test_held_grasp_is_quiet(result):

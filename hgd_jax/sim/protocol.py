@@ -147,17 +147,21 @@ def _quat_angle(q1, q2):
     return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
 
 
+def _start_state(m, d0, idx: SceneIndex, obj_pos, obj_quat):
+    """The start state (fingers open, object at H^-1) after ``mjx.forward``, and its
+    deepest hand-object penetration [m] (>= 0)."""
+    qpos = d0.qpos.at[idx.obj_qpos:idx.obj_qpos + 3].set(obj_pos)
+    qpos = qpos.at[idx.obj_qpos + 3:idx.obj_qpos + 7].set(obj_quat)
+    qpos = qpos.at[jnp.asarray(idx.finger_qpos)].set(0.04)
+    d = mjx.forward(m, d0.replace(qpos=qpos, ctrl=jnp.zeros_like(d0.ctrl)))
+    return d, jnp.maximum(-jnp.min(d._impl.contact.dist), 0.0)
+
+
 def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_quat, gdir):
     """Run the protocol for one grasp; returns the per-grasp result fields (traced)."""
     left_mask, right_mask = masks
     hq, hd = jnp.asarray(idx.hand_qpos), jnp.asarray(idx.hand_dof)
-    qpos = d0.qpos.at[idx.obj_qpos:idx.obj_qpos + 3].set(obj_pos)
-    qpos = qpos.at[idx.obj_qpos + 3:idx.obj_qpos + 7].set(obj_quat)
-    qpos = qpos.at[jnp.asarray(idx.finger_qpos)].set(0.04)
-    d = d0.replace(qpos=qpos, ctrl=jnp.zeros_like(d0.ctrl))
-    d = mjx.forward(m, d)
-    dist0 = d._impl.contact.dist
-    penetration = jnp.maximum(-jnp.min(dist0), 0.0)
+    d, penetration = _start_state(m, d0, idx, obj_pos, obj_quat)
     com0, quat0 = d.xipos[idx.obj_body], d.xquat[idx.obj_body]
     mass = m.body_mass[idx.obj_body]
 
@@ -274,6 +278,23 @@ def _chunk(static: _ChunkStatic, model, d0, masks, obj_index, obj_pos, obj_quat,
     return jax.vmap(one)(obj_index, obj_pos, obj_quat, gdir)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _start_penetration(static: _ChunkStatic, model, d0, obj_index, obj_pos, obj_quat):
+    """Start penetrations (B,) m of a chunk: one ``mjx.forward`` per grasp, no stepping."""
+    varies = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), static.varies)
+
+    def one(i, p, q):
+        m = jax.tree_util.tree_map(lambda x, v: x[i] if v else x, model, varies)
+        return _start_state(m, d0, static.idx, p, q)[1]
+
+    return jax.vmap(one)(obj_index, obj_pos, obj_quat)
+
+
+def _chunks(n: int, chunk_size: int) -> int:
+    """The chunk length for n grasps: the next power of two >= n, at most chunk_size."""
+    return min(chunk_size, 1 << max(n - 1, 0).bit_length())
+
+
 class GraspChecker:
     """Stacked same-structure MJX models of several objects and a jitted batched check.
 
@@ -304,13 +325,19 @@ class GraspChecker:
     def _fn(self, model, obj_index, obj_pos, obj_quat, gdir):
         return _chunk(self._static, model, self._d0, self._masks, obj_index, obj_pos, obj_quat, gdir)
 
-    def check(self, obj_index, poses, chunk_size: int | None = None) -> GraspResult:
+    def check(self, obj_index, poses, chunk_size: int | None = None, prescreen: bool = True) -> GraspResult:
         """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,).
 
         Runs in chunks of ``chunk_size`` (default ``config.chunk_size``) grasps; the last
         chunk is padded, so each chunk size compiles once.  Fewer grasps than a chunk run
         as one chunk padded to the next power of two (at most ``chunk_size``), so calls with
         varying small batch sizes share a few compiled shapes instead of one per size.
+
+        ``prescreen`` (default): a first pass computes every grasp's start penetration (one
+        ``mjx.forward`` each) and only the grasps that are not collisions run the protocol,
+        packed into full chunks; collisions get their fields from the first pass.  Same
+        results as ``prescreen=False`` (every grasp through the whole protocol), less work
+        when many grasps collide.
         """
         p = validate_poses(poses)
         oi = np.asarray(obj_index)
@@ -322,17 +349,41 @@ class GraspChecker:
             raise ValueError(f"obj_index must lie in [0, {len(self.objects)})")
         pos, quat = start_object_pose(p)
         gdir = gravity_dir_gripper(p, self.config)
-        n, c = len(p), int(chunk_size or self.config.chunk_size)
-        c = min(c, 1 << max(n - 1, 0).bit_length())  # next power of two >= n, at most the chunk size
+        chunk = int(chunk_size or self.config.chunk_size)
+        if len(p) == 0:
+            return GraspResult(np.zeros(0, np.int32), *(np.zeros(0, np.float32) for _ in GraspResult._fields[1:]))
+        if not prescreen:
+            return GraspResult(**self._run(self._fn, (oi, pos, quat, gdir), chunk))
+        pen = self._run(self._penetration, (oi, pos, quat), chunk)["penetration"]
+        free = np.flatnonzero(~(pen > self.config.collision_depth))  # NaN-safe: same test as the protocol's
+        out = {k: np.zeros(len(p), np.float32) for k in GraspResult._fields}
+        out["outcome"] = np.full(len(p), COLLISION, np.int32)
+        out["penetration"] = pen.astype(np.float32)
+        out["opening"][:] = 2 * 0.04  # fingers stay open
+        if len(free):
+            r = self._run(self._fn, (oi[free], pos[free], quat[free], gdir[free]), chunk)
+            for k, v in r.items():
+                out[k] = out[k].astype(v.dtype)
+                out[k][free] = v
+        return GraspResult(**out)
+
+    def _penetration(self, model, obj_index, obj_pos, obj_quat):
+        return {"penetration": _start_penetration(self._static, model, self._d0, obj_index, obj_pos, obj_quat)}
+
+    def _run(self, fn, arrays, chunk_size: int):
+        """``fn(model, *arrays)`` over chunks of ``arrays`` (leading axis n), the last padded;
+        -> dict of numpy arrays (n, ...)."""
+        n = len(arrays[0])
+        c = _chunks(n, chunk_size)
+        dtypes = (jnp.int32,) + (jnp.float32,) * (len(arrays) - 1)
         outs = []
         for s in range(0, n, c):
             sl = slice(s, min(s + c, n))
             k = sl.stop - sl.start
             pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]
-            r = self._fn(self.model, jnp.asarray(pad(oi), jnp.int32), jnp.asarray(pad(pos), jnp.float32),
-                         jnp.asarray(pad(quat), jnp.float32), jnp.asarray(pad(gdir), jnp.float32))
+            r = fn(self.model, *(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
             outs.append({key: np.asarray(v)[:k] for key, v in r.items()})
-        return GraspResult(**{key: np.concatenate([o[key] for o in outs]) for key in GraspResult._fields})
+        return {key: np.concatenate([o[key] for o in outs]) for key in outs[0]}
 
     __call__ = check
 
