@@ -247,16 +247,23 @@ def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_m
     return fns
 
 
-def simulate(cases, poses, sim: str, sim_cfg=None):
-    """Outcome codes (M, C) for poses (M, C, 4, 4) (method x case)."""
+def case_checker(cases, sim_cfg=None):
+    """One MJX checker for the cases' distinct objects (in first-seen order), for :func:`simulate`."""
+    from hgd_jax import sim as sim_lib
+    names = [c.record.spec.object_name for c in cases]
+    return sim_lib.make_checker([cases[names.index(u)].obj for u in dict.fromkeys(names)], sim_cfg)
+
+
+def simulate(cases, poses, sim: str, sim_cfg=None, checker=None):
+    """Outcome codes (M, C) for poses (M, C, 4, 4) (method x case); ``checker``: a
+    :func:`case_checker` of these cases to reuse (MJX only; built when None)."""
     from hgd_jax import sim as sim_lib
     names = [c.record.spec.object_name for c in cases]
     uniq = list(dict.fromkeys(names))
     M, C = poses.shape[:2]
     out = np.zeros((M, C), np.int64)
     if sim == "mjx":
-        objs = [cases[names.index(u)].obj for u in uniq]
-        checker = sim_lib.make_checker(objs, sim_cfg)
+        checker = checker or case_checker(cases, sim_cfg)
         idx = np.tile(np.array([uniq.index(n) for n in names]), M)
         res = checker.check(idx, poses.reshape(-1, 4, 4))
         return np.asarray(res.outcome).reshape(M, C)
@@ -325,13 +332,13 @@ def run_method(fn, cases, key, **kw):
     return poses, times, extras, key
 
 
-def evaluate(cases, poses, sim: str):
+def evaluate(cases, poses, sim: str, checker=None):
     """Simulation outcome and task compliance of poses (M, C, 4, 4).
     -> (outcome, compliant, pads_on_part, approach_ok, region_ok, pad_parts), (M, C) each but
     pad_parts (M, C, 2) part labels ('-': none); seconds of simulation.  region_ok is the
     authors' looser criterion (:func:`hgd_jax.metrics.region_criterion`)."""
     t2 = time.perf_counter()
-    outcome = simulate(cases, poses, sim)
+    outcome = simulate(cases, poses, sim, checker=checker)
     t_sim = time.perf_counter() - t2
     M = poses.shape[0]
     comp = np.zeros((M, len(cases)), bool)
@@ -393,7 +400,9 @@ def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extr
                    "time": float(times[ci]), **(extras[ci] or {}), **per_case[ci]} for ci, c in enumerate(cases)]}
 
 
-def run_benchmark(args) -> dict:
+def run_benchmark(args, sink=lambda res: None) -> dict:
+    """Every method on every case; each method is sampled, simulated and summarised before
+    the next, and ``sink(res)`` gets the result so far after each (a cut run keeps its rows)."""
     small = args.small
     methods = tuple(args.methods.split(",")) if args.methods else (SMALL_METHODS if small else ALL_METHODS)
     for m in methods:
@@ -416,13 +425,7 @@ def run_benchmark(args) -> dict:
     fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
                         args.collision_gamma, args.pad_weight)
     key = jax.random.PRNGKey(args.seed)
-    poses = np.zeros((len(methods), len(cases), 4, 4))
-    times = np.zeros((len(methods), len(cases)))
-    extras = [None] * len(methods)
-    from tqdm import tqdm
-    for mi, m in enumerate(tqdm(methods, desc="methods", disable=args.quiet)):
-        poses[mi], times[mi], extras[mi], key = run_method(fns[m], cases, key)
-    outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = evaluate(cases, poses, args.sim)
+    checker = case_checker(cases) if args.sim == "mjx" else None
     cats_of = [c.record.spec.category for c in cases]
     res = {"meta": {"small": small, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
@@ -431,12 +434,19 @@ def run_benchmark(args) -> dict:
                     "demo_set": demo_meta,
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
                     "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed,
-                    "seconds": {"demos": t_demos, "sim": t_sim}},
+                    "methods_planned": list(methods),
+                    "seconds": {"demos": t_demos, "sim": 0.0}},
            "paper": {k: {"success": v[0], "time": v[1]} for k, v in PAPER.items()},
            "methods": {}}
-    for mi, m in enumerate(methods):
-        res["methods"][m] = summarize_method(m, cases, outcome[mi], comp[mi], pads_ok[mi], appr_ok[mi],
-                                             times[mi], extras[mi], region_ok[mi], pad_parts[mi], poses[mi])
+    from tqdm import tqdm
+    for m in tqdm(methods, desc="methods", disable=args.quiet):
+        poses, times, extras, key = run_method(fns[m], cases, key)
+        outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = evaluate(cases, poses[None], args.sim,
+                                                                                 checker)
+        res["meta"]["seconds"]["sim"] += t_sim
+        res["methods"][m] = summarize_method(m, cases, outcome[0], comp[0], pads_ok[0], appr_ok[0], times, extras,
+                                             region_ok[0], pad_parts[0], poses)
+        sink(res)
     return res
 
 
@@ -580,11 +590,14 @@ def main(argv=None) -> dict:
         args.sampler = "tiny" if args.small else "paper"
     if args.sim is None:
         args.sim = "reference" if args.small else "mjx"
-    res = run_benchmark(args)
-    atomic_write_text(args.out, json.dumps(res, indent=1, sort_keys=False))
+    def save(res):  # after every method: a run cut short keeps the methods it finished
+        atomic_write_text(args.out, json.dumps(res, indent=1, sort_keys=False))
+        if args.report:
+            atomic_write_text(args.report, report_markdown(res))
+
+    res = run_benchmark(args, save)
+    save(res)
     md = report_markdown(res)
-    if args.report:
-        atomic_write_text(args.report, md)
     if args.plots:
         res_paths = write_plots(res, args.plots)
         print("plots:", ", ".join(res_paths))

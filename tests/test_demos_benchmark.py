@@ -34,3 +34,25 @@ def test_failure_breakdown_gives_each_demo_one_reason():
     assert f == {"success": 2, "demo_region_off_part": 1, "held_pads_off_part": 1, "held_approach_off": 1,
                  "not_held_compliant": 1, "not_held_not_compliant": 1}
     assert sum(f.values()) == len(held)
+
+
+def test_a_run_cut_short_keeps_the_methods_it_finished(tmp_path, monkeypatch):
+    out = tmp_path / "tog.json"
+    real, calls = benchmark_tog.run_method, []
+
+    def run_method(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # cut during the second method
+        return real(*a, **kw)
+    monkeypatch.setattr(benchmark_tog, "run_method", run_method)
+    first, second = benchmark_tog.SMALL_METHODS[:2]
+    try:
+        benchmark_tog.main(["--small", "--categories", "knife", "--tasks", "use", "--num-points", "256",
+                            "--methods", f"{first},{second}", "--demos", str(tmp_path / "demos"),
+                            "--out", str(out), "--quiet"])
+    except KeyboardInterrupt:
+        pass
+    res = json.loads(out.read_text())
+    assert list(res["methods"]) == [first] and res["meta"]["methods_planned"] == [first, second]
+    assert res["methods"][first]["n"] == 1
