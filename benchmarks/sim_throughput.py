@@ -76,6 +76,10 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
                   f"({len(sel)} grasps in {dt:.2f} s, {100 * (1 - free / len(sel)):.0f} % collisions, "
                   f"compile {compile_s:.1f} s)", flush=True)
             sink(part)
+    out = dict(objects=args.objects, n_objects=n_obj, layout=list(checker.layout.counts), build_s=build_s,
+               contacts_per_env=checker.n_contacts, rows=rows, grid=None)
+    if args.skip_grid:  # the grid's objects x grasps are still the pool the batches draw from
+        return out
     best = max((r for r in rows if r["prescreen"]), key=lambda r: r["trials_per_s"])["batch"]
     t0 = time.perf_counter()
     res = checker.check(pool_idx, pool, chunk_size=best)
@@ -85,11 +89,10 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     grid_warm_s = time.perf_counter() - t0
     print(f"  grid {n_obj} objects x {n_grasp} grasps: {grid_s:.2f} s first call, {grid_warm_s:.2f} s again "
           f"(chunk {best})", flush=True)
-    return dict(objects=args.objects, n_objects=n_obj, layout=list(checker.layout.counts), build_s=build_s,
-                contacts_per_env=checker.n_contacts, rows=rows,
-                grid=dict(n_objects=n_obj, n_grasps=n_grasp, chunk=best, seconds=grid_s,
-                          seconds_warm=grid_warm_s, trials_per_s=n_obj * n_grasp / grid_warm_s,
-                          outcomes=np.bincount(res.outcome, minlength=5).tolist()))
+    out["grid"] = dict(n_objects=n_obj, n_grasps=n_grasp, chunk=best, seconds=grid_s,
+                       seconds_warm=grid_warm_s, trials_per_s=n_obj * n_grasp / grid_warm_s,
+                       outcomes=np.bincount(res.outcome, minlength=5).tolist())
+    return out
 
 
 def agreement(args, cfg) -> dict:
@@ -148,6 +151,7 @@ def main(argv=None):
     ap.add_argument("--agree-objects", type=int, default=6)
     ap.add_argument("--agree-chunk", type=int, default=64 if cpu else 512)
     ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--skip-grid", action="store_true", help="batch rows only (no grid wall-time run)")
     ap.add_argument("--compare-full", action="store_true",
                     help="also time every batch with prescreen=False (every grasp, collisions too, through the "
                          "whole protocol): the ratio on the same card")
@@ -182,8 +186,9 @@ def main(argv=None):
                   f"{r['protocol_runs_per_s']:.1f} | {100 * r['collision_share']:.0f} % | {r['grasps']} | "
                   f"{r['seconds']:.2f} |")
         g = report["throughput"]["grid"]
-        print(f"| grid {g['n_objects']}x{g['n_grasps']} | {g['trials_per_s']:.1f} | {g['n_objects'] * g['n_grasps']} "
-              f"| {g['seconds_warm']:.2f} (first call {g['seconds']:.2f}) |")
+        if g:
+            print(f"| grid {g['n_objects']}x{g['n_grasps']} | - | {g['trials_per_s']:.1f} | - | - | "
+                  f"{g['n_objects'] * g['n_grasps']} | {g['seconds_warm']:.2f} (first call {g['seconds']:.2f}) |")
     print(f"wrote {out}")
 
 
