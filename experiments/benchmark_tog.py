@@ -275,10 +275,21 @@ def simulate(cases, poses, sim: str, sim_cfg=None, checker=None):
 
 
 def knobs_from_args(args) -> api.Knobs:
-    """Runtime knobs: library defaults, with --guidance-scale / --beta when given."""
+    """Runtime knobs: library defaults, with --guidance-scale / --beta and every --knob NAME=VALUE."""
     over = {k: float(v) for k, v in (("guidance_scale", getattr(args, "guidance_scale", None)),
                                      ("beta", getattr(args, "beta", None))) if v is not None}
-    return api.default_knobs(**over)
+    for kv in getattr(args, "knob", None) or ():
+        name, sep, value = kv.partition("=")
+        try:
+            over[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise SystemExit(f"--knob wants NAME=NUMBER (a field of hgd_jax.api.default_knobs), got {kv!r}")
+    try:
+        return api.default_knobs(**over)
+    except ValueError as e:
+        raise SystemExit(f"--knob: {e}")
 
 
 def knobs_dict(knobs) -> dict:
@@ -575,6 +586,8 @@ def parser() -> argparse.ArgumentParser:
                     help="gamma [1/m] of the hgdc_* methods' collision term (chosen on the validation split)")
     ap.add_argument("--pad-weight", type=float, default=DEFAULT_PAD_WEIGHT,
                     help="weight of the hgdp_* methods' pad-contact term (hgd_jax.guidance.pads_off_contacts)")
+    ap.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
+                    help="any runtime knob of hgd_jax.api.default_knobs, e.g. approach_only=1 (repeatable)")
     ap.add_argument("--num-points", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmark_tog.json")

@@ -45,11 +45,13 @@ def _library_defaults() -> dict:
                                                       ("noise_scale", kn.sampler.noise_scale),
                                                       ("gamma", kn.guidance.gamma),
                                                       ("pad_weight", kn.guidance.pad_weight),
-                                                      ("refine_guidance", kn.sampler.refine_guidance))}
+                                                      ("refine_guidance", kn.sampler.refine_guidance),
+                                                      ("tau_direct", kn.guidance.tau_direct),
+                                                      ("approach_only", kn.guidance.approach_only))}
 
 
 DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0,
-#                                   "pad_weight": 0, "refine_guidance": 1}
+#                                   "pad_weight": 0, "refine_guidance": 1, "tau_direct": 0.35, "approach_only": 0}
 SPLIT = "val"
 
 
@@ -60,16 +62,18 @@ def _floats(s: str) -> list[float]:
 def setting_key(st: dict) -> str:
     return (f"a={st['guidance_scale']:g} b={st['beta']:g} step={st['step_size']:g} noise={st['noise_scale']:g}"
             f" g={st.get('gamma', 0.0):g}" + (f" p={st['pad_weight']:g}" if st.get("pad_weight", 0.0) else "")
-            + (f" r={st['refine_guidance']:g}" if st.get("refine_guidance", 1.0) != 1.0 else ""))
+            + (f" r={st['refine_guidance']:g}" if st.get("refine_guidance", 1.0) != 1.0 else "")
+            + (f" td={st['tau_direct']:g}" if st.get("tau_direct", DEFAULT["tau_direct"]) != DEFAULT["tau_direct"] else "")
+            + (f" ao={st['approach_only']:g}" if st.get("approach_only", 0.0) else ""))
 
 
 def grid(args) -> list[dict]:
     return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n, "gamma": g, "pad_weight": w,
-             "refine_guidance": r}
-            for a, b, s, n, g, w, r in itertools.product(_floats(args.alphas), _floats(args.betas),
-                                                         _floats(args.step_sizes), _floats(args.noise_scales),
-                                                         _floats(args.gammas), _floats(args.pad_weights),
-                                                         _floats(args.refine_guidances))]
+             "refine_guidance": r, "tau_direct": td, "approach_only": ao}
+            for a, b, s, n, g, w, r, td, ao in itertools.product(
+                _floats(args.alphas), _floats(args.betas), _floats(args.step_sizes), _floats(args.noise_scales),
+                _floats(args.gammas), _floats(args.pad_weights), _floats(args.refine_guidances),
+                _floats(args.tau_directs), _floats(args.approach_only))]
 
 
 def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float,
@@ -98,24 +102,26 @@ def report_markdown(res: dict) -> str:
            f"{meta['sampler']['steps_per_level']} + {meta['sampler']['refine_steps']}; sim: {meta['sim']}; "
            f"demo set `{meta['demo_set']['dir']}` v{meta['demo_set'].get('version')} "
            f"`{str(meta['demo_set'].get('digest', ''))[:12]}`; seed {meta['seed']} (same key sequence for every "
-           f"setting); tau_region {meta['fixed']['tau_region']:g} m, tau_direct {meta['fixed']['tau_direct']:g} rad.",
+           f"setting); tau_region {meta['fixed']['tau_region']:g} m.",
            "",
-           "| alpha | beta | step | noise | gamma | pad weight | refine alpha x | success % | sim % | compliant % | "
+           "| alpha | beta | step | noise | gamma | pad weight | refine alpha x | tau_direct | approach only | "
+           "success % | sim % | compliant % | "
            "collision % | slipped % | d success | median region dist (cm) | median angle (deg) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         k = r["knobs"]
         tag = (" (default)" if k == DEFAULT else "") + (" **best**" if best == r["name"] else "")
         d = "-" if dflt is None else f"{r['success'] - dflt['success']:+.1f}"
         out.append(f"| {k['guidance_scale']:g}{tag} | {k['beta']:g} | {k['step_size']:g} | {k['noise_scale']:g} | "
                    f"{k.get('gamma', 0.0):g} | {k.get('pad_weight', 0.0):g} | {k.get('refine_guidance', 1.0):g} | "
+                   f"{k.get('tau_direct', DEFAULT['tau_direct']):g} | {k.get('approach_only', 0.0):g} | "
                    f"{r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
                    f"{r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | {d} | "
                    f"{100 * r.get('median_region_distance', np.nan):.2f} | "
                    f"{np.rad2deg(r.get('median_angle', np.nan)):.1f} |")
     for r in res.get("reference", []):
-        out.append(f"| {r['name']} (reference) | - | - | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
+        out.append(f"| {r['name']} (reference) | - | - | - | - | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
                    f"{r['compliant']:.1f} | {r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | - | - | - |")
     out += ["", "success = simulated success AND task-compliant; collision / slipped: simulated outcome shares. "
@@ -161,6 +167,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--pad-weights", default="0", help="weights of the pad-contact term (hgdp_N; 0: the paper's guidance)")
     ap.add_argument("--refine-guidances", default="1",
                     help="alpha's multiplier in the noise-free refine steps (1: the paper; 0: unguided refine)")
+    ap.add_argument("--tau-directs", default=f"{DEFAULT['tau_direct']:g}",
+                    help="tau_direct [rad] (the orientation tolerance of L_direct)")
+    ap.add_argument("--approach-only", default="0",
+                    help="0: L_direct on the whole rotation (paper); 1: on the approach axis only (authors' code)")
     ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
     ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
     ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")
@@ -205,7 +215,7 @@ def main(argv=None) -> dict:
             "num_points": args.num_points, "seed": args.seed, "method": args.method,
             "demo_set": bt.demo_set_meta(args.demos),
             "num_cases": len(cases), "categories": cats, "tasks": sorted({c.record.spec.task for c in cases}),
-            "fixed": {k: float(v) for k, v in base.guidance._asdict().items() if k != "beta"},
+            "fixed": {k: float(v) for k, v in base.guidance._asdict().items() if k not in DEFAULT},
             "argv": sys.argv[1:] if argv is None else list(argv)}
     res = {"meta": meta, "settings": [], "reference": [], "best": None}
     if args.resume and os.path.exists(args.out):

@@ -2,6 +2,8 @@
 
     L_region = ReLU(|c(H) - P_region| - tau_region)        c(H): grasp centre, metres
     L_direct = ReLU(d_sym(Rot(H), D_direct) - tau_direct)  d_sym: geodesic angle, rad
+               (with approach_only = 1: the angle between the approach axes, as the
+               authors' code does; blends linearly in between)
     L        = beta * L_region + L_direct                  (the paper's constraint loss)
     L_guide  = L + gamma * L_collision + pad_weight * L_pads    (what the sampler follows)
     L_collision = max over cloud points x, open-hand boxes b of depth_b(x)   [m]
@@ -55,26 +57,37 @@ class GuidanceKnobs(NamedTuple):
     collision_margin: jax.Array = 0.0  # m, grows the hand's boxes for L_collision
     pad_weight: jax.Array = 0.0  # weight of L_pads (a fraction, like L_direct's radians); 0 = the paper
     pad_softness: jax.Array = 0.003  # m, width of the pad slab's soft edges in L_pads
+    approach_only: jax.Array = 0.0  # 0: L_direct on the full rotation (paper); 1: approach axis only (authors' code)
 
 
 def default_knobs(beta: float = 10.0, tau_region: float = 0.01, tau_direct: float = 0.35,
                   gamma: float = 0.0, collision_margin: float = 0.0, pad_weight: float = 0.0,
-                  pad_softness: float = 0.003) -> GuidanceKnobs:
+                  pad_softness: float = 0.003, approach_only: float = 0.0) -> GuidanceKnobs:
     """beta = 10 /m makes 1 cm of region error weigh like 0.1 rad (5.7 deg) of orientation.
 
     tau_region = 1 cm and tau_direct = 0.35 rad (20 deg) leave the learned score free to
     pick a stable grasp inside a small neighbourhood of the demonstration; the evaluation
     thresholds of the authors' code are looser (5 cm, 45 deg).  gamma = 0: no collision term;
-    pad_weight = 0: no pad term.
+    pad_weight = 0: no pad term; approach_only = 0: L_direct on the whole rotation (paper).
     """
     return GuidanceKnobs(*(jnp.float32(v) for v in (beta, tau_region, tau_direct, gamma, collision_margin,
-                                                    pad_weight, pad_softness)))
+                                                    pad_weight, pad_softness, approach_only)))
 
 
 def symmetric_angle(rot: jax.Array, target: jax.Array) -> jax.Array:
     """Geodesic angle [rad] from the nearer of rot and rot @ Rz(pi) to target. (..., 3, 3) -> (...)."""
     flip = jnp.asarray(gripper.HALF_TURN_Z, rot.dtype)
     return jnp.minimum(se3.geodesic_distance(rot, target), se3.geodesic_distance(rot @ flip, target))
+
+
+def approach_angle(rot: jax.Array, target: jax.Array) -> jax.Array:
+    """Angle [rad] between the approach (z) axes of rot and target. (..., 3, 3) -> (...).
+    atan2 form: finite gradient everywhere except exactly at 0, which a positive tau_direct hides."""
+    a, b = rot[..., :, 2], target[..., :, 2]
+    cross = jnp.cross(a, b)
+    c2 = jnp.sum(jnp.square(cross), -1)
+    sin = jnp.where(c2 > 1e-12, jnp.sqrt(jnp.where(c2 > 1e-12, c2, 1.0)), 0.0)
+    return jnp.arctan2(sin, jnp.sum(a * b, -1))
 
 
 def region_distance(rot: jax.Array, trans: jax.Array, point: jax.Array) -> jax.Array:
@@ -88,7 +101,9 @@ def region_distance(rot: jax.Array, trans: jax.Array, point: jax.Array) -> jax.A
 def constraint_loss(rot: jax.Array, trans: jax.Array, target: GraspTarget, knobs: GuidanceKnobs) -> jax.Array:
     """L = beta * L_region + L_direct for grasps (..., 3, 3), (..., 3) metres, object frame."""
     l_region = jax.nn.relu(region_distance(rot, trans, target.point) - knobs.tau_region)
-    l_direct = jax.nn.relu(symmetric_angle(rot, target.rot) - knobs.tau_direct)
+    w = knobs.approach_only
+    angle = (1.0 - w) * symmetric_angle(rot, target.rot) + w * approach_angle(rot, target.rot)
+    l_direct = jax.nn.relu(angle - knobs.tau_direct)
     return knobs.beta * l_region + l_direct
 
 

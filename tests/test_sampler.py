@@ -188,3 +188,24 @@ def test_refine_guidance_scales_guidance_in_the_refine_steps_only(refine_guidanc
         assert moved < 1e-6
     else:
         assert moved > 1e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_approach_only_direct_loss_ignores_the_roll_about_the_approach(seed):
+    """approach_only = 1 (the authors' code): L_direct sees only the approach axis, so a roll
+    about it changes nothing; 0 (the paper): the whole rotation counts."""
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(seed), 3)
+    target = guidance.GraspTarget(jnp.zeros(3), se3.random_rotation(k1))
+    rot = se3.random_rotation(k2)
+    roll = se3.so3_exp(jnp.array([0.0, 0.0, 1.1]))  # 63 deg about the gripper's own z
+    trans = jax.random.normal(k3, (3,)) * 0.05
+    ao = guidance.default_knobs(tau_direct=0.0, approach_only=1.0)
+    paper = guidance.default_knobs(tau_direct=0.0)
+    loss = jax.jit(guidance.constraint_loss)
+    assert abs(float(loss(rot, trans, target, ao) - loss(rot @ roll, trans, target, ao))) < 1e-5
+    assert abs(float(loss(rot, trans, target, paper) - loss(rot @ roll, trans, target, paper))) > 1e-3
+    # the approach angle is the angle between the z axes, and its gradient is finite when aligned
+    a = guidance.approach_angle(rot, target.rot)
+    np.testing.assert_allclose(a, np.arccos(np.clip(np.dot(rot[:, 2], target.rot[:, 2]), -1, 1)), atol=1e-5)
+    g = jax.grad(lambda r: guidance.approach_angle(r, target.rot))(target.rot @ roll)
+    chex.assert_tree_all_finite(g)
