@@ -13,6 +13,21 @@ stage_latency() {
     --out "$R/latency-pallas.json" > "$R/latency-pallas.log" 2>&1; tail -6 "$R/latency-pallas.log" | cut -c1-300
   pack
 }
+CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+stage_latency_rows() {  # what issue 2 lacks, each stage only if left() (the caller's seconds to go) allows
+  el latency-objects
+  [ $(left) -gt 40 ] && timeout 60 python -m benchmarks.latency --model paper --backbone dit --grasps "" --objects 32x100 \
+    --out $R/latency-dit-objects.json > $R/latency-objects.log 2>&1; tail -3 $R/latency-objects.log | cut -c1-200; pack
+  el profile
+  [ $(left) -gt 70 ] && timeout 70 python -m benchmarks.profile_step --grasps 1,100 --out $R/prof_f32.json > $R/prof.log 2>&1
+  grep -E "^\||device|Error" $R/prof.log | head -12; pack
+  el latency-plain  # same-call baseline for the command-buffer ratio (the card may differ from earlier calls)
+  [ $(left) -gt 100 ] && timeout 45 python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
+    --out $R/latency-dit-plain.json > $R/latency-plain.log 2>&1; tail -4 $R/latency-plain.log | cut -c1-200
+  el latency-cmdbuf
+  [ $(left) -gt 55 ] && timeout 55 env XLA_FLAGS="$CMDBUF" python -m benchmarks.latency --model paper --backbone dit --grasps 1,100 --objects "" \
+    --out $R/latency-dit-cmdbuf.json > $R/latency-cmdbuf.log 2>&1; tail -5 $R/latency-cmdbuf.log | cut -c1-200; pack
+}
 stage_sim() {
   el sim
   # SIM_ARGS: session 6 measured batch 16384, the grid and the agreement on an H100; larger batches are next
