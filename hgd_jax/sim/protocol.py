@@ -147,12 +147,20 @@ def _quat_angle(q1, q2):
     return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
 
 
+FINGER_OPEN = 0.04  # m, each finger's joint position with the hand open (the Franka's maximum)
+
+
+def _object_model(model, varies, i):
+    """Object i's model from the stacked one: the per-object leaves indexed, the rest shared."""
+    return jax.tree_util.tree_map(lambda x, v: x[i] if v else x, model, varies)
+
+
 def _start_state(m, d0, idx: SceneIndex, obj_pos, obj_quat):
     """The start state (fingers open, object at H^-1) after ``mjx.forward``, and its
     deepest hand-object penetration [m] (>= 0)."""
     qpos = d0.qpos.at[idx.obj_qpos:idx.obj_qpos + 3].set(obj_pos)
     qpos = qpos.at[idx.obj_qpos + 3:idx.obj_qpos + 7].set(obj_quat)
-    qpos = qpos.at[jnp.asarray(idx.finger_qpos)].set(0.04)
+    qpos = qpos.at[jnp.asarray(idx.finger_qpos)].set(FINGER_OPEN)
     d = mjx.forward(m, d0.replace(qpos=qpos, ctrl=jnp.zeros_like(d0.ctrl)))
     return d, jnp.maximum(-jnp.min(d._impl.contact.dist), 0.0)
 
@@ -235,7 +243,7 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
         displacement_shaking=sim(disp_shake),
         rotation_shaking=sim(rot_shake),
         penetration=penetration,
-        opening=jnp.where(outcome == COLLISION, 2 * 0.04, opening),
+        opening=jnp.where(outcome == COLLISION, 2 * FINGER_OPEN, opening),
     )
 
 
@@ -272,8 +280,7 @@ def _chunk(static: _ChunkStatic, model, d0, masks, obj_index, obj_pos, obj_quat,
     varies = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), static.varies)
 
     def one(i, p, q, g):
-        m = jax.tree_util.tree_map(lambda x, v: x[i] if v else x, model, varies)
-        return _simulate_one(m, d0, static.idx, static.cfg, masks, p, q, g)
+        return _simulate_one(_object_model(model, varies, i), d0, static.idx, static.cfg, masks, p, q, g)
 
     return jax.vmap(one)(obj_index, obj_pos, obj_quat, gdir)
 
@@ -284,8 +291,7 @@ def _start_penetration(static: _ChunkStatic, model, d0, obj_index, obj_pos, obj_
     varies = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), static.varies)
 
     def one(i, p, q):
-        m = jax.tree_util.tree_map(lambda x, v: x[i] if v else x, model, varies)
-        return _start_state(m, d0, static.idx, p, q)[1]
+        return _start_state(_object_model(model, varies, i), d0, static.idx, p, q)[1]
 
     return jax.vmap(one)(obj_index, obj_pos, obj_quat)
 
@@ -359,7 +365,7 @@ class GraspChecker:
         out = {k: np.zeros(len(p), np.float32) for k in GraspResult._fields}
         out["outcome"] = np.full(len(p), COLLISION, np.int32)
         out["penetration"] = pen.astype(np.float32)
-        out["opening"][:] = 2 * 0.04  # fingers stay open
+        out["opening"][:] = 2 * FINGER_OPEN  # fingers stay open
         if len(free):
             r = self._run(self._fn, (oi[free], pos[free], quat[free], gdir[free]), chunk)
             for k, v in r.items():
