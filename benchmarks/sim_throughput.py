@@ -9,12 +9,13 @@ compiles that chunk size).  ``check`` prescreens: grasps whose open hand already
 the object (``collision``, decided by one ``mjx.forward``) skip the protocol, so trials/s
 depends on the grasps' collision share, which each row records (``collision_share``), with
 ``protocol_runs_per_s`` (the grasps that ran the whole 325-step protocol, per second);
-``--compare-full`` also times each batch with ``prescreen=False``.  The grid run times checking O objects x G grasps twice (random
-boxes - the primitive fast path - unless --objects mixed): the first call, which compiles
-again when its chunk is of a new shape, and a second, warm one (``seconds_warm``, and
-``trials_per_s`` from it).  Agreement runs the
-same grasps (``scenes.sample_grasps``) on ``scenes.demo_objects('mixed')`` through MJX
-and ``reference_check`` (plain MuJoCo, CPU).  Writes JSON to --out.
+``--compare-full`` also times each batch with ``prescreen=False``.  The grid run times
+checking O objects x G grasps twice (random boxes - the primitive fast path - unless
+--objects mixed): the first call, which compiles again when its chunk is of a new shape,
+and a second, warm one (``seconds_warm``, and ``trials_per_s`` from it); ``--skip-grid``
+leaves it out.  Agreement runs the same grasps (``scenes.sample_grasps``) on
+``scenes.demo_objects('mixed')`` through MJX and ``reference_check`` (plain MuJoCo, CPU).
+``--set FIELD=VALUE`` overrides :class:`hgd_jax.sim.SimConfig` fields.  Writes JSON to --out.
 """
 from __future__ import annotations
 
