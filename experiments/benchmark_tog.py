@@ -608,8 +608,7 @@ def main(argv=None) -> dict:
         if args.report:
             atomic_write_text(args.report, report_markdown(res))
 
-    res = run_benchmark(args, save)
-    save(res)
+    res = run_benchmark(args, save)  # saved after its last method too
     md = report_markdown(res)
     if args.plots:
         res_paths = write_plots(res, args.plots)

@@ -36,18 +36,21 @@ from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
 
+# The swept knobs: (knob field, --option dest, key tag, always in the key, report column).  Optional
+# tags enter a setting's key only when that knob is off its default, so older keys stay valid.
+SWEPT = (("guidance_scale", "alphas", "a", True, "alpha"), ("beta", "betas", "b", True, "beta"),
+         ("step_size", "step_sizes", "step", True, "step"), ("noise_scale", "noise_scales", "noise", True, "noise"),
+         ("gamma", "gammas", "g", True, "gamma"), ("pad_weight", "pad_weights", "p", False, "pad weight"),
+         ("refine_guidance", "refine_guidances", "r", False, "refine alpha x"),
+         ("tau_direct", "tau_directs", "td", False, "tau_direct"),
+         ("approach_only", "approach_only", "ao", False, "approach only"))
+
+
 def _library_defaults() -> dict:
     """The swept knobs' library defaults (float32 values shown to 6 digits, as the grid is parsed)."""
     kn = api.default_knobs()
-    return {n: float(f"{float(v):.6g}") for n, v in (("guidance_scale", kn.sampler.guidance_scale),
-                                                      ("beta", kn.guidance.beta),
-                                                      ("step_size", kn.sampler.step_size),
-                                                      ("noise_scale", kn.sampler.noise_scale),
-                                                      ("gamma", kn.guidance.gamma),
-                                                      ("pad_weight", kn.guidance.pad_weight),
-                                                      ("refine_guidance", kn.sampler.refine_guidance),
-                                                      ("tau_direct", kn.guidance.tau_direct),
-                                                      ("approach_only", kn.guidance.approach_only))}
+    values = {**kn.sampler._asdict(), **kn.guidance._asdict()}
+    return {n: float(f"{float(values[n]):.6g}") for n, *_ in SWEPT}
 
 
 DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0,
@@ -59,21 +62,22 @@ def _floats(s: str) -> list[float]:
     return [float(x) for x in s.split(",") if x.strip()]
 
 
+def _knob(st: dict, name: str) -> float:
+    return st.get(name, DEFAULT[name])  # results written before a knob was swept lack its key
+
+
+def is_default(st: dict) -> bool:
+    return all(_knob(st, n) == DEFAULT[n] for n in DEFAULT)
+
+
 def setting_key(st: dict) -> str:
-    return (f"a={st['guidance_scale']:g} b={st['beta']:g} step={st['step_size']:g} noise={st['noise_scale']:g}"
-            f" g={st.get('gamma', 0.0):g}" + (f" p={st['pad_weight']:g}" if st.get("pad_weight", 0.0) else "")
-            + (f" r={st['refine_guidance']:g}" if st.get("refine_guidance", 1.0) != 1.0 else "")
-            + (f" td={st['tau_direct']:g}" if st.get("tau_direct", DEFAULT["tau_direct"]) != DEFAULT["tau_direct"] else "")
-            + (f" ao={st['approach_only']:g}" if st.get("approach_only", 0.0) else ""))
+    return " ".join(f"{tag}={_knob(st, n):g}" for n, _, tag, always, _ in SWEPT
+                    if always or _knob(st, n) != DEFAULT[n])
 
 
 def grid(args) -> list[dict]:
-    return [{"guidance_scale": a, "beta": b, "step_size": s, "noise_scale": n, "gamma": g, "pad_weight": w,
-             "refine_guidance": r, "tau_direct": td, "approach_only": ao}
-            for a, b, s, n, g, w, r, td, ao in itertools.product(
-                _floats(args.alphas), _floats(args.betas), _floats(args.step_sizes), _floats(args.noise_scales),
-                _floats(args.gammas), _floats(args.pad_weights), _floats(args.refine_guidances),
-                _floats(args.tau_directs), _floats(args.approach_only))]
+    names = [n for n, *_ in SWEPT]
+    return [dict(zip(names, vals)) for vals in itertools.product(*(_floats(getattr(args, d)) for _, d, *_ in SWEPT))]
 
 
 def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float,
@@ -94,7 +98,7 @@ def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, e
 def report_markdown(res: dict) -> str:
     meta = res["meta"]
     rows = res["settings"]
-    dflt = next((r for r in rows if r["knobs"] == DEFAULT), None)
+    dflt = next((r for r in rows if is_default(r["knobs"])), None)
     best = res.get("best")
     out = [f"### Guidance-knob sweep, {bt.label(meta.get('method', 'hgd_1'))}, {meta['split']} split "
            f"({meta['num_cases']} demonstrations, {len(meta['categories'])} categories, {meta['backend']})", "",
@@ -104,24 +108,22 @@ def report_markdown(res: dict) -> str:
            f"`{str(meta['demo_set'].get('digest', ''))[:12]}`; seed {meta['seed']} (same key sequence for every "
            f"setting); tau_region {meta['fixed']['tau_region']:g} m.",
            "",
-           "| alpha | beta | step | noise | gamma | pad weight | refine alpha x | tau_direct | approach only | "
-           "success % | sim % | compliant % | "
+           "| " + " | ".join(col for *_, col in SWEPT) + " | success % | sim % | compliant % | "
            "collision % | slipped % | d success | median region dist (cm) | median angle (deg) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---" * (len(SWEPT) + 8) + "|"]
     for r in rows:
         k = r["knobs"]
-        tag = (" (default)" if k == DEFAULT else "") + (" **best**" if best == r["name"] else "")
+        tag = (" (default)" if is_default(k) else "") + (" **best**" if best == r["name"] else "")
         d = "-" if dflt is None else f"{r['success'] - dflt['success']:+.1f}"
-        out.append(f"| {k['guidance_scale']:g}{tag} | {k['beta']:g} | {k['step_size']:g} | {k['noise_scale']:g} | "
-                   f"{k.get('gamma', 0.0):g} | {k.get('pad_weight', 0.0):g} | {k.get('refine_guidance', 1.0):g} | "
-                   f"{k.get('tau_direct', DEFAULT['tau_direct']):g} | {k.get('approach_only', 0.0):g} | "
-                   f"{r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
+        knobs = [f"{_knob(k, n):g}" for n, *_ in SWEPT]
+        knobs[0] += tag
+        out.append("| " + " | ".join(knobs) + f" | {r['success']:.1f} | {r['sim']:.1f} | {r['compliant']:.1f} | "
                    f"{r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | {d} | "
                    f"{100 * r.get('median_region_distance', np.nan):.2f} | "
                    f"{np.rad2deg(r.get('median_angle', np.nan)):.1f} |")
     for r in res.get("reference", []):
-        out.append(f"| {r['name']} (reference) | - | - | - | - | - | - | - | - | {r['success']:.1f} | {r['sim']:.1f} | "
+        out.append(f"| {r['name']} (reference) |" + " - |" * (len(SWEPT) - 1) + f" {r['success']:.1f} | {r['sim']:.1f} | "
                    f"{r['compliant']:.1f} | {r['collision']:.1f} | "
                    f"{100.0 * r['outcomes'].get('slipped', 0) / r['n']:.1f} | - | - | - |")
     out += ["", "success = simulated success AND task-compliant; collision / slipped: simulated outcome shares. "
