@@ -1,4 +1,5 @@
 """Tests of the MJX grasp-success check (CPU, small batches; one compile per checker)."""
+import types
 import chex
 import numpy as np
 import pytest
@@ -197,3 +198,24 @@ def test_checkers_of_one_layout_share_one_compiled_function():
     assert protocol._chunk._cache_size() == n
     assert list(r_small.outcome) == [sim.SUCCESS] * 2
     assert list(r_wide.outcome) == [sim.COLLISION] * 2
+
+
+@pytest.mark.parametrize("n, chunk, lengths", [
+    (37, 16, [16, 16, 8]),   # the remainder (5) runs padded to 8, not to a whole chunk
+    (33, 16, [16, 16, 2]),   # at least an eighth of a chunk: few compiled shapes
+    (64, 16, [16] * 4),
+    (5, 16, [8]),            # fewer than a chunk: the next power of two
+    (1, 16, [1]),
+])
+def test_chunks_pad_only_the_remainder(n, chunk, lengths):
+    seen = []
+
+    def fn(model, i, x):
+        seen.append(len(i))
+        return {"i": i, "x": 2 * x}
+
+    i, x = np.arange(n), np.linspace(0.0, 1.0, n)
+    out = sim.GraspChecker._run(types.SimpleNamespace(model=None), fn, (i, x), chunk)
+    assert seen == lengths
+    np.testing.assert_array_equal(out["i"], i)
+    np.testing.assert_allclose(out["x"], 2 * x, rtol=1e-6)

@@ -301,6 +301,21 @@ def _chunks(n: int, chunk_size: int) -> int:
     return min(chunk_size, 1 << max(n - 1, 0).bit_length())
 
 
+TAIL_FLOOR = 8  # a remainder chunk is padded to at least chunk / TAIL_FLOOR grasps
+
+
+def _chunk_lengths(n: int, chunk_size: int) -> list[int]:
+    """Padded lengths of the chunks that run n grasps: full chunks of ``_chunks(n, chunk_size)``,
+    then the remainder padded to the next power of two, at least a ``TAIL_FLOOR``-th of a chunk.
+
+    So a batch just over one chunk (common after the prescreen drops the collisions) costs one
+    chunk and a small one, not two, while the compiled shapes stay few: the chunk and at most
+    log2(TAIL_FLOOR) smaller powers of two below it."""
+    c = _chunks(n, chunk_size)
+    full, rem = divmod(n, c)
+    return [c] * full + ([min(c, max(_chunks(rem, c), c // TAIL_FLOOR))] if rem else [])
+
+
 class GraspChecker:
     """Stacked same-structure MJX models of several objects and a jitted batched check.
 
@@ -334,8 +349,9 @@ class GraspChecker:
     def check(self, obj_index, poses, chunk_size: int | None = None, prescreen: bool = True) -> GraspResult:
         """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,).
 
-        Runs in chunks of ``chunk_size`` (default ``config.chunk_size``) grasps; the last
-        chunk is padded, so each chunk size compiles once.  Fewer grasps than a chunk run
+        Runs in chunks of ``chunk_size`` (default ``config.chunk_size``) grasps; the remainder
+        runs as one more chunk padded to the next power of two (at least an eighth of a chunk),
+        so a few chunk sizes compile once each.  Fewer grasps than a chunk run
         as one chunk padded to the next power of two (at most ``chunk_size``), so calls with
         varying small batch sizes share a few compiled shapes instead of one per size.
 
@@ -379,13 +395,11 @@ class GraspChecker:
     def _run(self, fn, arrays, chunk_size: int):
         """``fn(model, *arrays)`` over chunks of ``arrays`` (leading axis n), the last padded;
         -> dict of numpy arrays (n, ...)."""
-        n = len(arrays[0])
-        c = _chunks(n, chunk_size)
         dtypes = (jnp.int32,) + (jnp.float32,) * (len(arrays) - 1)
-        outs = []
-        for s in range(0, n, c):
-            sl = slice(s, min(s + c, n))
-            k = sl.stop - sl.start
+        outs, s = [], 0
+        for c in _chunk_lengths(len(arrays[0]), chunk_size):
+            sl = slice(s, min(s + c, len(arrays[0])))
+            k, s = sl.stop - sl.start, s + c
             pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]
             r = fn(self.model, *(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
             outs.append({key: np.asarray(v)[:k] for key, v in r.items()})
