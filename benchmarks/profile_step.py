@@ -42,7 +42,7 @@ def _kernels(compiled) -> dict:
     return {
         "fusions": len(re.findall(r"= \S+ fusion\(", body)),
         "custom_calls": len(re.findall(r"custom-call\(", body)),
-        "gemms": len(re.findall(r"(cublas|gemm)", body)),
+        "gemms": len(re.findall(r"^.*(?:cublas|gemm).*$", body, re.M)),  # lines, not matches: one cuBLAS line names both
         "instructions": body.count("\n"),
     }
 
