@@ -96,7 +96,9 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     return out
 
 
-def agreement(args, cfg) -> dict:
+def agreement(args, cfg, ref_cfg=None) -> dict:
+    """MJX (``cfg``) against plain MuJoCo (``ref_cfg``, default ``cfg``) on the same sampled grasps."""
+    ref_cfg = ref_cfg or cfg
     objs = scenes.demo_objects(args.agree_objects, seed=2, kind="mixed")
     per = max(1, args.agree_grasps // len(objs))
     poses = [scenes.sample_grasps(o, per, seed=100 + i) for i, o in enumerate(objs)]
@@ -106,7 +108,7 @@ def agreement(args, cfg) -> dict:
     mjx_out = checker.check(idx, np.concatenate(poses), chunk_size=min(args.agree_chunk, len(idx))).outcome
     mjx_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ref_out = np.concatenate([sim.reference_check(o, p, cfg).outcome for o, p in zip(objs, poses)])
+    ref_out = np.concatenate([sim.reference_check(o, p, ref_cfg).outcome for o, p in zip(objs, poses)])
     ref_s = time.perf_counter() - t0
     conf = np.zeros((5, 5), int)
     np.add.at(conf, (ref_out, mjx_out), 1)
@@ -118,6 +120,7 @@ def agreement(args, cfg) -> dict:
         print("   ", " ".join(f"{v:5d}" for v in r))
     return dict(n_grasps=int(len(idx)), n_objects=len(objs), agreement=agree, confusion=conf.tolist(),
                 per_object=per_obj, mjx_seconds_incl_compile=mjx_s, reference_seconds=ref_s,
+                reference_config="default" if ref_cfg == sim.default_config() else "same as MJX",
                 reference_trials_per_s=len(idx) / ref_s)
 
 
@@ -158,6 +161,9 @@ def main(argv=None):
                          "whole protocol): the ratio on the same card")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="SimConfig overrides, e.g. solver_iterations=4 (the JSON records the whole config)")
+    ap.add_argument("--reference-default", action="store_true",
+                    help="run the plain-MuJoCo reference with the default config while MJX uses --set's: "
+                         "does a cheaper MJX setting still agree with the default protocol?")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     cfg = sim.default_config(**config_overrides(args.set))
@@ -177,7 +183,7 @@ def main(argv=None):
         report["throughput"] = throughput(args, cfg, save_part)
         save()
     if args.agree_grasps > 0:
-        report["agreement"] = agreement(args, cfg)
+        report["agreement"] = agreement(args, cfg, sim.default_config() if args.reference_default else cfg)
     save()
     if "throughput" in report:
         print("\n| batch | prescreen | trials/s | protocol runs/s | collisions | grasps | seconds |\n"
