@@ -21,6 +21,11 @@ plain MuJoCo with ``--sim reference``) and for task compliance (:mod:`hgd_jax.me
 Times are wall-clock per object of the jitted call after a warm-up (first object run
 once untimed), including the demonstration -> target step.  Outputs: JSON (``--out``),
 markdown tables (``--report``), plots (``--plots DIR``: success vs time, per category).
+
+Keys: one stream from ``--seed``, split in the order of ``--methods``, so a method's row
+reproduces exactly only with the same ``--methods`` list.  The spread this gives the
+model-free baselines is a few points: on the test set ``--methods rta_sv`` alone gives
+35.2 %, the same method sixth of seven 32.0 %, second of two 32.8 %.
 """
 from __future__ import annotations
 
@@ -187,6 +192,8 @@ class Case:
 def make_cases(records, num_points: int, seed: int, hand_model):
     cases = []
     objs = {}
+    # jitted once (the hand model closed over): eager, the hand forward dominated this loop
+    to_target = jax.jit(lambda hand, cloud: demo_to_target(hand, cloud, model=hand_model))
     for r in records:
         if r.spec.object_name not in objs:
             objs[r.spec.object_name] = make_object(r.spec.category, r.spec.object_seed)
@@ -195,8 +202,7 @@ def make_cases(records, num_points: int, seed: int, hand_model):
         cloud = sample_surface(obj, num_points, seed=rng).points
         cams = [random_camera(np.random.default_rng([seed, r.spec.object_seed, k])) for k in range(4)]
         views = [sample_partial(obj, num_points, camera=c, seed=rng) for c in cams]
-        tgt = demo_to_target(mano_lib.ManoParams(*(jnp.asarray(x) for x in r.params)), jnp.asarray(cloud),
-                             model=hand_model)
+        tgt = to_target(mano_lib.ManoParams(*(jnp.asarray(x) for x in r.params)), jnp.asarray(cloud))
         cases.append(Case(obj, r, cloud, views, guidance.GraspTarget(tgt.point, tgt.rot)))
     return cases
 
@@ -411,6 +417,11 @@ def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extr
                    "time": float(times[ci]), **(extras[ci] or {}), **per_case[ci]} for ci, c in enumerate(cases)]}
 
 
+def phase(msg: str) -> None:
+    """One progress line on stderr (also under --quiet, so a bounded GPU call's log shows how far it got)."""
+    print(f"[benchmark_tog] {msg}", file=sys.stderr, flush=True)
+
+
 def run_benchmark(args, sink=lambda res: None) -> dict:
     """Every method on every case; each method is sampled, simulated and summarised before
     the next, and ``sink(res)`` gets the result so far after each (a cut run keeps its rows)."""
@@ -424,8 +435,11 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
     hand_model = builtin_hand() if args.mano is None else mano_lib.hand_model(args.mano)
     demo_dir = args.demos or os.path.join(tempfile.gettempdir(), f"hgd_demos_{'small' if small else 'full'}_"
                                           f"{per_cat}_{args.demo_seed}")
+    t0 = time.perf_counter()
     cases, t_demos = load_cases(demo_dir, "test", per_cat, args.demo_seed, cats, tasks, hand_model,
                                 args.num_points, args.seed, args.max_demos, progress=not args.quiet)
+    t_cases = time.perf_counter() - t0
+    phase(f"{len(cases)} cases ready ({t_demos:.1f} s demo set, {t_cases - t_demos:.1f} s objects and clouds)")
     demo_meta = demo_set_meta(demo_dir)  # now: the set read, whatever happens to the folder later
     params, cfg, src = load_model(args.params, "dit", small, args.seed)
     need_mlp = any(parse_method(m)[0] == "mlp" for m in methods)
@@ -436,7 +450,11 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
     fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
                         args.collision_gamma, args.pad_weight)
     key = jax.random.PRNGKey(args.seed)
+    t0 = time.perf_counter()
     checker = case_checker(cases) if args.sim == "mjx" else None
+    t_checker = time.perf_counter() - t0
+    if checker is not None:
+        phase(f"MJX checker for {len(checker.objects)} objects built in {t_checker:.1f} s")
     cats_of = [c.record.spec.category for c in cases]
     res = {"meta": {"small": small, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
@@ -446,17 +464,23 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
                     "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed,
                     "methods_planned": list(methods),
-                    "seconds": {"demos": t_demos, "sim": 0.0}},
+                    "seconds": {"demos": t_demos, "cases": t_cases, "checker_build": t_checker, "sim": 0.0}},
            "paper": {k: {"success": v[0], "time": v[1]} for k, v in PAPER.items()},
            "methods": {}}
     from tqdm import tqdm
     for m in tqdm(methods, desc="methods", disable=args.quiet):
+        t0 = time.perf_counter()
         poses, times, extras, key = run_method(fns[m], cases, key)
+        wall = time.perf_counter() - t0
         outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = evaluate(cases, poses[None], args.sim,
                                                                                  checker)
         res["meta"]["seconds"]["sim"] += t_sim
         res["methods"][m] = summarize_method(m, cases, outcome[0], comp[0], pads_ok[0], appr_ok[0], times, extras,
                                              region_ok[0], pad_parts[0], poses)
+        # wall seconds: the warm-up call (compile) is the sampling wall time less the timed calls
+        res["methods"][m]["seconds"] = {"sampling": wall, "warmup": wall - float(times.sum()), "sim": t_sim}
+        phase(f"{m}: sampled in {wall:.1f} s ({wall - times.sum():.1f} s warm-up), simulated in {t_sim:.1f} s, "
+              f"success {res['methods'][m]['success']:.1f} %")
         sink(res)
     return res
 

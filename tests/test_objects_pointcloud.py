@@ -4,7 +4,7 @@ import pytest
 import trimesh
 
 from hgd_jax.objects import ObjectSDF, make_object, to_trimesh
-from hgd_jax.objects.pointcloud import sample_mesh_surface, sample_partial, sample_surface, visible
+from hgd_jax.objects.pointcloud import random_camera, sample_mesh_surface, sample_partial, sample_surface, visible
 from hgd_jax.shapes import CompoundObject, Primitive
 
 
@@ -148,3 +148,16 @@ def test_mesh_surface_samples():
     pc = sample_mesh_surface(m, 500, seed=0)
     on_face = np.isclose(np.abs(pc.points), [0.02, 0.03, 0.05], atol=1e-7).any(-1)
     assert on_face.all() and pc.part_names == ("body",) and (pc.parts == 0).all()
+
+
+@pytest.mark.parametrize("cat, seed", [("mug", 1), ("power_drill", 2), ("scissors", 3), ("fryingpan", 0)])
+def test_stopping_rays_at_the_bounds_changes_nothing(cat, seed):
+    # the same visibility as tracing every ray all the way to the camera (an SDF without bounds)
+    obj = make_object(cat, seed)
+    sdf = ObjectSDF(obj)
+    full = sample_surface(obj, 400, seed=seed)
+    for k in range(3):
+        cam = random_camera(np.random.default_rng([seed, k]))
+        fast = visible(sdf, full.points, full.normals, cam)
+        slow = visible(lambda x: sdf(x), full.points, full.normals, cam)
+        np.testing.assert_array_equal(fast, slow)

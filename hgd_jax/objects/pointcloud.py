@@ -143,13 +143,23 @@ def visible(sdf: ObjectSDF, points: np.ndarray, normals: np.ndarray, camera, max
 
     Points facing away from the camera are invisible.  Sphere tracing with steps of the
     (lower-bound) signed distance, at least `min_step` metres, so only features thinner
-    than `min_step` could be missed.
+    than `min_step` could be missed.  A ray stops once it leaves the object's bounds
+    (``sdf.bounds``, when the SDF has them): nothing beyond can block it, and most of the
+    steps towards a camera 0.6 m away are spent out there.
     """
     cam = np.asarray(camera, float)
     p = np.asarray(points, float)
     to_cam = cam - p
     dist = np.linalg.norm(to_cam, axis=-1)
     d = to_cam / np.maximum(dist[:, None], 1e-12)
+    bounds = getattr(sdf, "bounds", None)
+    if bounds is not None:  # slab test: where each ray leaves the (slightly padded) bounding box
+        b = np.asarray(bounds, float)
+        lo, hi = b[0] - 1e-4, b[1] + 1e-4
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo - p) / d, (hi - p) / d
+        t_far = np.where(d != 0, np.maximum(t1, t2), np.inf).min(-1)
+        dist = np.minimum(dist, np.maximum(t_far, 0.0))
     vis = np.einsum("ij,ij->i", np.asarray(normals, float), d) > 1e-3
     active = np.nonzero(vis)[0]
     t = np.full(len(p), 1e-5)
