@@ -477,9 +477,9 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
         res["meta"]["seconds"]["sim"] += t_sim
         res["methods"][m] = summarize_method(m, cases, outcome[0], comp[0], pads_ok[0], appr_ok[0], times, extras,
                                              region_ok[0], pad_parts[0], poses)
-        # wall seconds: the warm-up call (compile) is the sampling wall time less the timed calls
-        res["methods"][m]["seconds"] = {"sampling": wall, "warmup": wall - float(times.sum()), "sim": t_sim}
-        phase(f"{m}: sampled in {wall:.1f} s ({wall - times.sum():.1f} s warm-up), simulated in {t_sim:.1f} s, "
+        warmup = wall - float(times.sum())  # the untimed first call (compile): wall time less the timed calls
+        res["methods"][m]["seconds"] = {"sampling": wall, "warmup": warmup, "sim": t_sim}
+        phase(f"{m}: sampled in {wall:.1f} s ({warmup:.1f} s warm-up), simulated in {t_sim:.1f} s, "
               f"success {res['methods'][m]['success']:.1f} %")
         sink(res)
     return res

@@ -393,7 +393,8 @@ class GraspChecker:
         return {"penetration": _start_penetration(self._static, model, self._d0, obj_index, obj_pos, obj_quat)}
 
     def _run(self, fn, arrays, chunk_size: int):
-        """``fn(model, *arrays)`` over chunks of ``arrays`` (leading axis n), the last padded;
+        """``fn(model, *arrays)`` over chunks of ``arrays`` (leading axis n) of the lengths
+        :func:`_chunk_lengths` gives, a short one padded with its last grasp;
         -> dict of numpy arrays (n, ...)."""
         dtypes = (jnp.int32,) + (jnp.float32,) * (len(arrays) - 1)
         outs, s = [], 0
