@@ -456,7 +456,8 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
     if checker is not None:
         phase(f"MJX checker for {len(checker.objects)} objects built in {t_checker:.1f} s")
     cats_of = [c.record.spec.category for c in cases]
-    res = {"meta": {"small": small, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+    res = {"meta": {"small": small, "device": str(jax.devices()[0]), "card": jax.devices()[0].device_kind,
+                    "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
                     "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
                     "num_points": args.num_points,
@@ -507,7 +508,7 @@ def report_markdown(res: dict) -> str:
     meth = res["methods"]
     meta = res["meta"]
     out = [f"### Task-oriented grasping ({meta['num_cases']} demonstrations, {len(meta['categories'])} categories, "
-           f"{meta['backend']}: {meta['device']})", "",
+           f"{meta['backend']}: {meta.get('card', meta['device'])})", "",
            f"Checkpoint: `{meta['params']}`" + (f", MLP: `{meta['params_mlp']}`" if meta.get("params_mlp") else "")
            + f"; sim: {meta['sim']}; sampler {meta['sampler']['num_levels']} x {meta['sampler']['steps_per_level']}"
            f" + {meta['sampler']['refine_steps']}; demo set v{meta['demo_set'].get('version')} "
