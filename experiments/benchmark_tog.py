@@ -399,7 +399,7 @@ def summarize_method(m: str, cases, outcome, comp, pads_ok, appr_ok, times, extr
     per_case = [{"demo_region_on_part": on_part[ci],
                  **({} if region_ok is None else {"region_ok": bool(region_ok[ci])}),
                  **({} if pad_parts is None else {"pad_parts": [str(x) for x in pad_parts[ci]]}),
-                 **({} if poses is None else {"pose": [round(float(x), 6) for x in np.asarray(poses[ci])[:3].ravel()]})}
+                 **({} if poses is None else {"pose": [round(float(x), 9) for x in np.asarray(poses[ci])[:3].ravel()]})}
                 for ci in range(len(cases))]
     authors = None if region_ok is None else np.asarray(region_ok, bool)
     return {
@@ -460,7 +460,7 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
                     "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
                     "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
-                    "num_points": args.num_points,
+                    "num_points": args.num_points, "mano": args.mano,
                     "demo_set": demo_meta,
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
                     "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed,
