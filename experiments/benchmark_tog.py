@@ -225,9 +225,9 @@ def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_m
                 # kn: Knobs override (traced, no recompile)
                 r = f(p, jnp.asarray(case.cloud, jnp.float32), case.record.params_j, key,
                       base if kn is None else kn, hand_model)
-                g = np.asarray(r.grasps[0])
-                return g, {"loss": float(r.loss[0]), "region_distance": float(r.region_distance[0]),
-                           "angle": float(r.angle[0]), "penetration": float(r.penetration[0])}
+                r = jax.device_get(r)  # one transfer, then numpy indexing (no per-field device ops)
+                return np.asarray(r.grasps[0]), {"loss": float(r.loss[0]), "region_distance": float(r.region_distance[0]),
+                                                 "angle": float(r.angle[0]), "penetration": float(r.penetration[0])}
             fns[m] = run
         elif fam == "demograsp":
             f = jax.jit(lambda cloud, mano: demograsp(cloud, mano, model=hand_model))
