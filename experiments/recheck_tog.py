@@ -82,7 +82,7 @@ def cases_of(res: dict, demo_dir: str | None = None, mano: str | None = None):
     return cases
 
 
-def recheck(res: dict, cases, sim: str, methods=None) -> dict:
+def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = None) -> dict:
     """A copy of ``res`` with every (chosen) method re-simulated by ``sim``; each method gets
     ``agreement`` (fraction of cases whose outcome code is unchanged) and ``outcome_was``."""
     from hgd_jax import sim as sim_lib
@@ -91,7 +91,11 @@ def recheck(res: dict, cases, sim: str, methods=None) -> dict:
     if unknown:
         raise SystemExit(f"not in the result: {', '.join(unknown)}")
     poses = np.stack([[pose_from_rows(c["pose"]) for c in res["methods"][m]["cases"]] for m in methods])
-    checker = bt.case_checker(cases) if sim == "mjx" else None
+    sim_cfg = None
+    if chunk_size:
+        import dataclasses
+        sim_cfg = dataclasses.replace(sim_lib.default_config(), chunk_size=int(chunk_size))
+    checker = bt.case_checker(cases, sim_cfg) if sim == "mjx" else None
     outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = bt.evaluate(cases, poses, sim, checker)
     out = copy.deepcopy(res)
     out["meta"]["sim"] = sim
@@ -137,6 +141,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--methods", default=None, help="comma-separated (default: all in the result)")
     ap.add_argument("--demos", default=None, help="the demo set (default: the result's meta.demo_set.dir)")
     ap.add_argument("--mano", default=None)
+    ap.add_argument("--chunk", type=int, default=None, help="MJX grasps per compiled call (default: SimConfig's)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--report", default=None)
     args = ap.parse_args(argv)
@@ -144,7 +149,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     cases = cases_of(res, args.demos, args.mano)
     print(f"[recheck_tog] {len(cases)} cases rebuilt in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
-    out = recheck(res, cases, args.sim, args.methods.split(",") if args.methods else None)
+    out = recheck(res, cases, args.sim, args.methods.split(",") if args.methods else None, args.chunk)
     print(f"[recheck_tog] simulated in {out['meta']['rechecked_from']['seconds_sim']:.1f} s", file=sys.stderr)
     atomic_write_text(args.out, json.dumps(out, indent=1))
     md = agreement_markdown(out)
