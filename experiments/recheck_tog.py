@@ -32,7 +32,8 @@ _OWN_KEYS = {"object", "task", "part", "outcome", "compliant", "time", "demo_reg
 
 def pose_from_rows(rows) -> np.ndarray:
     """(4, 4) pose from the 12 stored numbers (rows 0-2), the rotation re-orthonormalised:
-    the JSON rounds to 1e-6, which a strict rigidity check would otherwise reject."""
+    the JSON rounds (to 1e-9; files before session 9 to 1e-6), which a strict rigidity check
+    would otherwise reject."""
     top = np.asarray(rows, np.float64).reshape(3, 4)
     u, _, vt = np.linalg.svd(top[:, :3])
     rot = u @ vt
@@ -84,17 +85,15 @@ def cases_of(res: dict, demo_dir: str | None = None, mano: str | None = None):
 
 def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = None) -> dict:
     """A copy of ``res`` with every (chosen) method re-simulated by ``sim``; each method gets
-    ``agreement`` (fraction of cases whose outcome code is unchanged) and ``outcome_was``."""
+    ``agreement`` (fraction of cases whose outcome code is unchanged), ``success_was`` (the
+    stored success %) and ``confusion`` (stored outcome x new outcome counts)."""
     from hgd_jax import sim as sim_lib
     methods = list(methods or res["methods"])
     unknown = [m for m in methods if m not in res["methods"]]
     if unknown:
         raise SystemExit(f"not in the result: {', '.join(unknown)}")
     poses = np.stack([[pose_from_rows(c["pose"]) for c in res["methods"][m]["cases"]] for m in methods])
-    sim_cfg = None
-    if chunk_size:
-        import dataclasses
-        sim_cfg = dataclasses.replace(sim_lib.default_config(), chunk_size=int(chunk_size))
+    sim_cfg = sim_lib.default_config(chunk_size=int(chunk_size)) if chunk_size else None
     checker = bt.case_checker(cases, sim_cfg) if sim == "mjx" else None
     outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = bt.evaluate(cases, poses, sim, checker)
     out = copy.deepcopy(res)
