@@ -57,14 +57,14 @@ stage_eval() {  # $1: checkpoints (see ckpt_args); $2: timeout (s)
     --objects-per-category 1 --grasps 32 --out $R/eval_sampler.json > $R/eval.log 2>&1; tail -6 $R/eval.log
   pack
 }
-stage_train() {  # $1: seconds of training per backbone (both in parallel; STEPS caps the steps); parameters -> $OUT
+stage_train() {  # $1: seconds of training per backbone (BACKBONES, default both, in parallel; STEPS caps the steps); parameters -> $OUT
   el train $1 s
-  for bb in dit mlp; do
+  for bb in ${BACKBONES:-dit mlp}; do
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout $(($1 + 45)) python -m experiments.train --config paper --backbone $bb \
       --data ${DATA:-data_cache/grasps_cpu8} --steps ${STEPS:-200000} --steps-per-call 250 --lr 3e-4 --time-limit $1 \
       --out /tmp/runs/$bb > $R/train_$bb.log 2>&1 &
   done
   wait
-  for bb in dit mlp; do tail -2 $R/train_$bb.log; cp /tmp/runs/$bb/params.npz $OUT/${bb}_params.npz; cp /tmp/runs/$bb/state.npz $OUT/${bb}_state.npz; cp /tmp/runs/$bb/log.csv $R/${bb}_log.csv; done
+  for bb in ${BACKBONES:-dit mlp}; do tail -2 $R/train_$bb.log; cp /tmp/runs/$bb/params.npz $OUT/${bb}_params.npz; cp /tmp/runs/$bb/state.npz $OUT/${bb}_state.npz; cp /tmp/runs/$bb/log.csv $R/${bb}_log.csv; done
   pack
 }

@@ -73,7 +73,8 @@ def cases_of(res: dict, demo_dir: str | None = None, mano: str | None = None):
     hand = builtin_hand() if mano is None else bt.mano_lib.hand_model(mano)
     cats = meta["categories"] if meta.get("small") else None
     tasks = meta["tasks"] if meta.get("small") else None
-    cases, _ = bt.load_cases(demo_dir, ds.get("split", "test"), 1, ds.get("seed", 0), cats, tasks, hand,
+    per_cat = -(-meta["num_cases"] // (len(meta["categories"]) * len(meta["tasks"])))  # objects per category
+    cases, _ = bt.load_cases(demo_dir, ds.get("split", "test"), per_cat, ds.get("seed", 0), cats, tasks, hand,
                              meta["num_points"], meta["seed"], meta["num_cases"], progress=False)
     first = next(iter(res["methods"].values()))["cases"]
     got = [(c.record.spec.object_name, c.record.spec.task) for c in cases]
