@@ -13,8 +13,9 @@ depends on the grasps' collision share, which each row records (``collision_shar
 checking O objects x G grasps twice (random boxes - the primitive fast path - unless
 --objects mixed): the first call, which compiles again when its chunk is of a new shape,
 and a second, warm one (``seconds_warm``, and ``trials_per_s`` from it); ``--skip-grid``
-leaves it out.  Agreement runs the same grasps (``scenes.sample_grasps``) on
-``scenes.demo_objects('mixed')`` through MJX and ``reference_check`` (plain MuJoCo, CPU).
+leaves it out.  Agreement runs the same grasps through MJX and ``reference_check`` (plain
+MuJoCo, CPU): spread-out grasps (``scenes.sample_grasps``) on ``scenes.demo_objects('mixed')``
+and antipodal candidates on thin procedural objects (``--agree-thin``), reported per set.
 ``--set FIELD=VALUE`` overrides :class:`hgd_jax.sim.SimConfig` fields.  Writes JSON to --out.
 """
 from __future__ import annotations
@@ -31,6 +32,8 @@ import mujoco
 import numpy as np
 
 from hgd_jax import atomic, sim
+from hgd_jax import objects as objects_lib
+from hgd_jax.objects import procedural
 from hgd_jax.sim import scenes
 
 
@@ -96,14 +99,28 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     return out
 
 
+def agreement_objects(n_mixed: int, thin: list[str]) -> tuple[list, list[str]]:
+    """The agreement set: ``n_mixed`` demo objects (box, heavy bar, sphere, capsule, mug, cone)
+    and one validation-split procedural object per ``thin`` category (pen, pincer, ...: thin,
+    light parts, where session 9 found MJX and plain MuJoCo disagreeing); -> (objects, set names)."""
+    objs = scenes.demo_objects(n_mixed, seed=2, kind="mixed") if n_mixed else []
+    val = procedural.SPLIT_SEED_OFFSET["val"]
+    objs += [procedural.make_object(c, val + i) for i, c in enumerate(thin)]
+    return objs, ["mixed"] * n_mixed + ["thin"] * len(thin)
+
+
 def agreement(args, cfg, ref_cfg=None) -> dict:
-    """MJX (``cfg``) against plain MuJoCo (``ref_cfg``, default ``cfg``) on the same sampled grasps."""
+    """MJX (``cfg``) against plain MuJoCo (``ref_cfg``, default ``cfg``) on the same grasps:
+    spread-out grasps (:func:`scenes.sample_grasps`) on the mixed objects, antipodal
+    candidates (as the training data's) on the thin ones."""
     ref_cfg = ref_cfg or cfg
-    objs = scenes.demo_objects(args.agree_objects, seed=2, kind="mixed")
+    thin = [c for c in args.agree_thin.split(",") if c]
+    objs, sets = agreement_objects(args.agree_objects, thin)
     per = max(1, args.agree_grasps // len(objs))
-    poses = [scenes.sample_grasps(o, per, seed=100 + i) for i, o in enumerate(objs)]
+    poses = [scenes.sample_grasps(o, per, seed=100 + i) if s == "mixed" else
+             objects_lib.sample_antipodal(o, per, seed=100 + i).poses[:per] for i, (o, s) in enumerate(zip(objs, sets))]
     checker = sim.make_checker(objs, cfg)
-    idx = np.repeat(np.arange(len(objs)), per)
+    idx = np.concatenate([np.full(len(p), i) for i, p in enumerate(poses)])
     t0 = time.perf_counter()
     mjx_out = checker.check(idx, np.concatenate(poses), chunk_size=min(args.agree_chunk, len(idx))).outcome
     mjx_s = time.perf_counter() - t0
@@ -112,14 +129,20 @@ def agreement(args, cfg, ref_cfg=None) -> dict:
     ref_s = time.perf_counter() - t0
     conf = np.zeros((5, 5), int)
     np.add.at(conf, (ref_out, mjx_out), 1)
-    per_obj = {o.name: float(np.mean(mjx_out[idx == i] == ref_out[idx == i])) for i, o in enumerate(objs)}
-    agree = float(np.mean(mjx_out == ref_out))
-    print(f"  MJX vs MuJoCo: {agree * 100:.1f} % of {len(idx)} grasps on {len(objs)} objects agree", flush=True)
+    same = mjx_out == ref_out
+    per_obj = {o.name: float(np.mean(same[idx == i])) for i, o in enumerate(objs)}
+    in_set = np.array(sets)[idx]
+    per_set = {s: dict(n_grasps=int(np.sum(in_set == s)), agreement=float(np.mean(same[in_set == s])))
+               for s in dict.fromkeys(sets)}
+    agree = float(np.mean(same))
+    print(f"  MJX vs MuJoCo: {agree * 100:.1f} % of {len(idx)} grasps on {len(objs)} objects agree ("
+          + ", ".join(f"{s} {100 * v['agreement']:.1f} % of {v['n_grasps']}" for s, v in per_set.items()) + ")",
+          flush=True)
     print("  confusion (rows MuJoCo, cols MJX; " + ", ".join(sim.OUTCOME_NAMES) + "):")
     for r in conf:
         print("   ", " ".join(f"{v:5d}" for v in r))
     return dict(n_grasps=int(len(idx)), n_objects=len(objs), agreement=agree, confusion=conf.tolist(),
-                per_object=per_obj, mjx_seconds_incl_compile=mjx_s, reference_seconds=ref_s,
+                per_set=per_set, per_object=per_obj, mjx_seconds_incl_compile=mjx_s, reference_seconds=ref_s,
                 reference_config="default" if ref_cfg == sim.default_config() else "same as MJX",
                 reference_trials_per_s=len(idx) / ref_s)
 
@@ -152,7 +175,9 @@ def main(argv=None):
     ap.add_argument("--grid", default="4x16" if cpu else "100x100", help="OBJECTSxGRASPS for the wall-time run")
     ap.add_argument("--objects", choices=["boxes", "mixed"], default="boxes")
     ap.add_argument("--agree-grasps", type=int, default=0 if cpu else 300)
-    ap.add_argument("--agree-objects", type=int, default=6)
+    ap.add_argument("--agree-objects", type=int, default=6, help="mixed demo objects in the agreement set")
+    ap.add_argument("--agree-thin", default="pen,pincer,toothbrush,wrench",
+                    help="categories of the thin procedural objects (validation split) in the agreement set")
     ap.add_argument("--agree-chunk", type=int, default=64 if cpu else 512)
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-grid", action="store_true", help="batch rows only (no grid wall-time run)")

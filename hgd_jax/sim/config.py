@@ -22,7 +22,9 @@ class SimConfig:
     Contacts: ``condim`` 4 (sliding + torsional friction; the torsional coefficient
     ``torsional_friction`` m models the finger pads' contact patch, so point contacts
     cannot spin freely); ``multiccd`` gives plain MuJoCo several contact points per
-    convex pair, as MJX's manifolds have.
+    convex pair, as MJX's manifolds have; ``contact_midpoint`` moves MJX's box / convex
+    face contacts midway between the surfaces, where C MuJoCo puts them
+    (:mod:`hgd_jax.sim.contacts`; off reproduces results before session 10).
     Physics (MuJoCo option): ``timestep`` s, ``solver_iterations`` / ``ls_iterations``
     of the Newton solver, float32 in MJX.  Hand: ``grip_force`` N per finger (Franka
     datasheet: 70 N continuous), ``finger_damping`` N s/m sets the closing speed
@@ -56,6 +58,7 @@ class SimConfig:
     condim: int = 4
     torsional_friction: float = 0.005
     multiccd: bool = True
+    contact_midpoint: bool = True
     contact_solref: tuple[float, float] = (0.01, 1.0)
     contact_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     close_time: float = 0.3

@@ -34,6 +34,7 @@ from mujoco import mjx
 from hgd_jax import se3
 from hgd_jax.shapes import CompoundObject
 from hgd_jax.sim import mjcf, objects
+from hgd_jax.sim.contacts import midpoint_manifolds
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, SLIPPED, SUCCESS, UNSTABLE, GraspResult, SimConfig,
                                 default_config)
 from hgd_jax.sim.trajectory import hand_motion, motion_time
@@ -402,7 +403,8 @@ class GraspChecker:
             sl = slice(s, min(s + c, len(arrays[0])))
             k, s = sl.stop - sl.start, s + c
             pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]
-            r = fn(self.model, *(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
+            with midpoint_manifolds(self.config.contact_midpoint):  # read while jit traces fn
+                r = fn(self.model, *(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
             outs.append({key: np.asarray(v)[:k] for key, v in r.items()})
         return {key: np.concatenate([o[key] for o in outs]) for key in outs[0]}
 

@@ -1,0 +1,72 @@
+"""MJX face contacts placed midway between the surfaces (hgd_jax.sim.contacts), as in C MuJoCo."""
+import jax
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from hgd_jax import sim
+from hgd_jax.objects import make_object
+from hgd_jax.sim import contacts
+
+# a fixed box and a free box overlapping by 4 mm along x (a thin object deep in a pad)
+OVERLAP = 0.004
+XML = f"""<mujoco><worldbody>
+  <geom name="pad" type="box" size="0.0076 0.00875 0.00825" pos="-0.0076 0 0"/>
+  <body pos="{0.006 - OVERLAP} 0 0.002"><freejoint/><geom name="obj" type="box" size="0.006 0.005 0.004"/></body>
+</worldbody></mujoco>"""
+
+
+def _contacts(m, d):
+    dist, pos = np.asarray(d._impl.contact.dist), np.asarray(d._impl.contact.pos)
+    return pos[dist < 0]
+
+
+def test_contact_points_sit_midway_like_c_mujoco():
+    m = mujoco.MjModel.from_xml_string(XML)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    c_pos = np.array([d.contact.pos[i] for i in range(d.ncon)])
+    assert d.ncon >= 4 and np.allclose(c_pos[:, 0], -OVERLAP / 2, atol=1e-6)  # C: midway between the faces
+    mx, dx = mjx.put_model(m, impl="jax"), mjx.put_data(m, mujoco.MjData(m), impl="jax")
+    with contacts.midpoint_manifolds():
+        assert contacts.active()
+        mid = _contacts(m, jax.jit(mjx.forward)(mx, dx))
+    assert not contacts.active()  # restored after the block
+    # a new function, traced outside the block (jit would reuse mjx.forward's trace from inside it)
+    plain = _contacts(m, jax.jit(lambda m_, d_: mjx.forward(m_, d_))(mx, dx))
+    assert len(mid) == len(plain) >= 4
+    assert np.allclose(mid[:, 0], -OVERLAP / 2, atol=1e-5)
+    assert np.allclose(np.abs(plain[:, 0] + OVERLAP / 2), OVERLAP / 2, atol=1e-5)  # on one of the two faces
+    # same points apart from x: the correction moves along the normal only
+    key = lambda p: np.lexsort(np.round(p[:, 1:] * 1e5).T)
+    np.testing.assert_allclose(mid[key(mid), 1:], plain[key(plain), 1:], atol=1e-6)
+
+
+def test_disabled_and_nested_blocks():
+    with contacts.midpoint_manifolds(enabled=False):
+        assert not contacts.active()
+    with contacts.midpoint_manifolds():
+        with contacts.midpoint_manifolds():
+            assert contacts.active()
+        assert contacts.active()  # the inner block leaves the outer one's swap in place
+    assert not contacts.active()
+
+
+# A grasp of the benchmark (HGDiffuser-1 on the 2.7 g test toothbrush, centre 4.8 cm from the
+# centre of mass): the pads sink 4.3 mm into the handle.  Plain MuJoCo holds it; MJX with
+# contact points on one face pivoted it out of the hand during the shake (session 9's recheck).
+TOOTHBRUSH_POSE = np.array([[0.027073479, 0.990647673, -0.133731873, -0.024796],
+                            [0.999627704, -0.026376526, 0.0069808, -0.000629],
+                            [0.003388131, -0.13387108, -0.990992964, 0.097116],
+                            [0.0, 0.0, 0.0, 1.0]])
+
+
+@pytest.mark.slow
+def test_thin_light_object_agrees_with_plain_mujoco():
+    obj = make_object("toothbrush", 2000000)
+    ref = sim.reference_check(obj, TOOTHBRUSH_POSE[None])
+    got = sim.check_grasps(obj, TOOTHBRUSH_POSE[None], sim.default_config(chunk_size=1))
+    assert ref.outcome[0] == sim.SUCCESS
+    assert got.outcome[0] == ref.outcome[0], sim.OUTCOME_NAMES[got.outcome[0]]
+    assert got.rotation_shaking[0] < 0.2 and abs(got.opening[0] - ref.opening[0]) < 5e-4
