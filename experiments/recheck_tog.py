@@ -100,6 +100,8 @@ def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = N
     out = copy.deepcopy(res)
     out["meta"]["sim"] = sim
     out["meta"]["rechecked_from"] = {"sim": res["meta"]["sim"], "seconds_sim": t_sim}
+    cfg = sim_cfg or sim_lib.default_config()
+    out["meta"]["sim_config"] = {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}
     out["methods"] = {}
     for mi, m in enumerate(methods):
         old = res["methods"][m]
