@@ -6,11 +6,11 @@
 # the agreement set (6 mixed demo objects + 4 thin procedural ones, 300 grasps); 3) if time is left,
 # that agreement set again with the correction off (SimConfig before session 10), same card.
 #   carry: ["wheels", "data_cache/demos_test_1"]; env: END_S (default 560), RECHECK_S (default 240)
+# Session 10 (H200, END_S=450): the 14-method recheck did not finish in 240 s; give it a call of its own.
 set -u
 T0=$(date +%s)
 . benchmarks/gpu_env.sh
 . benchmarks/gpu_stages.sh
-left() { echo $(( ${END_S:-560} - ($(date +%s) - T0) )); }
 gpu_info
 el recheck
 timeout ${RECHECK_S:-240} python -m experiments.recheck_tog experiments/results/benchmark_tog.json --sim mjx \

@@ -6,9 +6,9 @@
 #   carry: ["wheels"]; env: END_S (default 450), EVAL_S (default 240), SIM_S (default 200), CK (checkpoint folder; default: the shipped ones)
 set -u
 T0=$(date +%s)
+END_DEFAULT=450
 . benchmarks/gpu_env.sh
 . benchmarks/gpu_stages.sh
-left() { echo $(( ${END_S:-450} - ($(date +%s) - T0) )); }
 gpu_info
 EV=${EVAL_S:-240}; [ $EV -gt $(( $(left) - 10 )) ] && EV=$(( $(left) - 10 ))
 [ $EV -gt 30 ] && stage_eval ${CK:-shipped} $EV

@@ -8,7 +8,6 @@ set -u
 T0=$(date +%s)
 . benchmarks/gpu_env.sh
 . benchmarks/gpu_stages.sh
-left() { echo $(( ${END_S:-560} - ($(date +%s) - T0) )); }
 gpu_info
 SIM_S=${SIM_S:-300} SIM_ARGS=${SIM_ARGS:-"--batch-sizes 16384 32768 65536 --grid 100x100 --agree-grasps 0 --compare-full"} stage_sim
 stage_latency_rows

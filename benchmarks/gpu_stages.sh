@@ -2,6 +2,7 @@
 # Each stage writes into $R and refreshes $OUT/results.tgz, so a later timeout loses nothing.
 T0=${T0:-$(date +%s)}
 el() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+left() { echo $(( ${END_S:-${END_DEFAULT:-560}} - ($(date +%s) - T0) )); }  # seconds to the call's end
 R=${R:-/tmp/res}; mkdir -p "$R"
 pack() { tar czf "$OUT/results.tgz" -C "$R" .; }
 gpu_info() { nvidia-smi --query-gpu=name,clocks.sm,clocks.max.sm,power.draw --format=csv > "$R/gpu.txt"; cat "$R/gpu.txt"; }
