@@ -345,7 +345,8 @@ class GraspChecker:
         self._static = _ChunkStatic(cfg, self.index, tuple(jax.tree_util.tree_leaves(self._varies)))
 
     def _fn(self, model, obj_index, obj_pos, obj_quat, gdir):
-        return _chunk(self._static, model, self._d0, self._masks, obj_index, obj_pos, obj_quat, gdir)
+        with midpoint_manifolds(self.config.contact_midpoint):  # read while jit traces _chunk
+            return _chunk(self._static, model, self._d0, self._masks, obj_index, obj_pos, obj_quat, gdir)
 
     def check(self, obj_index, poses, chunk_size: int | None = None, prescreen: bool = True) -> GraspResult:
         """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,).
@@ -391,7 +392,8 @@ class GraspChecker:
         return GraspResult(**out)
 
     def _penetration(self, model, obj_index, obj_pos, obj_quat):
-        return {"penetration": _start_penetration(self._static, model, self._d0, obj_index, obj_pos, obj_quat)}
+        with midpoint_manifolds(self.config.contact_midpoint):
+            return {"penetration": _start_penetration(self._static, model, self._d0, obj_index, obj_pos, obj_quat)}
 
     def _run(self, fn, arrays, chunk_size: int):
         """``fn(model, *arrays)`` over chunks of ``arrays`` (leading axis n) of the lengths
@@ -403,8 +405,7 @@ class GraspChecker:
             sl = slice(s, min(s + c, len(arrays[0])))
             k, s = sl.stop - sl.start, s + c
             pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]
-            with midpoint_manifolds(self.config.contact_midpoint):  # read while jit traces fn
-                r = fn(self.model, *(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
+            r = fn(self.model, *(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
             outs.append({key: np.asarray(v)[:k] for key, v in r.items()})
         return {key: np.concatenate([o[key] for o in outs]) for key in outs[0]}
 
