@@ -12,8 +12,11 @@ that lets MJX pivot grasps out of the hand that plain MuJoCo holds (``docs/sim.m
 :func:`midpoint_manifolds` swaps in a wrapper of MJX's manifold function that moves every
 penetrating point by half its depth along the reference normal, for the duration of a
 ``with`` block.  JAX reads it while tracing, so a function jitted inside the block keeps the
-corrected collision; code traced outside is untouched.  If the installed MJX lacks the
-function (another version), the block warns once and changes nothing.
+corrected collision; code traced outside is untouched.  jit caches a trace per function,
+so a function first traced inside the block keeps the correction wherever it is called
+later: the checker's compiled functions are keyed on their :class:`SimConfig`
+(``contact_midpoint`` included), so the two settings never share a trace.  If the installed
+MJX lacks the function (another version), the block warns once and changes nothing.
 """
 from __future__ import annotations
 
