@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import sys
 import time
@@ -101,7 +102,7 @@ def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = N
     out["meta"]["sim"] = sim
     out["meta"]["rechecked_from"] = {"sim": res["meta"]["sim"], "seconds_sim": t_sim}
     cfg = sim_cfg or sim_lib.default_config()
-    out["meta"]["sim_config"] = {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}
+    out["meta"]["sim_config"] = dataclasses.asdict(cfg)
     out["methods"] = {}
     for mi, m in enumerate(methods):
         old = res["methods"][m]

@@ -21,6 +21,7 @@ MJX lacks the function (another version), the block warns once and changes nothi
 from __future__ import annotations
 
 import contextlib
+import functools
 import inspect
 import threading
 import warnings
@@ -38,6 +39,7 @@ _lock = threading.RLock()
 _warned = False
 
 
+@functools.cache
 def _supported() -> bool:
     fn = getattr(_cc, _NAME, None)
     return fn is not None and list(inspect.signature(getattr(fn, "__wrapped__", fn)).parameters) == _PARAMS
