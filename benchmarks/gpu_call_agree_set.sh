@@ -1,15 +1,23 @@
 #!/usr/bin/env bash
-# Bounded GPU call (~350 s): the agreement set (6 mixed demo objects + 4 thin procedural ones, 300
-# grasps) with MJX's face contacts at the midpoint (SimConfig.contact_midpoint, the default since
-# session 10) and, same card, without (the SimConfig before session 10).   carry: ["wheels"]
+# Bounded GPU call (< 600 s): the agreement set (6 mixed demo objects + 4 thin procedural ones, 300
+# grasps) once per entry of SETS, same card, then (THROUGHPUT=1) the simulator's throughput at batch
+# 65536 with the default config.   carry: ["wheels"]
+# SETS: space-separated runs; each a '+'-joined list of SimConfig overrides for --set.
+#   session 11 (default): the mass floor on and off: "min_mass=0.02 min_mass=0"
+#   session 10: "contact_midpoint=true+min_mass=0 contact_midpoint=false+min_mass=0" (min_mass came later)
 set -u
 T0=$(date +%s)
+END_DEFAULT=560
 . benchmarks/gpu_env.sh
 . benchmarks/gpu_stages.sh
 gpu_info
-for mode in true false; do
-  el agree contact_midpoint=$mode
-  timeout ${AGREE_S:-200} python -m benchmarks.sim_throughput --skip-throughput --agree-grasps 300 --set contact_midpoint=$mode \
-    --out $R/sim-agreement-midpoint-$mode.json > $R/agree-$mode.log 2>&1; grep -v warp $R/agree-$mode.log | tail -8; pack
+for s in ${SETS:-min_mass=0.02 min_mass=0}; do
+  tag=${s//[=+]/-}
+  el agree $s
+  timeout ${AGREE_S:-200} python -m benchmarks.sim_throughput --skip-throughput --agree-grasps 300 --set ${s//+/ } \
+    --out $R/sim-agreement-$tag.json > $R/agree-$tag.log 2>&1; grep -v warp $R/agree-$tag.log | tail -8; pack
 done
+if [ "${THROUGHPUT:-1}" = 1 ]; then
+  SIM_S=$(( $(left) - 20 )) SIM_ARGS="--batch-sizes 65536 --skip-grid --agree-grasps 0" stage_sim
+fi
 el done

@@ -149,23 +149,11 @@ def agreement(args, cfg, ref_cfg=None) -> dict:
 
 
 def config_overrides(pairs: list[str]) -> dict:
-    """``["solver_iterations=4", "condim=3"]`` -> typed :class:`SimConfig` overrides."""
-    fields = sim.SimConfig.__dataclass_fields__
-    out = {}
-    for p in pairs:
-        k, sep, v = p.partition("=")
-        if not sep or k not in fields:
-            raise SystemExit(f"--set wants FIELD=VALUE with a SimConfig field, got {p!r}; fields: {sorted(fields)}")
-        default = getattr(sim.default_config(), k)
-        if isinstance(default, bool):
-            out[k] = v.lower() in ("1", "true")
-        elif isinstance(default, tuple):
-            out[k] = tuple(float(x) for x in v.split(","))
-        elif default is None or isinstance(default, float):
-            out[k] = float(v)
-        else:
-            out[k] = int(v)
-    return out
+    """``--set`` pairs -> :class:`SimConfig` overrides (:func:`hgd_jax.sim.parse_overrides`)."""
+    try:
+        return sim.parse_overrides(pairs)
+    except ValueError as e:
+        raise SystemExit(f"--set: {e}")
 
 
 def main(argv=None):

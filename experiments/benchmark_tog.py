@@ -349,13 +349,14 @@ def run_method(fn, cases, key, **kw):
     return poses, times, extras, key
 
 
-def evaluate(cases, poses, sim: str, checker=None):
-    """Simulation outcome and task compliance of poses (M, C, 4, 4).
+def evaluate(cases, poses, sim: str, checker=None, sim_cfg=None):
+    """Simulation outcome and task compliance of poses (M, C, 4, 4) (``sim_cfg``: the check's
+    SimConfig, default when None; an MJX ``checker`` brings its own).
     -> (outcome, compliant, pads_on_part, approach_ok, region_ok, pad_parts), (M, C) each but
     pad_parts (M, C, 2) part labels ('-': none); seconds of simulation.  region_ok is the
     authors' looser criterion (:func:`hgd_jax.metrics.region_criterion`)."""
     t2 = time.perf_counter()
-    outcome = simulate(cases, poses, sim, checker=checker)
+    outcome = simulate(cases, poses, sim, sim_cfg, checker=checker)
     t_sim = time.perf_counter() - t2
     M = poses.shape[0]
     comp = np.zeros((M, len(cases)), bool)

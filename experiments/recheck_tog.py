@@ -85,8 +85,9 @@ def cases_of(res: dict, demo_dir: str | None = None, mano: str | None = None):
     return cases
 
 
-def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = None) -> dict:
-    """A copy of ``res`` with every (chosen) method re-simulated by ``sim``; each method gets
+def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = None, overrides=None) -> dict:
+    """A copy of ``res`` with every (chosen) method re-simulated by ``sim`` (the default
+    SimConfig with ``overrides``, a dict of its fields, and ``chunk_size``); each method gets
     ``agreement`` (fraction of cases whose outcome code is unchanged), ``success_was`` (the
     stored success %) and ``confusion`` (stored outcome x new outcome counts)."""
     from hgd_jax import sim as sim_lib
@@ -95,14 +96,13 @@ def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = N
     if unknown:
         raise SystemExit(f"not in the result: {', '.join(unknown)}")
     poses = np.stack([[pose_from_rows(c["pose"]) for c in res["methods"][m]["cases"]] for m in methods])
-    sim_cfg = sim_lib.default_config(chunk_size=int(chunk_size)) if chunk_size else None
+    sim_cfg = sim_lib.default_config(**dict(overrides or {}), **({"chunk_size": int(chunk_size)} if chunk_size else {}))
     checker = bt.case_checker(cases, sim_cfg) if sim == "mjx" else None
-    outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = bt.evaluate(cases, poses, sim, checker)
+    outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = bt.evaluate(cases, poses, sim, checker, sim_cfg)
     out = copy.deepcopy(res)
     out["meta"]["sim"] = sim
     out["meta"]["rechecked_from"] = {"sim": res["meta"]["sim"], "seconds_sim": t_sim}
-    cfg = sim_cfg or sim_lib.default_config()
-    out["meta"]["sim_config"] = dataclasses.asdict(cfg)
+    out["meta"]["sim_config"] = dataclasses.asdict(sim_cfg)
     out["methods"] = {}
     for mi, m in enumerate(methods):
         old = res["methods"][m]
@@ -145,14 +145,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--demos", default=None, help="the demo set (default: the result's meta.demo_set.dir)")
     ap.add_argument("--mano", default=None)
     ap.add_argument("--chunk", type=int, default=None, help="MJX grasps per compiled call (default: SimConfig's)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="SimConfig overrides, e.g. min_mass=0 for the check before session 11 (recorded in meta.sim_config)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--report", default=None)
     args = ap.parse_args(argv)
+    from hgd_jax import sim as sim_lib
+    try:
+        overrides = sim_lib.parse_overrides(args.set)
+    except ValueError as e:
+        raise SystemExit(f"--set: {e}")
     res = load_result(args.result)
     t0 = time.perf_counter()
     cases = cases_of(res, args.demos, args.mano)
     print(f"[recheck_tog] {len(cases)} cases rebuilt in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
-    out = recheck(res, cases, args.sim, args.methods.split(",") if args.methods else None, args.chunk)
+    out = recheck(res, cases, args.sim, args.methods.split(",") if args.methods else None, args.chunk, overrides)
     print(f"[recheck_tog] simulated in {out['meta']['rechecked_from']['seconds_sim']:.1f} s", file=sys.stderr)
     atomic_write_text(args.out, json.dumps(out, indent=1))
     md = agreement_markdown(out)

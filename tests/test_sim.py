@@ -139,6 +139,13 @@ def test_bad_input(checker):
         sim.default_config(timestep=-0.001)
     with pytest.raises(ValueError):
         sim.default_config(gravity_dir=(0.0, 0.0, -2.0))
+    with pytest.raises(ValueError, match="min_mass"):
+        sim.default_config(min_mass=float("nan"))
+    assert sim.parse_overrides(["min_mass=0", "contact_midpoint=false", "contact_solref=0.02,1"]) == dict(
+        min_mass=0.0, contact_midpoint=False, contact_solref=(0.02, 1.0))
+    for bad in (["min_mass"], ["no_such_field=1"], ["contact_midpoint=maybe"], ["substeps=two"]):
+        with pytest.raises(ValueError):
+            sim.parse_overrides(bad)
 
 
 def _l_shape():
@@ -178,11 +185,32 @@ def test_layout_padding():
                                         Primitive("capsule", (0.008, 0.02), (0.045, 0, 0), part="handle")))
     lay = objects.Layout.union([BOX, mug])
     assert lay.counts == (1, 0, 1, 0)
-    m_box = protocol.build_mj_model(BOX, sim.default_config(), lay)
-    m_mug = protocol.build_mj_model(mug, sim.default_config(), lay)
+    cfg = sim.default_config(min_mass=0.0)  # BOX's 19.2 g from its density alone
+    m_box = protocol.build_mj_model(BOX, cfg, lay)
+    m_mug = protocol.build_mj_model(mug, cfg, lay)
     assert m_box.ngeom == m_mug.ngeom and list(m_box.geom_type) == list(m_mug.geom_type)
     # padding geoms add no mass
     assert m_box.body_mass[-1] == pytest.approx(150.0 * 0.04 * 0.04 * 0.08)
+
+
+@pytest.mark.parametrize("min_mass", [0.0, 0.02, 0.05])
+def test_light_objects_are_simulated_at_min_mass(min_mass):
+    light = CompoundObject("l", "box", (Primitive("box", (0.05, 0.004, 0.01), (0.01, 0.0, 0.0)),
+                                        Primitive("box", (0.01, 0.01, 0.01), (-0.05, 0.0, 0.0))))  # 3.6 g at 150
+    cfg = sim.default_config(min_mass=min_mass)
+    own = objects.mass_properties(light, sim.default_config(min_mass=0.0))
+    mp = objects.mass_properties(light, cfg)
+    assert own["mass"] == pytest.approx(150.0 * (0.1 * 0.008 * 0.02 + 0.02 ** 3))
+    assert mp["density_mass"] == pytest.approx(own["mass"])
+    assert mp["mass"] == pytest.approx(max(min_mass, own["mass"]))
+    # as if the density were higher: inertia by the same factor, same centre of mass and axes
+    np.testing.assert_allclose(mp["inertia"], own["inertia"] * mp["mass"] / own["mass"], rtol=1e-12)
+    np.testing.assert_array_equal(mp["com"], own["com"])
+    np.testing.assert_array_equal(mp["iquat"], own["iquat"])
+    assert protocol.build_mj_model(light, cfg).body_mass[-1] == pytest.approx(mp["mass"])
+    heavy = objects.mass_properties(BAR, cfg)  # ~1 kg: untouched
+    assert heavy["mass"] == heavy["density_mass"] == pytest.approx(2000.0 * 0.3 * 0.04 * 0.04)
+
 
 
 def test_checkers_of_one_layout_share_one_compiled_function():

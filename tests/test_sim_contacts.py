@@ -54,8 +54,9 @@ def test_disabled_and_nested_blocks():
 
 
 # A grasp of the benchmark (HGDiffuser-1 on the 2.7 g test toothbrush, centre 4.8 cm from the
-# centre of mass): the pads sink 4.3 mm into the handle.  Plain MuJoCo holds it; MJX with
-# contact points on one face pivoted it out of the hand during the shake (session 9's recheck).
+# centre of mass): at the toothbrush's own mass (min_mass=0, the check before session 11) the
+# pads sink 4.3 mm into the handle.  Plain MuJoCo holds it; MJX with contact points on one face
+# pivoted it out of the hand during the shake (session 9's recheck).
 TOOTHBRUSH_POSE = np.array([[0.027073479, 0.990647673, -0.133731873, -0.024796],
                             [0.999627704, -0.026376526, 0.0069808, -0.000629],
                             [0.003388131, -0.13387108, -0.990992964, 0.097116],
@@ -65,8 +66,18 @@ TOOTHBRUSH_POSE = np.array([[0.027073479, 0.990647673, -0.133731873, -0.024796],
 @pytest.mark.slow
 def test_thin_light_object_agrees_with_plain_mujoco():
     obj = make_object("toothbrush", 2000000)
-    ref = sim.reference_check(obj, TOOTHBRUSH_POSE[None])
-    got = sim.check_grasps(obj, TOOTHBRUSH_POSE[None], sim.default_config(chunk_size=1))
+    cfg = sim.default_config(chunk_size=1, min_mass=0.0)  # the deep-contact case the midpoints fix
+    ref = sim.reference_check(obj, TOOTHBRUSH_POSE[None], cfg)
+    got = sim.check_grasps(obj, TOOTHBRUSH_POSE[None], cfg)
     assert ref.outcome[0] == sim.SUCCESS
     assert got.outcome[0] == ref.outcome[0], sim.OUTCOME_NAMES[got.outcome[0]]
     assert got.rotation_shaking[0] < 0.2 and abs(got.opening[0] - ref.opening[0]) < 5e-4
+
+
+def test_min_mass_keeps_the_pads_shallow():
+    # the same grasp in plain MuJoCo: millimetres deep at the toothbrush's 2.7 g, not at 20 g
+    obj = make_object("toothbrush", 2000000)
+    at = lambda m: sim.reference_check(obj, TOOTHBRUSH_POSE[None], sim.default_config(min_mass=m))
+    own, floored = at(0.0), at(0.02)
+    assert own.outcome[0] == floored.outcome[0] == sim.SUCCESS
+    assert floored.opening[0] - own.opening[0] > 5e-3  # the pads sink > 2.5 mm less per side

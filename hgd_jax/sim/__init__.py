@@ -5,7 +5,8 @@ object-frame points, ``p_obj = R p_grip + t``; approach +z, closing along x, gra
 centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
 
 - ``default_config(**overrides) -> SimConfig`` - frozen settings (timestep, substeps,
-  solver iterations, grip force, shake amplitude / frequency, thresholds, chunk size).
+  solver iterations, grip force, shake amplitude / frequency, thresholds, chunk size);
+  ``parse_overrides(["min_mass=0", ...])`` reads command-line ``--set FIELD=VALUE`` pairs.
 - ``make_checker(objects, config=None) -> GraspChecker`` - pads the objects to one
   geom layout, stacks their MJX models and jits the protocol once (checkers whose objects
   share a layout, config and chunk size share that compiled function);
@@ -25,7 +26,7 @@ centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
 Protocol and design notes: ``docs/sim.md``.
 """
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, OUTCOME_NAMES, SLIPPED, SUCCESS, UNSTABLE, GraspResult,
-                                SimConfig, default_config)
+                                SimConfig, default_config, parse_overrides)
 from hgd_jax.sim.objects import Layout, from_trimesh
 from hgd_jax.sim.protocol import GraspChecker, check_grasps, make_checker
 from hgd_jax.sim.reference import reference_check

@@ -29,7 +29,12 @@ class SimConfig:
     of the Newton solver, float32 in MJX.  Hand: ``grip_force`` N per finger (Franka
     datasheet: 70 N continuous), ``finger_damping`` N s/m sets the closing speed
     (grip_force / finger_damping m/s).  Objects: ``density`` kg/m^3 and ``friction``
-    override the CompoundObject's values when not None.  Protocol (seconds / metres /
+    override the CompoundObject's values when not None; an object lighter than
+    ``min_mass`` kg is simulated at ``min_mass`` (density scaled up: same centre of mass and
+    principal axes), because MuJoCo's soft contacts sink the 70 N pads by depths that grow
+    as 1/mass (4.3 mm per side into a 2.7 g toothbrush, about 0.6 mm at 20 g), and at
+    millimetre depths MJX and plain MuJoCo part; 0 turns the floor off (the check before
+    session 11).  Protocol (seconds / metres /
     radians / Hz): closing for ``close_time`` with gravity off, then gravity on and a
     lift of ``lift_height`` over ``lift_time``, a shake for ``shake_time`` (translation
     ``shake_amplitude`` along the lift axis and rotation ``shake_angle`` about the
@@ -54,6 +59,7 @@ class SimConfig:
     finger_armature: float = 0.5
     hand_armature: float = 50.0
     density: float | None = None
+    min_mass: float = 0.02
     friction: float | None = None
     condim: int = 4
     torsional_friction: float = 0.005
@@ -88,6 +94,8 @@ class SimConfig:
         for k in ("substeps", "solver_iterations", "ls_iterations", "chunk_size", "max_hull_vertices"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1")
+        if not (np.isfinite(self.min_mass) and self.min_mass >= 0):
+            raise ValueError(f"SimConfig.min_mass must be finite and >= 0, got {self.min_mass!r}")
         g = np.asarray(self.gravity_dir, float)
         if g.shape != (3,) or not np.isclose(np.linalg.norm(g), 1.0, atol=1e-6):
             raise ValueError(f"SimConfig.gravity_dir must be a unit 3-vector, got {self.gravity_dir!r}")
@@ -104,6 +112,33 @@ class SimConfig:
 def default_config(**overrides) -> SimConfig:
     """The default :class:`SimConfig` (4 ms steps, 70 N per finger, ~1.3 s per trial)."""
     return SimConfig(**overrides)
+
+
+def parse_overrides(pairs) -> dict:
+    """``["solver_iterations=4", "min_mass=0"]`` -> typed :class:`SimConfig` overrides (the
+    command lines' ``--set FIELD=VALUE``); tuples as comma-separated numbers."""
+    fields = SimConfig.__dataclass_fields__
+    base = SimConfig()
+    out = {}
+    for p in pairs:
+        k, sep, v = p.partition("=")
+        if not sep or k not in fields:
+            raise ValueError(f"wanted FIELD=VALUE with a SimConfig field, got {p!r}; fields: {sorted(fields)}")
+        default = getattr(base, k)
+        try:
+            if isinstance(default, bool):
+                if v.lower() not in ("1", "true", "0", "false"):
+                    raise ValueError(v)
+                out[k] = v.lower() in ("1", "true")
+            elif isinstance(default, tuple):
+                out[k] = tuple(float(x) for x in v.split(","))
+            elif default is None or isinstance(default, float):
+                out[k] = float(v)
+            else:
+                out[k] = int(v)
+        except ValueError:
+            raise ValueError(f"SimConfig.{k}: cannot read {v!r} as {type(default).__name__}") from None
+    return out
 
 
 class GraspResult(NamedTuple):

@@ -4,7 +4,9 @@ An object is one free body in the object frame (metres).  Its mass, centre of ma
 and inertia come from MuJoCo's own computation over the primitives with the object's
 density (kg/m^3; ACRONYM: 150; overlapping primitives count twice - keep parts
 disjoint or accept the error); friction defaults to the object's value (ACRONYM: 1.0).
-``SimConfig.density`` / ``SimConfig.friction`` override them when set.
+``SimConfig.density`` / ``SimConfig.friction`` override them when set.  An object lighter
+than ``SimConfig.min_mass`` (kg, default 20 g) is simulated at that mass: mass and inertia
+scaled by one factor, as if its density were higher (see :class:`SimConfig`).
 
 Same-structure models (for vmapping one compiled check over many objects): every
 object is written with the same *layout* - the same number of box, sphere, capsule
@@ -80,14 +82,17 @@ def _geoms_xml(prims: Sequence[Primitive], prefix: str, attrs: str, density: flo
 
 
 def mass_properties(obj: CompoundObject, cfg: SimConfig) -> dict:
-    """Mass (kg), centre of mass (object frame, m), principal frame quat (wxyz) and inertia (kg m^2)."""
+    """Mass (kg), centre of mass (object frame, m), principal frame quat (wxyz) and inertia (kg m^2)
+    as simulated, i.e. with ``cfg.min_mass`` applied; ``density_mass``: the mass from the density alone."""
     density = obj.density if cfg.density is None else cfg.density
     assets, geoms = _geoms_xml(obj.primitives, "m", 'contype="0" conaffinity="0"', density)
     xml = f"""<mujoco><asset>{assets}</asset><worldbody><body name="o"><freejoint/>{geoms}
       </body></worldbody></mujoco>"""
     m = mujoco.MjModel.from_xml_string(xml)
-    return dict(mass=float(m.body_mass[1]), com=np.array(m.body_ipos[1]), iquat=np.array(m.body_iquat[1]),
-                inertia=np.array(m.body_inertia[1]))
+    mass = float(m.body_mass[1])
+    scale = max(1.0, cfg.min_mass / mass)  # uniform density scaled up: mass and inertia by one factor
+    return dict(mass=mass * scale, com=np.array(m.body_ipos[1]), iquat=np.array(m.body_iquat[1]),
+                inertia=np.array(m.body_inertia[1]) * scale, density_mass=mass)
 
 
 def object_xml(obj: CompoundObject, cfg: SimConfig, layout: Layout | None = None) -> tuple[str, str]:
