@@ -148,14 +148,6 @@ def agreement(args, cfg, ref_cfg=None) -> dict:
                 reference_trials_per_s=len(idx) / ref_s)
 
 
-def config_overrides(pairs: list[str]) -> dict:
-    """``--set`` pairs -> :class:`SimConfig` overrides (:func:`hgd_jax.sim.parse_overrides`)."""
-    try:
-        return sim.parse_overrides(pairs)
-    except ValueError as e:
-        raise SystemExit(f"--set: {e}")
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     cpu = jax.devices()[0].platform == "cpu"
@@ -173,14 +165,14 @@ def main(argv=None):
     ap.add_argument("--compare-full", action="store_true",
                     help="also time every batch with prescreen=False (every grasp, collisions too, through the "
                          "whole protocol): the ratio on the same card")
-    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+    ap.add_argument("--set", nargs="*", type=sim.parse_override, default=[], metavar="FIELD=VALUE",
                     help="SimConfig overrides, e.g. solver_iterations=4 (the JSON records the whole config)")
     ap.add_argument("--reference-default", action="store_true",
                     help="run the plain-MuJoCo reference with the default config while MJX uses --set's: "
                          "does a cheaper MJX setting still agree with the default protocol?")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    cfg = sim.default_config(**config_overrides(args.set))
+    cfg = sim.default_config(**dict(args.set))
     dev = _device_name()
     out = args.out or os.path.join("benchmarks", "results", f"sim-throughput-{dev}.json")
     print(f"device {jax.devices()[0]} ({dev}); jax {jax.__version__}, mujoco {mujoco.__version__}; "

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax.atomic import atomic_write, atomic_write_text
+from hgd_jax.sim.config import parse_override
 from hgd_jax import api, checkpoint, guidance, metrics, model as model_lib, se3
 from hgd_jax import sampler as sampler_lib
 from hgd_jax.baselines.demograsp import demograsp
@@ -423,6 +424,26 @@ def phase(msg: str) -> None:
     print(f"[benchmark_tog] {msg}", file=sys.stderr, flush=True)
 
 
+# MJX grasps per compiled call on a CPU backend: 256-grasp chunks of the test split's union
+# layout hung there (docs/sim.md, Known limitations); 128 ran
+CPU_CHUNK = 128
+
+
+def check_config(overrides, sim: str):
+    """The grasp check's SimConfig: the default with ``overrides`` (a dict of its fields); an
+    MJX check on a CPU backend runs ``CPU_CHUNK`` grasps per call unless ``chunk_size`` is given."""
+    from hgd_jax import sim as sim_lib
+    over = dict(overrides or {})
+    if sim == "mjx" and jax.default_backend() == "cpu":
+        over.setdefault("chunk_size", CPU_CHUNK)
+    return sim_lib.default_config(**over)
+
+
+def sim_config(args):
+    """The grasp check's SimConfig for a parsed command line (``--sim-set``, ``--sim``)."""
+    return check_config(getattr(args, "sim_set", None) or [], args.sim)
+
+
 def run_benchmark(args, sink=lambda res: None) -> dict:
     """Every method on every case; each method is sampled, simulated and summarised before
     the next, and ``sink(res)`` gets the result so far after each (a cut run keeps its rows)."""
@@ -452,7 +473,8 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
                         args.collision_gamma, args.pad_weight)
     key = jax.random.PRNGKey(args.seed)
     t0 = time.perf_counter()
-    checker = case_checker(cases) if args.sim == "mjx" else None
+    sim_cfg = sim_config(args)
+    checker = case_checker(cases, sim_cfg) if args.sim == "mjx" else None
     t_checker = time.perf_counter() - t0
     if checker is not None:
         phase(f"MJX checker for {len(checker.objects)} objects built in {t_checker:.1f} s")
@@ -461,6 +483,7 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
                     "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
                     "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
+                    "sim_config": dataclasses.asdict(sim_cfg),
                     "num_points": args.num_points, "mano": args.mano,
                     "demo_set": demo_meta,
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
@@ -475,7 +498,7 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
         poses, times, extras, key = run_method(fns[m], cases, key)
         wall = time.perf_counter() - t0
         outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = evaluate(cases, poses[None], args.sim,
-                                                                                 checker)
+                                                                                 checker, sim_cfg)
         res["meta"]["seconds"]["sim"] += t_sim
         res["methods"][m] = summarize_method(m, cases, outcome[0], comp[0], pads_ok[0], appr_ok[0], times, extras,
                                              region_ok[0], pad_parts[0], poses)
@@ -604,6 +627,9 @@ def parser() -> argparse.ArgumentParser:
                     help="Langevin schedule (default paper; --small: tiny)")
     ap.add_argument("--sim", choices=("mjx", "reference"), default=None,
                     help="grasp check: MJX batched (default) or plain MuJoCo (--small default)")
+    ap.add_argument("--sim-set", nargs="*", type=parse_override, default=[], metavar="FIELD=VALUE",
+                    help="SimConfig overrides of the grasp check, e.g. min_mass=0 (the check before session 11); "
+                         "recorded in the result")
     ap.add_argument("--guidance-scale", type=float, default=None,
                     help="guidance scale alpha (default: hgd_jax.sampler.default_knobs, 20)")
     ap.add_argument("--beta", type=float, default=None,

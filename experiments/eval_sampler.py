@@ -15,6 +15,7 @@ The test split is never used for training or tuning.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -27,6 +28,7 @@ import numpy as np
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax import checkpoint, guidance, model as model_lib, sampler as sampler_lib, sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
+from hgd_jax.sim.config import parse_override
 
 PAPER = {"dit": 80.65, "mlp": 71.35}
 
@@ -44,6 +46,9 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--labeller", choices=["auto", "mjx", "mujoco"], default="auto",
                    help="auto: MJX on a GPU, plain MuJoCo on the CPU (same protocol)")
+    p.add_argument("--sim-set", nargs="*", type=parse_override, default=[], metavar="FIELD=VALUE",
+                    help="SimConfig overrides of the grasp check, e.g. min_mass=0 (the check before session 11); "
+                         "recorded in the result")
     p.add_argument("--out", default="experiments/results/eval_sampler.json")
     p.add_argument("--report", default=None, help="markdown table path (default: next to --out)")
     p.add_argument("--plot", default=None, help="bar plot PNG (default: next to --out)")
@@ -81,18 +86,19 @@ def diversity(poses: np.ndarray, ok: np.ndarray) -> tuple[float, float]:
     return float(d[iu].mean() * 100), float(np.degrees(a[iu]).mean())
 
 
-def make_check(objs, labeller: str):
+def make_check(objs, labeller: str, cfg=None):
+    """(check(obj_index, poses) -> outcome codes, labeller name) with SimConfig ``cfg`` (default when None)."""
     from hgd_jax import sim
     use_mjx = labeller == "mjx" or (labeller == "auto" and jax.devices()[0].platform != "cpu")
     if use_mjx:
-        checker = sim.make_checker(objs)
+        checker = sim.make_checker(objs, cfg)
         return lambda idx, poses: np.asarray(checker.check(idx, poses).outcome), "mjx"
 
     def ref(idx, poses):
         out = np.zeros(len(poses), np.int32)
         for o in np.unique(idx):
             sel = np.where(idx == o)[0]
-            out[sel] = np.asarray(sim.reference_check(objs[o], poses[sel]).outcome)
+            out[sel] = np.asarray(sim.reference_check(objs[o], poses[sel], cfg).outcome)
         return out
     return ref, "mujoco"
 
@@ -111,10 +117,12 @@ def main(argv=None) -> int:
     inst = object_split("test", args.objects_per_category, cats)
     objs = [make_object(c, s) for c, s in inst]
     clouds = np.stack([sample_surface(o, args.points, seed=[args.seed, i]).points for i, o in enumerate(objs)])
-    check, labeller = make_check(objs, args.labeller)
+    sim_cfg = sim.default_config(**dict(args.sim_set))
+    check, labeller = make_check(objs, args.labeller, sim_cfg)
     print(f"{len(objs)} test objects x {args.grasps} grasps; labeller {labeller}; device {jax.devices()[0].device_kind}",
           file=sys.stderr)
-    results = {"device": jax.devices()[0].device_kind, "labeller": labeller, "grasps_per_object": args.grasps,
+    results = {"device": jax.devices()[0].device_kind, "labeller": labeller, "sim_config": dataclasses.asdict(sim_cfg),
+               "grasps_per_object": args.grasps,
                "objects": [f"{c}_{s}" for c, s in inst], "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
                "backbones": {}}
     for name, (params, cfg) in load_backbones(args).items():

@@ -96,7 +96,7 @@ def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = N
     if unknown:
         raise SystemExit(f"not in the result: {', '.join(unknown)}")
     poses = np.stack([[pose_from_rows(c["pose"]) for c in res["methods"][m]["cases"]] for m in methods])
-    sim_cfg = sim_lib.default_config(**dict(overrides or {}), **({"chunk_size": int(chunk_size)} if chunk_size else {}))
+    sim_cfg = bt.check_config({**dict(overrides or {}), **({"chunk_size": int(chunk_size)} if chunk_size else {})}, sim)
     checker = bt.case_checker(cases, sim_cfg) if sim == "mjx" else None
     outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = bt.evaluate(cases, poses, sim, checker, sim_cfg)
     out = copy.deepcopy(res)
@@ -138,28 +138,26 @@ def agreement_markdown(out: dict) -> str:
 
 
 def main(argv=None) -> dict:
+    from hgd_jax import sim as sim_lib
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("result", help="a benchmark_tog JSON")
     ap.add_argument("--sim", choices=("mjx", "reference"), default="mjx")
     ap.add_argument("--methods", default=None, help="comma-separated (default: all in the result)")
     ap.add_argument("--demos", default=None, help="the demo set (default: the result's meta.demo_set.dir)")
     ap.add_argument("--mano", default=None)
-    ap.add_argument("--chunk", type=int, default=None, help="MJX grasps per compiled call (default: SimConfig's)")
-    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                    help="SimConfig overrides, e.g. min_mass=0 for the check before session 11 (recorded in meta.sim_config)")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="MJX grasps per compiled call (default: SimConfig's; on a CPU backend 128, see docs/sim.md)")
+    ap.add_argument("--sim-set", nargs="*", type=sim_lib.parse_override, default=[], metavar="FIELD=VALUE",
+                    help="SimConfig overrides of the check, e.g. min_mass=0 (the check before session 11); "
+                         "recorded in the result")
     ap.add_argument("--out", required=True)
     ap.add_argument("--report", default=None)
     args = ap.parse_args(argv)
-    from hgd_jax import sim as sim_lib
-    try:
-        overrides = sim_lib.parse_overrides(args.set)
-    except ValueError as e:
-        raise SystemExit(f"--set: {e}")
     res = load_result(args.result)
     t0 = time.perf_counter()
     cases = cases_of(res, args.demos, args.mano)
     print(f"[recheck_tog] {len(cases)} cases rebuilt in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
-    out = recheck(res, cases, args.sim, args.methods.split(",") if args.methods else None, args.chunk, overrides)
+    out = recheck(res, cases, args.sim, args.methods.split(",") if args.methods else None, args.chunk, dict(args.sim_set))
     print(f"[recheck_tog] simulated in {out['meta']['rechecked_from']['seconds_sim']:.1f} s", file=sys.stderr)
     atomic_write_text(args.out, json.dumps(out, indent=1))
     md = agreement_markdown(out)

@@ -6,7 +6,7 @@ import pytest
 
 from experiments import benchmark_tog, recheck_tog
 from hgd_jax import se3
-from hgd_jax.sim import NO_CONTACT
+from hgd_jax.sim import COLLISION, NO_CONTACT
 
 
 @pytest.fixture(scope="module")
@@ -67,3 +67,31 @@ def test_a_different_demo_set_is_refused(small_result, tmp_path):
     with pytest.raises(SystemExit, match="not in the result"):
         recheck_tog.main([str(src), "--sim", "reference", "--methods", "hgd_1", "--demos", str(demos),
                           "--out", str(tmp_path / "x.json")])
+
+
+def test_sim_set_reaches_the_check_and_is_recorded(small_result, tmp_path):
+    src, demos = small_result
+    res = json.loads(src.read_text())
+    assert res["meta"]["sim_config"]["min_mass"] == pytest.approx(0.02)  # the run records its check
+    # every start pose penetrates by more than -1 m: all collisions, if the override is used
+    out = recheck_tog.main([str(src), "--sim", "reference", "--demos", str(demos), "--out", str(tmp_path / "re.json"),
+                            "--sim-set", "collision_depth=-1", "min_mass=0"])
+    for r in out["methods"].values():
+        assert [c["outcome"] for c in r["cases"]] == [COLLISION] * r["n"]
+    assert out["meta"]["sim_config"]["min_mass"] == 0.0 and out["meta"]["sim_config"]["collision_depth"] == -1.0
+    with pytest.raises(SystemExit):
+        recheck_tog.main([str(src), "--demos", str(demos), "--out", str(tmp_path / "x.json"), "--sim-set", "min_mass"])
+
+
+@pytest.mark.parametrize("sim, overrides, want", [
+    ("mjx", {}, benchmark_tog.CPU_CHUNK),        # the CPU-safe chunk (docs/sim.md, Known limitations)
+    ("mjx", {"chunk_size": 64}, 64),             # an explicit chunk wins
+    ("reference", {}, None),                     # plain MuJoCo has no chunks: SimConfig's default stays
+])
+def test_check_config_picks_a_cpu_safe_mjx_chunk(sim, overrides, want):
+    import jax
+    if jax.default_backend() != "cpu":
+        pytest.skip("the CPU rule")
+    from hgd_jax.sim import SimConfig
+    cfg = benchmark_tog.check_config({"min_mass": 0.0, **overrides}, sim)
+    assert cfg.chunk_size == (want or SimConfig().chunk_size) and cfg.min_mass == 0.0

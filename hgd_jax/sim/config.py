@@ -114,31 +114,31 @@ def default_config(**overrides) -> SimConfig:
     return SimConfig(**overrides)
 
 
-def parse_overrides(pairs) -> dict:
-    """``["solver_iterations=4", "min_mass=0"]`` -> typed :class:`SimConfig` overrides (the
-    command lines' ``--set FIELD=VALUE``); tuples as comma-separated numbers."""
+def parse_override(pair: str) -> tuple[str, object]:
+    """``"min_mass=0"`` -> ``("min_mass", 0.0)``: one typed :class:`SimConfig` override (a command
+    line's ``--sim-set FIELD=VALUE``; tuples as comma-separated numbers).  ValueError if bad."""
     fields = SimConfig.__dataclass_fields__
-    base = SimConfig()
-    out = {}
-    for p in pairs:
-        k, sep, v = p.partition("=")
-        if not sep or k not in fields:
-            raise ValueError(f"wanted FIELD=VALUE with a SimConfig field, got {p!r}; fields: {sorted(fields)}")
-        default = getattr(base, k)
-        try:
-            if isinstance(default, bool):
-                if v.lower() not in ("1", "true", "0", "false"):
-                    raise ValueError(v)
-                out[k] = v.lower() in ("1", "true")
-            elif isinstance(default, tuple):
-                out[k] = tuple(float(x) for x in v.split(","))
-            elif default is None or isinstance(default, float):
-                out[k] = float(v)
-            else:
-                out[k] = int(v)
-        except ValueError:
-            raise ValueError(f"SimConfig.{k}: cannot read {v!r} as {type(default).__name__}") from None
-    return out
+    k, sep, v = str(pair).partition("=")
+    if not sep or k not in fields:
+        raise ValueError(f"wanted FIELD=VALUE with a SimConfig field, got {pair!r}; fields: {sorted(fields)}")
+    default = getattr(SimConfig(), k)
+    try:
+        if isinstance(default, bool):
+            if v.lower() not in ("1", "true", "0", "false"):
+                raise ValueError(v)
+            return k, v.lower() in ("1", "true")
+        if isinstance(default, tuple):
+            return k, tuple(float(x) for x in v.split(","))
+        if default is None or isinstance(default, float):
+            return k, float(v)
+        return k, int(v)
+    except ValueError:
+        raise ValueError(f"SimConfig.{k}: cannot read {v!r} as {type(default).__name__}") from None
+
+
+def parse_overrides(pairs) -> dict:
+    """``["solver_iterations=4", "min_mass=0"]`` -> ``{"solver_iterations": 4, "min_mass": 0.0}``."""
+    return dict(parse_override(p) for p in pairs)
 
 
 class GraspResult(NamedTuple):
