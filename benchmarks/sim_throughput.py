@@ -165,7 +165,8 @@ def main(argv=None):
     ap.add_argument("--compare-full", action="store_true",
                     help="also time every batch with prescreen=False (every grasp, collisions too, through the "
                          "whole protocol): the ratio on the same card")
-    ap.add_argument("--set", nargs="*", type=sim.parse_override, default=[], metavar="FIELD=VALUE",
+    ap.add_argument("--set", "--sim-set", dest="set", nargs="*", type=sim.parse_override, default=[],
+                    metavar="FIELD=VALUE",
                     help="SimConfig overrides, e.g. solver_iterations=4 (the JSON records the whole config)")
     ap.add_argument("--reference-default", action="store_true",
                     help="run the plain-MuJoCo reference with the default config while MJX uses --set's: "

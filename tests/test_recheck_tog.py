@@ -69,7 +69,7 @@ def test_a_different_demo_set_is_refused(small_result, tmp_path):
                           "--out", str(tmp_path / "x.json")])
 
 
-def test_sim_set_reaches_the_check_and_is_recorded(small_result, tmp_path):
+def test_sim_set_reaches_the_check_and_is_recorded(small_result, tmp_path, capsys):
     src, demos = small_result
     res = json.loads(src.read_text())
     assert res["meta"]["sim_config"]["min_mass"] == pytest.approx(0.02)  # the run records its check
@@ -79,8 +79,10 @@ def test_sim_set_reaches_the_check_and_is_recorded(small_result, tmp_path):
     for r in out["methods"].values():
         assert [c["outcome"] for c in r["cases"]] == [COLLISION] * r["n"]
     assert out["meta"]["sim_config"]["min_mass"] == 0.0 and out["meta"]["sim_config"]["collision_depth"] == -1.0
+    capsys.readouterr()
     with pytest.raises(SystemExit):
-        recheck_tog.main([str(src), "--demos", str(demos), "--out", str(tmp_path / "x.json"), "--sim-set", "min_mass"])
+        recheck_tog.main([str(src), "--demos", str(demos), "--out", str(tmp_path / "x.json"), "--sim-set", "min_mass=x"])
+    assert "SimConfig.min_mass: cannot read 'x'" in capsys.readouterr().err  # argparse prints the reason
 
 
 @pytest.mark.parametrize("sim, overrides, want", [

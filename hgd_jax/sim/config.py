@@ -1,6 +1,7 @@
 """Configuration and outcome codes of the grasp-success check (units: SI - metres, seconds, N, kg)."""
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from typing import NamedTuple
 
@@ -114,13 +115,18 @@ def default_config(**overrides) -> SimConfig:
     return SimConfig(**overrides)
 
 
+class OverrideError(ValueError, argparse.ArgumentTypeError):
+    """A bad ``FIELD=VALUE`` override: a ValueError that argparse prints as it is."""
+
+
 def parse_override(pair: str) -> tuple[str, object]:
     """``"min_mass=0"`` -> ``("min_mass", 0.0)``: one typed :class:`SimConfig` override (a command
-    line's ``--sim-set FIELD=VALUE``; tuples as comma-separated numbers).  ValueError if bad."""
+    line's ``--sim-set FIELD=VALUE``; tuples as comma-separated numbers).  OverrideError (a
+    ValueError) if bad."""
     fields = SimConfig.__dataclass_fields__
     k, sep, v = str(pair).partition("=")
     if not sep or k not in fields:
-        raise ValueError(f"wanted FIELD=VALUE with a SimConfig field, got {pair!r}; fields: {sorted(fields)}")
+        raise OverrideError(f"wanted FIELD=VALUE with a SimConfig field, got {pair!r}; fields: {sorted(fields)}")
     default = getattr(SimConfig(), k)
     try:
         if isinstance(default, bool):
@@ -133,7 +139,7 @@ def parse_override(pair: str) -> tuple[str, object]:
             return k, float(v)
         return k, int(v)
     except ValueError:
-        raise ValueError(f"SimConfig.{k}: cannot read {v!r} as {type(default).__name__}") from None
+        raise OverrideError(f"SimConfig.{k}: cannot read {v!r} as {type(default).__name__}") from None
 
 
 def parse_overrides(pairs) -> dict:
