@@ -2,8 +2,9 @@
 
     python -m benchmarks.agreement_detail --category scissors --grasps 60 [--set min_mass=0]
 
-The same antipodal candidates as ``sim_throughput``'s thin agreement set (one validation-split
-object, ``objects.sample_antipodal(obj, grasps, seed=100)``), run through ``make_checker``
+The candidates of ``sim_throughput --agree-objects 0 --agree-thin ...`` for the category at
+position ``--index`` (validation-split object ``index``, ``objects.sample_antipodal(obj,
+grasps, seed=100 + index)``; index 0 by default, as ``--agree-thin scissors``), run through ``make_checker``
 (MJX) and ``reference_check`` (plain MuJoCo). Prints, for every grasp whose outcome codes
 differ, both simulators' outcome, finger opening at the end of closing (mm, both fingers
 summed), object translation (mm) and rotation (deg) while closing and, relative to the
@@ -37,7 +38,7 @@ def per_grasp(r) -> dict:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--category", default="scissors", choices=procedural.categories())
-    ap.add_argument("--index", type=int, default=0, help="validation-split object index")
+    ap.add_argument("--index", type=int, default=0, help="validation-split object index (and candidate seed offset)")
     ap.add_argument("--grasps", type=int, default=60)
     ap.add_argument("--turn", type=float, default=45.0, help="closing rotation (deg) counted as a reorientation")
     ap.add_argument("--set", "--sim-set", dest="set", nargs="*", type=sim.parse_override, default=[],
@@ -46,7 +47,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     cfg = sim.default_config(**dict(args.set))
     obj = procedural.make_object(args.category, procedural.SPLIT_SEED_OFFSET["val"] + args.index)
-    poses = objects_lib.sample_antipodal(obj, args.grasps, seed=100).poses[:args.grasps]
+    poses = objects_lib.sample_antipodal(obj, args.grasps, seed=100 + args.index).poses[:args.grasps]
     out = {"object": obj.name, "config": dict(args.set), "turn_deg": args.turn,
            "mjx": per_grasp(sim.make_checker([obj], cfg).check(np.zeros(len(poses), np.int64), poses)),
            "mujoco": per_grasp(sim.reference_check(obj, poses, cfg))}
