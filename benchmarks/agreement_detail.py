@@ -41,14 +41,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--index", type=int, default=0, help="validation-split object index (and candidate seed offset)")
     ap.add_argument("--grasps", type=int, default=60)
     ap.add_argument("--turn", type=float, default=45.0, help="closing rotation (deg) counted as a reorientation")
-    ap.add_argument("--set", "--sim-set", dest="set", nargs="*", type=sim.parse_override, default=[],
-                    metavar="FIELD=VALUE", help="SimConfig overrides for both simulators")
+    sim.add_sim_set_argument(ap, "the JSON (both simulators use them)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    cfg = sim.default_config(**dict(args.set))
+    cfg = sim.default_config(**dict(args.sim_set))
     obj = procedural.make_object(args.category, procedural.SPLIT_SEED_OFFSET["val"] + args.index)
     poses = objects_lib.sample_antipodal(obj, args.grasps, seed=100 + args.index).poses[:args.grasps]
-    out = {"object": obj.name, "config": dict(args.set), "turn_deg": args.turn,
+    out = {"object": obj.name, "config": dict(args.sim_set), "turn_deg": args.turn,
            "mjx": per_grasp(sim.make_checker([obj], cfg).check(np.zeros(len(poses), np.int64), poses)),
            "mujoco": per_grasp(sim.reference_check(obj, poses, cfg))}
     mo, ro = np.array(out["mjx"]["outcome"]), np.array(out["mujoco"]["outcome"])

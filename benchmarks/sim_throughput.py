@@ -165,15 +165,13 @@ def main(argv=None):
     ap.add_argument("--compare-full", action="store_true",
                     help="also time every batch with prescreen=False (every grasp, collisions too, through the "
                          "whole protocol): the ratio on the same card")
-    ap.add_argument("--set", "--sim-set", dest="set", nargs="*", type=sim.parse_override, default=[],
-                    metavar="FIELD=VALUE",
-                    help="SimConfig overrides, e.g. solver_iterations=4 (the JSON records the whole config)")
+    sim.add_sim_set_argument(ap, "the JSON (the whole config)")
     ap.add_argument("--reference-default", action="store_true",
                     help="run the plain-MuJoCo reference with the default config while MJX uses --set's: "
                          "does a cheaper MJX setting still agree with the default protocol?")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    cfg = sim.default_config(**dict(args.set))
+    cfg = sim.default_config(**dict(args.sim_set))
     dev = _device_name()
     out = args.out or os.path.join("benchmarks", "results", f"sim-throughput-{dev}.json")
     print(f"device {jax.devices()[0]} ({dev}); jax {jax.__version__}, mujoco {mujoco.__version__}; "

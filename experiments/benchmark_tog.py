@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax.atomic import atomic_write, atomic_write_text
-from hgd_jax.sim.config import parse_override
+from hgd_jax.sim.config import add_sim_set_argument
 from hgd_jax import api, checkpoint, guidance, metrics, model as model_lib, se3
 from hgd_jax import sampler as sampler_lib
 from hgd_jax.baselines.demograsp import demograsp
@@ -627,9 +627,7 @@ def parser() -> argparse.ArgumentParser:
                     help="Langevin schedule (default paper; --small: tiny)")
     ap.add_argument("--sim", choices=("mjx", "reference"), default=None,
                     help="grasp check: MJX batched (default) or plain MuJoCo (--small default)")
-    ap.add_argument("--sim-set", nargs="*", type=parse_override, default=[], metavar="FIELD=VALUE",
-                    help="SimConfig overrides of the grasp check, e.g. min_mass=0 (the check before session 11); "
-                         "recorded in the result")
+    add_sim_set_argument(ap)
     ap.add_argument("--guidance-scale", type=float, default=None,
                     help="guidance scale alpha (default: hgd_jax.sampler.default_knobs, 20)")
     ap.add_argument("--beta", type=float, default=None,

@@ -28,7 +28,7 @@ import numpy as np
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax import checkpoint, guidance, model as model_lib, sampler as sampler_lib, sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
-from hgd_jax.sim.config import parse_override
+from hgd_jax.sim.config import add_sim_set_argument
 
 PAPER = {"dit": 80.65, "mlp": 71.35}
 
@@ -46,9 +46,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--labeller", choices=["auto", "mjx", "mujoco"], default="auto",
                    help="auto: MJX on a GPU, plain MuJoCo on the CPU (same protocol)")
-    p.add_argument("--sim-set", nargs="*", type=parse_override, default=[], metavar="FIELD=VALUE",
-                    help="SimConfig overrides of the grasp check, e.g. min_mass=0 (the check before session 11); "
-                         "recorded in the result")
+    add_sim_set_argument(p)
     p.add_argument("--out", default="experiments/results/eval_sampler.json")
     p.add_argument("--report", default=None, help="markdown table path (default: next to --out)")
     p.add_argument("--plot", default=None, help="bar plot PNG (default: next to --out)")

@@ -34,7 +34,7 @@ from hgd_jax.data.generate import (GeometricLabeller, MujocoLabeller, SimLabelle
                                    prepare_procedural)
 from hgd_jax.objects.antipodal import default_config as antipodal_config
 from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_name, object_split
-from hgd_jax.sim.config import parse_override
+from hgd_jax.sim.config import add_sim_set_argument
 
 
 def parse_args(argv=None):
@@ -52,9 +52,7 @@ def parse_args(argv=None):
                         "heuristic for smoke tests")
     p.add_argument("--objects-per-chunk", type=int, default=4, help="objects labelled by one compiled checker")
     p.add_argument("--sim-chunk-size", type=int, default=None, help="grasps per vmapped simulator call")
-    p.add_argument("--sim-set", nargs="*", type=parse_override, default=[], metavar="FIELD=VALUE",
-                    help="SimConfig overrides of the grasp check, e.g. min_mass=0 (the check before session 11); "
-                         "recorded in the manifest")
+    add_sim_set_argument(p, "the manifest")
     p.add_argument("--workers", type=int, default=1,
                    help="processes preparing candidates and clouds (ahead of the simulator); 1 = in-process")
     p.add_argument("--overwrite", action="store_true", help="discard an existing manifest with other settings")

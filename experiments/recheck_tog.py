@@ -147,9 +147,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--mano", default=None)
     ap.add_argument("--chunk", type=int, default=None,
                     help="MJX grasps per compiled call (default: SimConfig's; on a CPU backend 128, see docs/sim.md)")
-    ap.add_argument("--sim-set", nargs="*", type=sim_lib.parse_override, default=[], metavar="FIELD=VALUE",
-                    help="SimConfig overrides of the check, e.g. min_mass=0 (the check before session 11); "
-                         "recorded in the result")
+    sim_lib.add_sim_set_argument(ap)
     ap.add_argument("--out", required=True)
     ap.add_argument("--report", default=None)
     args = ap.parse_args(argv)

@@ -7,7 +7,8 @@ centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
 - ``default_config(**overrides) -> SimConfig`` - frozen settings (timestep, substeps,
   solver iterations, grip force, shake amplitude / frequency, thresholds, chunk size);
   ``parse_override("min_mass=0")`` / ``parse_overrides([...])`` read command-line
-  ``--sim-set FIELD=VALUE`` pairs (argparse ``type=``).
+  ``--sim-set FIELD=VALUE`` pairs (argparse ``type=``); ``add_sim_set_argument(parser)``
+  adds that option to a command line.
 - ``make_checker(objects, config=None) -> GraspChecker`` - pads the objects to one
   geom layout, stacks their MJX models and jits the protocol once (checkers whose objects
   share a layout, config and chunk size share that compiled function);
@@ -27,7 +28,7 @@ centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
 Protocol and design notes: ``docs/sim.md``.
 """
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, OUTCOME_NAMES, SLIPPED, SUCCESS, UNSTABLE, GraspResult,
-                                SimConfig, default_config, parse_override,
+                                SimConfig, add_sim_set_argument, default_config, parse_override,
                                 parse_overrides)
 from hgd_jax.sim.objects import Layout, from_trimesh
 from hgd_jax.sim.protocol import GraspChecker, check_grasps, make_checker

@@ -142,6 +142,16 @@ def parse_override(pair: str) -> tuple[str, object]:
         raise OverrideError(f"SimConfig.{k}: cannot read {v!r} as {type(default).__name__}") from None
 
 
+def add_sim_set_argument(parser, recorded_in: str = "the result") -> None:
+    """Add ``--sim-set FIELD=VALUE ...`` (alias ``--set``) to an argparse parser: ``args.sim_set``
+    is a list of typed ``(field, value)`` pairs (:func:`parse_override`); ``dict(args.sim_set)``
+    goes to :func:`default_config`."""
+    parser.add_argument("--sim-set", "--set", dest="sim_set", nargs="*", type=parse_override, default=[],
+                        metavar="FIELD=VALUE",
+                        help="SimConfig overrides of the grasp check, e.g. min_mass=0 (the check before session 11) "
+                             f"or solver_iterations=4; recorded in {recorded_in}")
+
+
 def parse_overrides(pairs) -> dict:
     """``["solver_iterations=4", "min_mass=0"]`` -> ``{"solver_iterations": 4, "min_mass": 0.0}``."""
     return dict(parse_override(p) for p in pairs)
