@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Bounded GPU call (< 600 s): the agreement set (6 mixed demo objects + 4 thin procedural ones, 300
 # grasps) once per entry of SETS, same card, then (THROUGHPUT=1) the simulator's throughput at batch
-# 65536 with the default config.   carry: ["wheels"]
+# 65536 with the default config; first (LAPACK=1) the jaxlib CPU-deadlock probe.   carry: ["wheels"]
 # SETS: space-separated runs; each a '+'-joined list of SimConfig overrides for --set.
 #   session 11 (default): the mass floor on and off: "min_mass=0.02 min_mass=0"
 #   session 10: "contact_midpoint=true+min_mass=0 contact_midpoint=false+min_mass=0" (min_mass came later)
@@ -11,6 +11,10 @@ END_DEFAULT=560
 . benchmarks/gpu_env.sh
 . benchmarks/gpu_stages.sh
 gpu_info
+if [ "${LAPACK:-1}" = 1 ]; then  # does this jaxlib's CPU LAPACK deadlock (hgd_jax.sim.cpu_deadlock)? 2 pinned cores
+  el lapack
+  timeout 80 python -m benchmarks.lapack_deadlock --cpus 0,1 --batches 64,1024 --timeout 25 --json $R/lapack-deadlock.json; pack
+fi
 for s in ${SETS:-min_mass=0.02 min_mass=0}; do
   tag=${s//[=+]/-}
   el agree $s

@@ -424,18 +424,15 @@ def phase(msg: str) -> None:
     print(f"[benchmark_tog] {msg}", file=sys.stderr, flush=True)
 
 
-# MJX grasps per compiled call on a CPU backend: 256-grasp chunks of the test split's union
-# layout hung there (docs/sim.md, Known limitations); 128 ran
-CPU_CHUNK = 128
-
-
 def check_config(overrides, sim: str):
     """The grasp check's SimConfig: the default with ``overrides`` (a dict of its fields); an
-    MJX check on a CPU backend runs ``CPU_CHUNK`` grasps per call unless ``chunk_size`` is given."""
+    MJX check on a CPU backend whose jaxlib can deadlock on large chunks runs
+    ``hgd_jax.sim.cpu_deadlock.CPU_SAFE_CHUNK`` grasps per call unless ``chunk_size`` is given."""
     from hgd_jax import sim as sim_lib
+    from hgd_jax.sim import cpu_deadlock
     over = dict(overrides or {})
-    if sim == "mjx" and jax.default_backend() == "cpu":
-        over.setdefault("chunk_size", CPU_CHUNK)
+    if sim == "mjx" and cpu_deadlock.may_deadlock():
+        over.setdefault("chunk_size", cpu_deadlock.CPU_SAFE_CHUNK)
     return sim_lib.default_config(**over)
 
 

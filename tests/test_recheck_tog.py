@@ -85,15 +85,14 @@ def test_sim_set_reaches_the_check_and_is_recorded(small_result, tmp_path, capsy
     assert "SimConfig.min_mass: cannot read 'x'" in capsys.readouterr().err  # argparse prints the reason
 
 
-@pytest.mark.parametrize("sim, overrides, want", [
-    ("mjx", {}, benchmark_tog.CPU_CHUNK),        # the CPU-safe chunk (docs/sim.md, Known limitations)
-    ("mjx", {"chunk_size": 64}, 64),             # an explicit chunk wins
-    ("reference", {}, None),                     # plain MuJoCo has no chunks: SimConfig's default stays
+@pytest.mark.parametrize("sim, overrides, affected, want", [
+    ("mjx", {}, True, 128),                     # the CPU-safe chunk (docs/sim.md, Known limitations)
+    ("mjx", {}, False, None),                   # a jaxlib / backend without the deadlock: SimConfig's default
+    ("mjx", {"chunk_size": 64}, True, 64),      # an explicit chunk wins
+    ("reference", {}, True, None),              # plain MuJoCo has no chunks: SimConfig's default stays
 ])
-def test_check_config_picks_a_cpu_safe_mjx_chunk(sim, overrides, want):
-    import jax
-    if jax.default_backend() != "cpu":
-        pytest.skip("the CPU rule")
-    from hgd_jax.sim import SimConfig
+def test_check_config_picks_a_cpu_safe_mjx_chunk(monkeypatch, sim, overrides, affected, want):
+    from hgd_jax.sim import SimConfig, cpu_deadlock
+    monkeypatch.setattr(cpu_deadlock, "may_deadlock", lambda backend=None, version=None: affected)
     cfg = benchmark_tog.check_config({"min_mass": 0.0, **overrides}, sim)
     assert cfg.chunk_size == (want or SimConfig().chunk_size) and cfg.min_mass == 0.0

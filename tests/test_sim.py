@@ -88,6 +88,20 @@ def test_collisions_skip_the_protocol(checker, monkeypatch):
     assert r.outcome.dtype == np.int32 and checker.check(IDX[:0], POSES[:0]).outcome.shape == (0,)
 
 
+@pytest.mark.parametrize("safe, warns", [(8, False), (4, True)])
+def test_chunks_above_the_cpu_safe_size_warn(checker, monkeypatch, recwarn, safe, warns):
+    # where jaxlib's CPU LAPACK can deadlock (hgd_jax.sim.cpu_deadlock), a chunk longer than the
+    # safe size warns; the 7 free grasps run as one chunk of 8
+    from hgd_jax.sim import cpu_deadlock
+    monkeypatch.setattr(cpu_deadlock, "CPU_SAFE_CHUNK", safe)
+    monkeypatch.setattr(cpu_deadlock, "may_deadlock", lambda backend=None, version=None: True)
+    r = checker.check(IDX, POSES)
+    hits = [w for w in recwarn if issubclass(w.category, RuntimeWarning) and "deadlock" in str(w.message)]
+    assert len(hits) == int(warns) and list(r.outcome) == list(EXPECTED)
+    if warns:
+        assert f"chunk_size={safe}" in str(hits[0].message) and hits[0].filename == __file__
+
+
 def test_held_grasp_is_quiet(result):
     # a centred antipodal grasp barely moves the box and the fingers rest on its faces
     assert result.displacement_closing[0] < 0.005

@@ -33,7 +33,7 @@ from mujoco import mjx
 
 from hgd_jax import se3
 from hgd_jax.shapes import CompoundObject
-from hgd_jax.sim import mjcf, objects
+from hgd_jax.sim import cpu_deadlock, mjcf, objects
 from hgd_jax.sim.contacts import midpoint_manifolds
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, SLIPPED, SUCCESS, UNSTABLE, GraspResult, SimConfig,
                                 default_config)
@@ -400,8 +400,10 @@ class GraspChecker:
         :func:`_chunk_lengths` gives, a short one padded with its last grasp;
         -> dict of numpy arrays (n, ...)."""
         dtypes = (jnp.int32,) + (jnp.float32,) * (len(arrays) - 1)
+        lengths = _chunk_lengths(len(arrays[0]), chunk_size)
+        cpu_deadlock.warn_if_unsafe(max(lengths, default=0))  # large chunks can hang jaxlib 0.10's CPU LAPACK
         outs, s = [], 0
-        for c in _chunk_lengths(len(arrays[0]), chunk_size):
+        for c in lengths:
             sl = slice(s, min(s + c, len(arrays[0])))
             k, s = sl.stop - sl.start, s + c
             pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]

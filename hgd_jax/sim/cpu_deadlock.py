@@ -1,0 +1,66 @@
+"""The jaxlib CPU deadlock that large MJX chunks can hit, and the chunk size that avoids it.
+
+jaxlib 0.10 (seen on 0.10.2, the newest this project's CPU machines install) runs a batched
+LAPACK Cholesky factorisation (``lapack_spotrf_ffi``: MJX factors the mass matrix and the
+Newton solver's Hessian, nv x nv = 14 x 14 per grasp, batched over a chunk's grasps) by
+splitting a large enough batch over XLA's intra-op thread pool and waiting for the pieces
+(``jax::ParallelBatchMap``).  When such calls hold every worker of the pool at once, the
+pieces have no thread to run on: every XLA thread sleeps and the computation never returns.
+A 2-core machine has a 2-thread pool.  Native stacks of the hang and a standalone
+reproducer (``python -m benchmarks.lapack_deadlock``): ``docs/sim.md``, Known limitations.
+``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` does not prevent it (tried: it hung later).
+
+MJX chunks of ``CPU_SAFE_CHUNK`` grasps have never hung on a 2-core CPU (sessions 9-13); 256
+hung on the 32-object test split's union layout four times out of four.  The CLIs that run
+MJX checks on a CPU backend default to ``CPU_SAFE_CHUNK``; :class:`GraspChecker` warns when
+asked for more there.
+"""
+from __future__ import annotations
+
+import importlib.metadata
+import re
+import warnings
+
+import jax
+
+CPU_SAFE_CHUNK = 128  # grasps per MJX call on an affected CPU backend
+FIXED_IN = (0, 11)  # jaxlib versions below this split LAPACK batches over the pool (0.10.2 does)
+
+
+def _version(text: str) -> tuple[int, ...]:
+    """``"0.10.2"`` -> ``(0, 10, 2)``: the leading digits of each field, up to the first field
+    without any (``"0.11.0.dev1"`` -> (0, 11, 0), ``"0.12.0rc1"`` -> (0, 12, 0))."""
+    out = []
+    for part in text.split("."):
+        m = re.match(r"\d+", part)
+        if not m:
+            break
+        out.append(int(m.group()))
+    return tuple(out)
+
+
+def jaxlib_version() -> tuple[int, ...]:
+    try:
+        return _version(importlib.metadata.version("jaxlib"))
+    except importlib.metadata.PackageNotFoundError:  # a source build: trust jax's own number
+        return _version(jax.__version__)
+
+
+def may_deadlock(backend: str | None = None, version: tuple[int, ...] | None = None) -> bool:
+    """Whether batched MJX checks on ``backend`` (default: JAX's) can hit the LAPACK deadlock."""
+    backend = backend or jax.default_backend()
+    return backend == "cpu" and (version or jaxlib_version()) < FIXED_IN
+
+
+def safe_chunk(chunk: int, backend: str | None = None) -> int:
+    """``chunk`` capped at ``CPU_SAFE_CHUNK`` where :func:`may_deadlock`, else unchanged."""
+    return min(chunk, CPU_SAFE_CHUNK) if may_deadlock(backend) else chunk
+
+
+def warn_if_unsafe(chunk: int) -> None:
+    """A RuntimeWarning when a chunk of ``chunk`` grasps can deadlock this backend."""
+    if chunk > CPU_SAFE_CHUNK and may_deadlock():
+        v = ".".join(map(str, jaxlib_version()))
+        warnings.warn(f"MJX chunks of {chunk} grasps on a CPU backend can deadlock jaxlib {v}'s thread pool "
+                      f"(batched LAPACK Cholesky, docs/sim.md); chunks of <= {CPU_SAFE_CHUNK} have not: pass "
+                      f"chunk_size={CPU_SAFE_CHUNK} (SimConfig or check())", RuntimeWarning, stacklevel=4)
