@@ -22,6 +22,7 @@ import numpy as np
 from hgd_jax import objects as objects_lib
 from hgd_jax import sim
 from hgd_jax.atomic import atomic_write_text
+from hgd_jax.sim import cpu_deadlock
 from hgd_jax.objects import procedural
 
 
@@ -44,7 +45,7 @@ def main(argv=None) -> dict:
     sim.add_sim_set_argument(ap, "the JSON (both simulators use them)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    cfg = sim.default_config(**dict(args.sim_set))
+    cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(args.sim_set))  # 128 on an affected CPU
     obj = procedural.make_object(args.category, procedural.SPLIT_SEED_OFFSET["val"] + args.index)
     poses = objects_lib.sample_antipodal(obj, args.grasps, seed=100 + args.index).poses[:args.grasps]
     out = {"object": obj.name, "config": dict(args.sim_set), "turn_deg": args.turn,

@@ -430,9 +430,7 @@ def check_config(overrides, sim: str):
     ``hgd_jax.sim.cpu_deadlock.CPU_SAFE_CHUNK`` grasps per call unless ``chunk_size`` is given."""
     from hgd_jax import sim as sim_lib
     from hgd_jax.sim import cpu_deadlock
-    over = dict(overrides or {})
-    if sim == "mjx" and cpu_deadlock.may_deadlock():
-        over.setdefault("chunk_size", cpu_deadlock.CPU_SAFE_CHUNK)
+    over = cpu_deadlock.with_safe_chunk(overrides) if sim == "mjx" else dict(overrides or {})
     return sim_lib.default_config(**over)
 
 

@@ -28,6 +28,7 @@ import numpy as np
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax import checkpoint, guidance, model as model_lib, sampler as sampler_lib, sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
+from hgd_jax.sim import cpu_deadlock
 from hgd_jax.sim.config import add_sim_set_argument
 
 PAPER = {"dit": 80.65, "mlp": 71.35}
@@ -115,7 +116,7 @@ def main(argv=None) -> int:
     inst = object_split("test", args.objects_per_category, cats)
     objs = [make_object(c, s) for c, s in inst]
     clouds = np.stack([sample_surface(o, args.points, seed=[args.seed, i]).points for i, o in enumerate(objs)])
-    sim_cfg = sim.default_config(**dict(args.sim_set))
+    sim_cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(args.sim_set))  # 128 on an affected CPU
     check, labeller = make_check(objs, args.labeller, sim_cfg)
     print(f"{len(objs)} test objects x {args.grasps} grasps; labeller {labeller}; device {jax.devices()[0].device_kind}",
           file=sys.stderr)

@@ -75,7 +75,9 @@ def make_labeller(args):
     over = dict(args.sim_set or [])
     if args.sim_chunk_size is not None:
         over["chunk_size"] = args.sim_chunk_size
-    return (SimLabeller if kind == "mjx" else MujocoLabeller)(sim.default_config(**over))
+    if kind == "mjx":
+        return SimLabeller(sim.default_config(**sim.cpu_deadlock.with_safe_chunk(over)))  # 128 on an affected CPU
+    return MujocoLabeller(sim.default_config(**over))
 
 
 def run_acronym(args) -> dict:

@@ -67,6 +67,15 @@ def test_smaller_batches_reuse_the_compiled_chunk(checker, result, n):
     np.testing.assert_allclose(r.displacement_shaking, result.displacement_shaking[:n], atol=1e-6)
 
 
+def test_chunk_size_does_not_change_results(checker, result):
+    # each grasp is its own vmapped simulation: chunks of 4 (the CPU-safe rule shortens chunks)
+    # give the chunk-of-8 results
+    r = checker.check(IDX, POSES, chunk_size=4)
+    assert list(r.outcome) == list(result.outcome)
+    for name in sim.GraspResult._fields[1:]:
+        np.testing.assert_allclose(getattr(r, name), getattr(result, name), atol=1e-5, err_msg=name)
+
+
 def test_prescreen_gives_the_same_results(checker, result):
     # the default check runs only the 7 non-colliding grasps through the protocol
     full = checker.check(IDX, POSES, prescreen=False)

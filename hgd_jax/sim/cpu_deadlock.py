@@ -11,9 +11,9 @@ reproducer (``python -m benchmarks.lapack_deadlock``): ``docs/sim.md``, Known li
 ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` does not prevent it (tried: it hung later).
 
 MJX chunks of ``CPU_SAFE_CHUNK`` grasps have never hung on a 2-core CPU (sessions 9-13); 256
-hung on the 32-object test split's union layout four times out of four.  The CLIs that run
-MJX checks on a CPU backend default to ``CPU_SAFE_CHUNK``; :class:`GraspChecker` warns when
-asked for more there.
+hung on the 32-object test split's union layout four times out of four.  The command lines
+that run MJX checks default to ``CPU_SAFE_CHUNK`` there (:func:`with_safe_chunk`);
+:class:`hgd_jax.sim.GraspChecker` warns when asked for longer chunks.
 """
 from __future__ import annotations
 
@@ -55,6 +55,16 @@ def may_deadlock(backend: str | None = None, version: tuple[int, ...] | None = N
 def safe_chunk(chunk: int, backend: str | None = None) -> int:
     """``chunk`` capped at ``CPU_SAFE_CHUNK`` where :func:`may_deadlock`, else unchanged."""
     return min(chunk, CPU_SAFE_CHUNK) if may_deadlock(backend) else chunk
+
+
+def with_safe_chunk(overrides, backend: str | None = None) -> dict:
+    """SimConfig ``overrides`` (a dict or ``(field, value)`` pairs) with ``chunk_size`` set to
+    ``CPU_SAFE_CHUNK`` where :func:`may_deadlock` and the overrides do not set it: the default
+    of every command line that runs MJX checks."""
+    over = dict(overrides or {})
+    if may_deadlock(backend):
+        over.setdefault("chunk_size", CPU_SAFE_CHUNK)
+    return over
 
 
 def warn_if_unsafe(chunk: int) -> None:
