@@ -11,7 +11,8 @@ reproducer (``python -m benchmarks.lapack_deadlock``): ``docs/sim.md``, Known li
 ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` does not prevent it (tried: it hung later).
 
 MJX chunks of ``CPU_SAFE_CHUNK`` grasps have never hung on a 2-core CPU (sessions 9-13); 256
-hung on the 32-object test split's union layout four times out of four.  The command lines
+hung on the 32-object test split's union layout four times out of four, and on the throughput
+benchmark's random boxes.  The command lines
 that run MJX checks default to ``CPU_SAFE_CHUNK`` there (:func:`with_safe_chunk`);
 :class:`hgd_jax.sim.GraspChecker` warns when asked for longer chunks.
 """
