@@ -13,7 +13,7 @@ END_DEFAULT=560
 gpu_info
 if [ "${LAPACK:-1}" = 1 ]; then  # does this jaxlib's CPU LAPACK deadlock (hgd_jax.sim.cpu_deadlock)? 2 pinned cores
   el lapack
-  timeout 80 python -m benchmarks.lapack_deadlock --cpus 0,1 --batches 64,1024 --timeout 25 --json $R/lapack-deadlock.json; pack
+  timeout 80 python -m benchmarks.lapack_deadlock --cpus 0,1 --batches 64,1024 --timeout 20 --json $R/lapack-deadlock.json; pack
 fi
 for s in ${SETS:-min_mass=0.02 min_mass=0}; do
   tag=${s//[=+]/-}
