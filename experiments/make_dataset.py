@@ -68,6 +68,7 @@ def make_labeller(args):
     import jax
 
     import hgd_jax.sim as sim
+    from hgd_jax.sim import cpu_deadlock
 
     kind = args.labeller
     if kind == "auto":
@@ -76,7 +77,7 @@ def make_labeller(args):
     if args.sim_chunk_size is not None:
         over["chunk_size"] = args.sim_chunk_size
     if kind == "mjx":
-        return SimLabeller(sim.default_config(**sim.cpu_deadlock.with_safe_chunk(over)))  # 128 on an affected CPU
+        return SimLabeller(sim.default_config(**cpu_deadlock.with_safe_chunk(over)))  # 128 on an affected CPU
     return MujocoLabeller(sim.default_config(**over))
 
 

@@ -146,7 +146,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--demos", default=None, help="the demo set (default: the result's meta.demo_set.dir)")
     ap.add_argument("--mano", default=None)
     ap.add_argument("--chunk", type=int, default=None,
-                    help="MJX grasps per compiled call (default: SimConfig's; on a CPU backend 128, see docs/sim.md)")
+                    help="MJX grasps per compiled call (default: SimConfig's; 128 on a CPU backend whose "
+                         "jaxlib can deadlock, hgd_jax.sim.cpu_deadlock)")
     sim_lib.add_sim_set_argument(ap)
     ap.add_argument("--out", required=True)
     ap.add_argument("--report", default=None)

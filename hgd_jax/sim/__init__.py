@@ -25,6 +25,10 @@ centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
   ``displacement_shaking`` / ``rotation_shaking`` (m / rad, object motion relative to
   the hand during lift + shake), ``penetration`` (m, at the start), ``opening`` (m).
 
+- ``cpu_deadlock``: on a CPU backend with jaxlib < 0.11, MJX chunks of more than
+  ``cpu_deadlock.CPU_SAFE_CHUNK`` (128) grasps can deadlock jaxlib's batched LAPACK Cholesky;
+  ``GraspChecker.check`` warns there, the command lines default to 128.
+
 Protocol and design notes: ``docs/sim.md``.
 """
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, OUTCOME_NAMES, SLIPPED, SUCCESS, UNSTABLE, GraspResult,

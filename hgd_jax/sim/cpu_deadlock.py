@@ -18,6 +18,7 @@ that run MJX checks default to ``CPU_SAFE_CHUNK`` there (:func:`with_safe_chunk`
 """
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import re
 import warnings
@@ -40,6 +41,7 @@ def _version(text: str) -> tuple[int, ...]:
     return tuple(out)
 
 
+@functools.cache
 def jaxlib_version() -> tuple[int, ...]:
     try:
         return _version(importlib.metadata.version("jaxlib"))
