@@ -24,7 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import atomic, guidance, model as model_lib, sampler as sampler_lib, sampling, se3
+from hgd_jax import atomic, se3
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import grasp_sampler as sampling
 
 PAPER_GPU_S = {1: 0.191, 100: 0.716}  # HGDiffuser, RTX 3090, PyTorch
 AUTHORS_CPU_S = {"dit": {1: 4.03, 10: 6.66, 100: 36.4}, "mlp": {1: 4.32, 10: 9.41, 100: 24.9}}
@@ -63,7 +67,7 @@ def per_step_flops(params, model_cfg, num_grasps, cloud) -> float | None:
     XLA counts a while-loop body once, not times its trip count, so the whole-call number
     under-counts; this one is multiplied by the number of steps instead.
     """
-    from hgd_jax import diffusion
+    from hgd_jax.diffusion import score_matching as diffusion
     norm = diffusion.normalize_cloud(cloud, model_cfg.trans_scale)
     tgt = guidance.GraspTarget(jnp.zeros(3), jnp.eye(3))
     gk, kn = guidance.default_knobs(), sampler_lib.default_knobs()
@@ -112,7 +116,7 @@ def main(argv=None):
     ap.add_argument("--schedule", choices=["paper", "small"], default="paper",
                     help="paper: 70 levels x 2 steps + 50 refinement steps")
     ap.add_argument("--kernel", choices=["xla", "pallas", "both"], default="xla",
-                    help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.fused_dit)")
+                    help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.nn.fused_dit)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/latency-<device>.json)")
     args = ap.parse_args(argv)
 

@@ -7,7 +7,7 @@ Training: steps/s and samples/s with the same per-device batch (global batch = p
 objects x devices), scaling efficiency vs 1 device, and - for one global batch - the loss
 curve on n devices against the 1-device curve from the same initial state (they must
 match up to float reduction order).  Sampling: objects x grasps split over the devices
-(:func:`hgd_jax.sampling.make_sharded_sampler`), grasps/s vs device count.  Synthetic
+(:func:`hgd_jax.diffusion.grasp_sampler.make_sharded_sampler`), grasps/s vs device count.  Synthetic
 data (random clouds and grasps): speed does not depend on the data.
 """
 from __future__ import annotations
@@ -22,7 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.latency import random_cloud, random_targets
-from hgd_jax import atomic, guidance, model as model_lib, sampler as sampler_lib, sampling, se3, trainer, training
+from hgd_jax import atomic, se3
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import grasp_sampler as sampling
+from hgd_jax.train import loop as trainer
+from hgd_jax.train import step as training
 
 
 def synthetic_dataset(n_obj: int, points: int, grasps: int, seed: int = 0) -> trainer.DeviceDataset:

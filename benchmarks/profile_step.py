@@ -21,7 +21,11 @@ import time
 import jax
 import jax.numpy as jnp
 
-from hgd_jax import diffusion, guidance, model as model_lib, sampler as sampler_lib, sampling
+from hgd_jax.diffusion import score_matching as diffusion
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import grasp_sampler as sampling
 
 
 def _time(f, *args, repeats=30):

@@ -43,10 +43,14 @@ import numpy as np
 
 from hgd_jax.atomic import atomic_write, atomic_write_text
 from hgd_jax.sim.config import add_sim_set_argument
-from hgd_jax import api, checkpoint, guidance, metrics, model as model_lib, se3
-from hgd_jax import sampler as sampler_lib
+from hgd_jax import api, metrics, se3
+from hgd_jax.train import checkpoint
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.baselines.demograsp import demograsp
 from hgd_jax.demos import dataset as demo_data
+from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.hand.targets import demo_to_target
@@ -89,8 +93,8 @@ def parse_method(m: str):
     """-> (family, n): family in hgd, hgd_hand, hgdc, hgdp, ts, mlp, demograsp, rta_sv, rta_mv.
 
     hgdc: HGDiffuser whose guidance adds gamma * L_collision (not in the paper; see
-    hgd_jax.guidance.penetration), gamma = --collision-gamma.  hgdp: adds pad_weight * L_pads
-    (not in the paper; hgd_jax.guidance.pads_off_contacts), pad_weight = --pad-weight."""
+    hgd_jax.diffusion.guidance.penetration), gamma = --collision-gamma.  hgdp: adds pad_weight * L_pads
+    (not in the paper; hgd_jax.diffusion.guidance.pads_off_contacts), pad_weight = --pad-weight."""
     if m in ("demograsp", "rta_sv", "rta_mv"):
         return m, 1
     head, _, n = m.rpartition("_")
@@ -449,7 +453,7 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
     cats = tuple(args.categories.split(",")) if args.categories else (SMALL_CATEGORIES if small else None)
     tasks = tuple(args.tasks.split(",")) if args.tasks else (("use", "handover") if small else None)
     per_cat = args.objects_per_category or 1
-    hand_model = builtin_hand() if args.mano is None else mano_lib.hand_model(args.mano)
+    hand_model = builtin_hand() if args.mano is None else hand_loader.hand_model(args.mano)
     demo_dir = args.demos or os.path.join(tempfile.gettempdir(), f"hgd_demos_{'small' if small else 'full'}_"
                                           f"{per_cat}_{args.demo_seed}")
     t0 = time.perf_counter()
@@ -624,13 +628,13 @@ def parser() -> argparse.ArgumentParser:
                     help="grasp check: MJX batched (default) or plain MuJoCo (--small default)")
     add_sim_set_argument(ap)
     ap.add_argument("--guidance-scale", type=float, default=None,
-                    help="guidance scale alpha (default: hgd_jax.sampler.default_knobs, 20)")
+                    help="guidance scale alpha (default: hgd_jax.diffusion.langevin.default_knobs, 20)")
     ap.add_argument("--beta", type=float, default=None,
-                    help="weight of L_region [1/m] (default: hgd_jax.guidance.default_knobs, 10)")
+                    help="weight of L_region [1/m] (default: hgd_jax.diffusion.guidance.default_knobs, 10)")
     ap.add_argument("--collision-gamma", type=float, default=DEFAULT_COLLISION_GAMMA,
                     help="gamma [1/m] of the hgdc_* methods' collision term (chosen on the validation split)")
     ap.add_argument("--pad-weight", type=float, default=DEFAULT_PAD_WEIGHT,
-                    help="weight of the hgdp_* methods' pad-contact term (hgd_jax.guidance.pads_off_contacts)")
+                    help="weight of the hgdp_* methods' pad-contact term (hgd_jax.diffusion.guidance.pads_off_contacts)")
     ap.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
                     help="any runtime knob of hgd_jax.api.default_knobs, e.g. approach_only=1 (repeatable)")
     ap.add_argument("--num-points", type=int, default=1024)

@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import api, metrics, sampler as sampler_lib, viz
+from hgd_jax import api, metrics, viz
+from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.demos import generate_demo, task_part
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand

@@ -26,7 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax.atomic import atomic_write_text
-from hgd_jax import checkpoint, guidance, model as model_lib, sampler as sampler_lib, sampling
+from hgd_jax.train import checkpoint
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
 from hgd_jax.sim import cpu_deadlock
 from hgd_jax.sim.config import add_sim_set_argument
@@ -55,7 +59,7 @@ def parse_args(argv=None):
 
 
 def load_backbones(args):
-    from hgd_jax import pretrained
+    from hgd_jax.train import pretrained
     out = {}
     for name, path in (("dit", args.params), ("mlp", args.params_mlp)):
         if path is None:

@@ -71,7 +71,7 @@ def cases_of(res: dict, demo_dir: str | None = None, mano: str | None = None):
                          f"{ds.get('digest')!r}")
     if mano is None and meta.get("mano"):
         raise SystemExit("the result used a MANO model: pass --mano")
-    hand = builtin_hand() if mano is None else bt.mano_lib.hand_model(mano)
+    hand = builtin_hand() if mano is None else bt.hand_loader.hand_model(mano)
     cats = meta["categories"] if meta.get("small") else None
     tasks = meta["tasks"] if meta.get("small") else None
     per_cat = -(-meta["num_cases"] // (len(meta["categories"]) * len(meta["tasks"])))  # objects per category

@@ -11,7 +11,7 @@ scored on the same grasps:
 - ``first``: chain 0, what HGDiffuser-1 returns (same distribution, not the same key);
 - ``lowest loss``: the lowest guidance loss, what ``hgd_N`` returns;
 - ``lowest loss, clear``: the lowest loss among the grasps whose open hand does not
-  penetrate the cloud by more than ``--clear-mm`` (``hgd_jax.guidance.penetration``, no
+  penetrate the cloud by more than ``--clear-mm`` (``hgd_jax.diffusion.guidance.penetration``, no
   simulation; the lowest loss when none is clear);
 - ``any`` (oracle): a success among the N if there is one -- the ceiling of any rule.
 

@@ -29,7 +29,9 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from hgd_jax import model as model_lib, trainer, training
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.train import loop as trainer
+from hgd_jax.train import step as training
 
 
 def parse_args(argv=None):

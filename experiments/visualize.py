@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import api, sampler as sampler_lib, viz
+from hgd_jax import api, viz
+from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.demos import generate_demo, read_demo_set, task_part
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand

@@ -17,7 +17,7 @@ def __getattr__(name):
     if name in _API_NAMES:
         return getattr(importlib.import_module("hgd_jax.api"), name)
     if name in ("load_pretrained", "pretrained_path"):
-        return getattr(importlib.import_module("hgd_jax.pretrained"), name)
+        return getattr(importlib.import_module("hgd_jax.train.pretrained"), name)
     if name in _SUBPACKAGES:
         return importlib.import_module(f"hgd_jax.{name}")
     raise AttributeError(f"module 'hgd_jax' has no attribute {name!r}")

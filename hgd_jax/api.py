@@ -9,7 +9,7 @@ mapping gripper-frame points to object-frame points.
 
 Pipeline (one jit): MANO forward -> hand-object contacts -> target (P_region, D_direct)
 (:func:`hgd_jax.hand.demo_to_target`) -> cloud encoding -> (guided) annealed Langevin on
-SE(3) (:mod:`hgd_jax.sampling`) -> per-grasp constraint values -> optional sort by loss.
+SE(3) (:mod:`hgd_jax.diffusion.grasp_sampler`) -> per-grasp constraint values -> optional sort by loss.
 
 How things are passed
 ---------------------
@@ -45,8 +45,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import gripper, guidance, model as model_lib, sampler as sampler_lib, sampling, se3, validation
+from hgd_jax import gripper, se3, validation
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.hand.contacts import ContactParams, default_config as default_contact_params
+from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand import mano as mano_lib  # the module (hgd_jax.hand re-exports functions by other names)
 from hgd_jax.hand.targets import demo_to_target
 
@@ -64,7 +69,7 @@ class SampleConfig:
       mean) or ``"hand"`` (every chain starts at the hand-derived pose: orientation D_direct,
       grasp centre -- 0.1034 m along the approach axis -- on P_region; the authors' code).
     guided: constraint guidance on (HGDiffuser) or off (plain unguided sampling, same call).
-    collision: also guide by ``gamma * penetration`` (knob ``gamma``, :mod:`hgd_jax.guidance`;
+    collision: also guide by ``gamma * penetration`` (knob ``gamma``, :mod:`hgd_jax.diffusion.guidance`;
       not in the paper; ~6x the CPU time per step at 100 grasps) and sort by it; off: the
       paper's guidance, and ``gamma`` is ignored.
     pads: also guide by ``pad_weight * pads_off_contacts`` (knob ``pad_weight``; the fraction of cloud
@@ -154,11 +159,11 @@ class SampleResult(NamedTuple):
       (+ gamma * penetration with ``config.collision``, + pad_weight * pads_off_contacts with
       ``config.pads``): the guidance loss.
     index (K,) int32: each grasp's chain index among the num_grasps samples.
-    target: :class:`hgd_jax.guidance.GraspTarget` (point P_region (3,) m, rot D_direct (3, 3)).
+    target: :class:`hgd_jax.diffusion.guidance.GraspTarget` (point P_region (3,) m, rot D_direct (3, 3)).
     source int32: 0 = P_region from contacts, 1 = fallback (object point nearest the palm
       centre); num_contacts int32.
     penetration (K,): depth [m] of the deepest cloud point inside the open hand's boxes
-      (:func:`hgd_jax.guidance.penetration`); 0 = the open hand touches no cloud point.
+      (:func:`hgd_jax.diffusion.guidance.penetration`); 0 = the open hand touches no cloud point.
     """
 
     grasps: jax.Array
@@ -228,7 +233,7 @@ def _jitted(config: SampleConfig, num_grasps: int, num_keep: int | None):
 
 @functools.lru_cache(maxsize=8)
 def _load_hand(path: str | None, side: str) -> mano_lib.HandModel:
-    return mano_lib.hand_model(path, side)
+    return hand_loader.hand_model(path, side)
 
 
 def resolve_hand(config: SampleConfig) -> mano_lib.HandModel:
@@ -306,6 +311,6 @@ def sample(params, cloud, mano, *, key, num_grasps: int = 1, num_keep: int | Non
 
 def load(path: str, **overrides) -> tuple[dict, SampleConfig]:
     """Parameter file -> (params, SampleConfig(model=<the file's ModelConfig>, **overrides))."""
-    from hgd_jax import checkpoint
+    from hgd_jax.train import checkpoint
     params, model_cfg, _ = checkpoint.load_params(path)
     return params, SampleConfig(model=model_cfg, **overrides)

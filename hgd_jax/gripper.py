@@ -28,7 +28,7 @@ CONTROL_POINTS = np.array(
 # The open Franka hand as boxes (centre, half extents), gripper frame, metres: the palm,
 # then per finger the pad (inner face at |x| = 0.04) and the knuckle.  Same numbers as the
 # simulator's primitive hand (hgd_jax.sim.mjcf); used by the antipodal candidate filter and
-# by the collision term of the guidance (hgd_jax.guidance.penetration).
+# by the collision term of the guidance (hgd_jax.diffusion.guidance.penetration).
 OPEN_HAND_BOXES = np.array([
     [[0.0, 0.0, 0.030], [0.102, 0.024, 0.026]],
     [[0.0476, 0.0, 0.10365], [0.0076, 0.00875, 0.00825]],

@@ -11,10 +11,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import hgd_jax
-from hgd_jax import api, gripper, guidance, model, se3
+from hgd_jax import api, gripper, se3
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model
 from hgd_jax.hand import builtin, mano as mano_lib
 from hgd_jax.hand.targets import SOURCE_CONTACTS, SOURCE_FALLBACK, demo_to_target
-from hgd_jax.sampler import SamplerConfig
+from hgd_jax.diffusion.langevin import SamplerConfig
 
 SMALL = SamplerConfig(num_levels=8, steps_per_level=1, refine_steps=4)
 CFG = api.SampleConfig(model=model.small_config(), sampler=SMALL)

@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hgd_jax import gripper, guidance, model, sampler, sampling, se3
+from hgd_jax import gripper, se3
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model
+from hgd_jax.diffusion import langevin as sampler
+from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.objects.antipodal import hand_contains
 
 GC = float(gripper.GRASP_CENTER[2])

@@ -1,4 +1,4 @@
-"""The fused Pallas DiT kernel (hgd_jax.fused_dit), in interpret mode on the CPU, equals
+"""The fused Pallas DiT kernel (hgd_jax.nn.fused_dit), in interpret mode on the CPU, equals
 model.apply_conditioned; it also lowers to one Triton kernel for CUDA (no GPU needed)."""
 import dataclasses
 import functools
@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hgd_jax import fused_dit, model, se3
+from hgd_jax import se3
+from hgd_jax.nn import fused_dit
+from hgd_jax.nn import score_network as model
 
 CONFIGS = {
     "paper": model.ModelConfig(),  # width 128, 8 heads (hd 16), 30 tokens -> 32

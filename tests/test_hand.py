@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hgd_jax.hand import builtin, mano
+from hgd_jax.hand import builtin, loader, mano
 from hgd_jax.hand.mano import PARENTS, forward, mano_params
 
 jax.config.update("jax_enable_x64", False)
@@ -168,15 +168,15 @@ def test_mano_reader_errors(tmp_path, monkeypatch):
 
 def test_hand_model_picks_mano_from_env_else_builtin(tmp_path, monkeypatch):
     monkeypatch.delenv(mano.MANO_ENV_VAR, raising=False)
-    assert mano.hand_model().v_template.shape == builtin.builtin_hand().v_template.shape
+    assert loader.hand_model().v_template.shape == builtin.builtin_hand().v_template.shape
     monkeypatch.setenv(mano.MANO_ENV_VAR, str(tmp_path / "missing"))
     with pytest.raises(FileNotFoundError, match="missing"):
-        mano.hand_model()
+        loader.hand_model()
     d = _fake_mano_dict(np.random.default_rng(3))
     with open(tmp_path / "MANO_RIGHT.pkl", "wb") as fh:
         pickle.dump(d, fh)
     monkeypatch.setenv(mano.MANO_ENV_VAR, str(tmp_path))
-    assert mano.hand_model().v_template.shape == (778, 3)
+    assert loader.hand_model().v_template.shape == (778, 3)
 
 
 # --- built-in hand -------------------------------------------------------------------------

@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hgd_jax import gripper, layers, model, se3, vn_pointnet
+from hgd_jax import gripper, se3
+from hgd_jax.nn import layers
+from hgd_jax.nn import score_network as model
+from hgd_jax.nn import vn_pointnet
 
 CFG = model.small_config()
 
@@ -132,7 +135,7 @@ def _generic_params(cfg, seed=9):
 
 @pytest.mark.parametrize("backbone", ["dit", "mlp"])
 def test_precomputed_conditioning_and_bf16_match_float32(backbone):
-    from hgd_jax import diffusion
+    from hgd_jax.diffusion import score_matching as diffusion
     cfg = model.small_config(backbone=backbone)
     p = _generic_params(cfg)
     feat = model.encode_object(p, _cloud(jax.random.PRNGKey(1)), cfg)

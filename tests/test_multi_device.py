@@ -20,7 +20,12 @@ def test_sharded_sampler_matches_vmap_on_one_device_and_rejects_uneven_objects()
         sys.path.insert(0, %r)
         import jax, jax.numpy as jnp, numpy as np, pytest
         from tests.test_trainer import TINY
-        from hgd_jax import guidance, model, sampler, sampling, se3, trainer
+        from hgd_jax import se3
+        from hgd_jax.diffusion import guidance
+        from hgd_jax.nn import score_network as model
+        from hgd_jax.diffusion import langevin as sampler
+        from hgd_jax.diffusion import grasp_sampler as sampling
+        from hgd_jax.train import loop as trainer
         assert jax.device_count() == 4
         sc = sampler.SamplerConfig(num_levels=3, steps_per_level=1, refine_steps=2)
         params = model.init(jax.random.PRNGKey(0), TINY)

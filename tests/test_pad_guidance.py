@@ -1,4 +1,4 @@
-"""Pad-contact term of the guidance (hgd_jax.guidance.pads_off_contacts): the fraction of
+"""Pad-contact term of the guidance (hgd_jax.diffusion.guidance.pads_off_contacts): the fraction of
 cloud points between the closing pads that the hand does not touch.  It must be 0 on the
 touched region, 1 off it and in the air, exactly the paper's loss at weight 0, and its
 gradient must move a grasp onto the touched region."""
@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hgd_jax import api, gripper, guidance
+from hgd_jax import api, gripper
+from hgd_jax.diffusion import guidance
 from tests.test_collision_guidance import box_cloud
 
 GC = float(gripper.GRASP_CENTER[2])
@@ -73,7 +74,7 @@ def test_api_pads_config_sorts_by_the_pad_term_and_stays_finite():
     target, and its reported (sorted-by) loss is the paper's loss plus pad_weight times the
     pad term of the returned grasps."""
     import dataclasses
-    from hgd_jax import model
+    from hgd_jax.nn import score_network as model
     from hgd_jax.hand import builtin, mano as mano_lib
     from hgd_jax.hand.contacts import contacts
     from tests.test_api import CFG, demo

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 import hgd_jax
-from hgd_jax import se3, sampler, sampling
+from hgd_jax import se3
+from hgd_jax.diffusion import langevin as sampler
+from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.objects import make_object, sample_surface
 
 

@@ -7,7 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hgd_jax import diffusion, guidance, model, sampler, sampling, se3
+from hgd_jax import se3
+from hgd_jax.diffusion import score_matching as diffusion
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model
+from hgd_jax.diffusion import langevin as sampler
+from hgd_jax.diffusion import grasp_sampler as sampling
 
 CFG = model.small_config()
 FULL = sampler.SamplerConfig()  # the paper's 70 x 2 + 50 schedule

@@ -10,7 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hgd_jax import checkpoint, model, se3, trainer, training
+from hgd_jax import se3
+from hgd_jax.train import checkpoint
+from hgd_jax.nn import score_network as model
+from hgd_jax.train import loop as trainer
+from hgd_jax.train import step as training
 from hgd_jax.data.dataset import DatasetWriter, ObjectRecord
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -95,7 +99,7 @@ def test_data_parallel_on_4_cpu_devices_matches_one_device():
         import jax, numpy as np
         sys.path.insert(0, %r)
         from tests.test_trainer import _setup, TINY
-        from hgd_jax import trainer
+        from hgd_jax.train import loop as trainer
         assert jax.device_count() == 4, jax.devices()
         out = {}
         for n in (1, 4):

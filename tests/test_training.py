@@ -5,7 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hgd_jax import checkpoint, diffusion, model, sampler, sampling, se3, training
+from hgd_jax import se3
+from hgd_jax.train import checkpoint
+from hgd_jax.diffusion import score_matching as diffusion
+from hgd_jax.nn import score_network as model
+from hgd_jax.diffusion import langevin as sampler
+from hgd_jax.diffusion import grasp_sampler as sampling
+from hgd_jax.train import step as training
 
 CFG = model.small_config()
 TCFG = training.TrainConfig(learning_rate=2e-3, ema_decay=0.99)

@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hgd_jax import api, baselines, guidance, model
+from hgd_jax import api, baselines
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model
 from hgd_jax.hand import builtin, mano as mano_lib
-from hgd_jax.sampler import SamplerConfig
+from hgd_jax.diffusion.langevin import SamplerConfig
 
 CFG = api.SampleConfig(model=model.small_config(), sampler=SamplerConfig(num_levels=8, steps_per_level=1,
                                                                           refine_steps=4))

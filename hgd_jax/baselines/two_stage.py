@@ -3,7 +3,7 @@
 Stage 1 draws ``num_candidates`` grasps (paper: 100, 200, 500, 1000) from the same score
 network *without* guidance; stage 2 keeps the ``num_keep`` candidates with the lowest
 constraint loss ``beta * ReLU(|c(H) - P_region| - tau_region) + ReLU(d_sym - tau_direct)``
--- the same :func:`hgd_jax.guidance.constraint_loss`, the same knobs and the same target
+-- the same :func:`hgd_jax.diffusion.guidance.constraint_loss`, the same knobs and the same target
 (P_region, D_direct) from the demonstration that guided sampling uses.  Same call style
 and result type as :func:`hgd_jax.api.sample` (metres, object frame).
 """

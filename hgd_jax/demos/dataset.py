@@ -30,6 +30,7 @@ import numpy as np
 from hgd_jax.atomic import atomic_write_bytes
 from hgd_jax.demos.generator import GENERATOR_VERSION, DemoConfig, generate_demo
 from hgd_jax.demos.tasks import INTENT_CODES, TASKS, task_part
+from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.oakink import load_hand_param, save_hand_param
 from hgd_jax.objects.procedural import categories as all_categories, make_object, object_split
@@ -222,7 +223,7 @@ def main(argv=None) -> None:
     model = None
     hand = "builtin"
     if a.mano:
-        model, hand = mano_lib.hand_model(a.mano), os.path.basename(a.mano)
+        model, hand = hand_loader.hand_model(a.mano), os.path.basename(a.mano)
     m = write_demo_set(a.out, a.split, a.per_category, a.seed,
                        None if a.categories is None else a.categories.split(","),
                        None if a.tasks is None else a.tasks.split(","), model=model, hand_name=hand,

@@ -9,10 +9,11 @@ Typical use (object frame, metres)::
     # target.point = P_region, target.rot = D_direct, target.source 0 contacts / 1 fallback
 """
 from hgd_jax.hand.mano import (  # noqa: F401
-    HandModel, HandOutput, ManoParams, forward, hand_model, load_mano, mano_params,
+    HandModel, HandOutput, ManoParams, forward, load_mano, mano_params,
     pca_to_pose, resolve_mano_path,
 )
 from hgd_jax.hand.builtin import builtin_hand  # noqa: F401
+from hgd_jax.hand.loader import hand_model  # noqa: F401
 from hgd_jax.hand.oakink import (  # noqa: F401
     bbox_centre, load_hand_param, load_object_mesh, save_hand_param, to_object_frame,
 )

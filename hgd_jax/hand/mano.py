@@ -426,15 +426,3 @@ def load_mano(path: str | os.PathLike | None = None, side: str = "right",
         part=jnp.asarray(part, jnp.int32), hands_components=jnp.asarray(comps, dtype),
         hands_mean=jnp.asarray(mean, dtype), palm_normal=jnp.asarray(palm_normal, dtype),
         finger_axis=jnp.asarray(finger_axis, dtype))
-
-
-def hand_model(path: str | os.PathLike | None = None, side: str = "right") -> HandModel:
-    """The hand model to use: MANO from ``path`` or ``$HGD_MANO_PATH`` if configured,
-    else the licence-free built-in hand (right hand only)."""
-    p = resolve_mano_path(path, side)
-    if p is not None:
-        return load_mano(p, side)
-    if side != "right":
-        raise ValueError("the built-in hand is a right hand; configure a MANO_LEFT.pkl for left hands")
-    from hgd_jax.hand.builtin import builtin_hand
-    return builtin_hand()

@@ -3,7 +3,7 @@
 Features are lists of 3-vectors: shape (..., C, 3).  Every layer commutes with a
 rotation R of the input cloud (features rotate as ``F @ R.T``), the invariant read-out
 does not change at all.  The cloud is expected centred (its mean subtracted) and in
-network units (metres x 8, see :mod:`hgd_jax.diffusion`).
+network units (metres x 8, see :mod:`hgd_jax.diffusion.score_matching`).
 
 Layers:
 - VN-linear: mixes channels, ``(C_in, 3) -> (C_out, 3)`` with a (C_out, C_in) matrix.

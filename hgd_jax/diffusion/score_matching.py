@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from hgd_jax import model as model_lib
+from hgd_jax.nn import score_network as model_lib
 from hgd_jax import se3
 
 T_MIN_TRAIN = 1e-5

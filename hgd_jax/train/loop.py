@@ -23,7 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from hgd_jax import checkpoint, model as model_lib, training
+from hgd_jax.train import checkpoint
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.train import step as training
 
 CKPT_FORMAT = "hgd-jax-train-state"
 CKPT_VERSION = 1

@@ -1,7 +1,7 @@
 """The HGDiffuser noise-conditional score network s_theta(H, sigma, X_o).
 
 Inputs, all in *network units* (object frame, cloud mean subtracted, metres x
-``trans_scale``; see :mod:`hgd_jax.diffusion`):
+``trans_scale``; see :mod:`hgd_jax.diffusion.score_matching`):
 - the object cloud (N, 3), encoded once per object by the Vector-Neuron PointNet;
 - grasps as rotation (B, 3, 3) and translation (B, 3); each grasp is mapped to the g
   fixed gripper points (:func:`hgd_jax.gripper.gripper_points`), one token per point;
@@ -9,7 +9,7 @@ Inputs, all in *network units* (object frame, cloud mean subtracted, metres x
 
 Output: (B, 6) = (translation, rotation) in the Lie algebra, world-frame (left)
 perturbation coordinates.  The network predicts ``-eps`` (unit scale); the score is that
-divided by sigma (done in :mod:`hgd_jax.diffusion`).
+divided by sigma (done in :mod:`hgd_jax.diffusion.score_matching`).
 
 Backbones (``ModelConfig.backbone``):
 - ``"dit"``: D Diffusion-Transformer blocks with adaLN-Zero; the condition is
@@ -26,7 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import gripper, layers, vn_pointnet
+from hgd_jax import gripper
+from hgd_jax.nn import layers
+from hgd_jax.nn import vn_pointnet
 
 Params = dict
 
@@ -44,7 +46,7 @@ class ModelConfig:
     time_freq_dim: int = 256  # sinusoidal embedding size before its MLP
     trans_scale: float = 8.0  # metres -> network units
     compute_dtype: str = "float32"  # "bfloat16": token path in bf16 (params cast once)
-    kernel: str = "xla"  # "pallas": DiT forward as one fused kernel (hgd_jax.fused_dit; small batches on GPU)
+    kernel: str = "xla"  # "pallas": DiT forward as one fused kernel (hgd_jax.nn.fused_dit; small batches on GPU)
     vn: vn_pointnet.VNConfig = vn_pointnet.VNConfig()
 
     def __post_init__(self):
@@ -152,7 +154,7 @@ def condition(p: Params, obj_feat: jax.Array, t: jax.Array, cfg: ModelConfig) ->
 def apply_conditioned(p: Params, cond: dict, rot: jax.Array, trans: jax.Array, cfg: ModelConfig) -> jax.Array:
     """Raw output (B, 6) from precomputed :func:`condition` (leaves (B, .) or unbatched)."""
     if cfg.backbone == "dit" and cfg.kernel == "pallas":
-        from hgd_jax import fused_dit  # Pallas is imported only when asked for
+        from hgd_jax.nn import fused_dit  # Pallas is imported only when asked for
         return fused_dit.fused_apply_conditioned(p, cond, rot, trans, cfg)
     dt = jnp.dtype(cfg.compute_dtype)
     pts = jnp.asarray(gripper.gripper_points(cfg.num_points) * cfg.trans_scale, rot.dtype)  # (G, 3)

@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from hgd_jax import diffusion, model as model_lib
+from hgd_jax.diffusion import score_matching as diffusion
+from hgd_jax.nn import score_network as model_lib
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Shipped pretrained score networks (trained by ``python -m experiments.train --config paper``).
 
-Files live in ``hgd_jax/assets/`` as portable parameter files (see :mod:`hgd_jax.checkpoint`):
+Files live in ``hgd_jax/assets/`` as portable parameter files (see :mod:`hgd_jax.train.checkpoint`):
 
 - ``"dit"`` (default): the paper-size DiT (depth 4, width 128, 30 gripper points, 1024-point
   clouds), trained 180 s (6.5k steps) on one H100; ``"mlp"``: the paper-size "w/o DiT"
@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import os
 
-from hgd_jax import checkpoint
+from hgd_jax.train import checkpoint
 
-ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets")
 FILES = {"dit": "hgd_dit.npz", "mlp": "hgd_mlp.npz",
          "dit-small": "hgd_dit_small.npz", "mlp-small": "hgd_mlp_small.npz"}
 

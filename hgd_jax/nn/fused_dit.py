@@ -1,6 +1,6 @@
 """The DiT score network's forward as ONE Pallas (Triton) kernel, for launch-bound sampling.
 
-:func:`fused_apply_conditioned` computes exactly :func:`hgd_jax.model.apply_conditioned`
+:func:`fused_apply_conditioned` computes exactly :func:`hgd_jax.nn.score_network.apply_conditioned`
 for the ``"dit"`` backbone: gripper-point tokens -> token MLP (+ pos) -> ``cfg.depth``
 adaLN-Zero blocks (affine-free layer norm, modulate, multi-head self-attention, gated
 residual, layer norm, modulate, tanh-GELU MLP, gated residual) -> final layer norm +
@@ -42,7 +42,7 @@ OUT_COLS = 16  # final dense padded 6 -> 16
 MIN_TOKENS = 16  # tl.dot needs every dim >= 16
 MAX_TOKENS = 64  # compiled: padded token count (attention logits are (GP, GP) in registers)
 MAX_WIDTH = 256  # compiled: token width D (activations (GP, D) live in registers)
-LN_EPS = 1e-6  # as hgd_jax.layers.layer_norm
+LN_EPS = 1e-6  # as hgd_jax.nn.layers.layer_norm
 _NEG = -1e30  # logit of a padded key
 
 
@@ -242,9 +242,9 @@ def _pack(p_c, cond, rot, trans, cfg):
 
 
 def fused_apply_conditioned(p_c, cond, rot, trans, cfg, *, interpret=None, precision=None):
-    """:func:`hgd_jax.model.apply_conditioned` (dit backbone) as one fused kernel. -> (B, 6) f32.
+    """:func:`hgd_jax.nn.score_network.apply_conditioned` (dit backbone) as one fused kernel. -> (B, 6) f32.
 
-    rot (B, 3, 3), trans (B, 3) network units; cond from :func:`hgd_jax.model.condition`
+    rot (B, 3, 3), trans (B, 3) network units; cond from :func:`hgd_jax.nn.score_network.condition`
     with leaves (B, .) or unbatched.  ``interpret=None``: interpret mode unless the default
     backend is a GPU.  ``precision``: of the in-kernel dots (see the module docstring).
     """

@@ -12,7 +12,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import diffusion, guidance, model as model_lib, se3, sampler as sampler_lib, validation
+from hgd_jax import se3, validation
+from hgd_jax.diffusion import score_matching as diffusion
+from hgd_jax.diffusion import guidance
+from hgd_jax.nn import score_network as model_lib
+from hgd_jax.diffusion import langevin as sampler_lib
 
 
 def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_lib.SamplerConfig,
@@ -92,7 +96,7 @@ def make_sharded_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_
                          num_grasps: int, mesh, *, guided: bool = True, init: str = "prior"):
     """Many objects x ``num_grasps`` grasps, objects split over the devices of ``mesh``.
 
-    ``mesh``: a 1-d :class:`jax.sharding.Mesh` with axis ``"data"`` (:func:`hgd_jax.trainer.data_mesh`).
+    ``mesh``: a 1-d :class:`jax.sharding.Mesh` with axis ``"data"`` (:func:`hgd_jax.train.loop.data_mesh`).
     Returns the jitted ``fn(params, clouds (O, N, 3), keys (O, 2), knobs, targets (O-batched
     GraspTarget), gknobs, init_pose (4, 4)) -> poses (O, num_grasps, 4, 4)``; parameters and
     knobs are replicated, every per-object input and the output are sharded along the

@@ -1,7 +1,7 @@
 """Annealed Langevin dynamics on SE(3), built from a score function (score_sde style).
 
 A *score function* is ``score(rot (B,3,3), trans (B,3), level) -> (B, 6)``, with
-``level`` a :class:`hgd_jax.diffusion.NoiseLevel` (time t and its row in
+``level`` a :class:`hgd_jax.diffusion.score_matching.NoiseLevel` (time t and its row in
 :func:`level_times`, so a network can precompute its per-level conditioning): translation
 part first (network units), rotation part last, both world-frame (left) tangent
 coordinates.  Guidance composes with it: :func:`guided_score` returns
@@ -27,7 +27,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from hgd_jax import diffusion, se3
+from hgd_jax import se3
+from hgd_jax.diffusion import score_matching as diffusion
 
 ScoreFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 

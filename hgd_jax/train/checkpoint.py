@@ -18,7 +18,7 @@ import os
 import jax
 import numpy as np
 
-from hgd_jax import model as model_lib
+from hgd_jax.nn import score_network as model_lib
 from hgd_jax.atomic import atomic_write_bytes
 
 FORMAT_NAME = "hgd-jax-params"
