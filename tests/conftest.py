@@ -1,5 +1,4 @@
 import os
 
-# Tests run on the CPU, in float32, with a fixed small thread pool.
+# Tests run on the CPU (a GPU machine runs them there too), in float32.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))

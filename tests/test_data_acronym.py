@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-h5py = pytest.importorskip("h5py")
+import h5py  # a dev dependency: a missing one is a broken install, not a skip
 
 from experiments import make_dataset  # noqa: E402
 from hgd_jax.data.acronym import load_acronym, load_acronym_record, parse_acronym_name, read_acronym  # noqa: E402

@@ -182,7 +182,7 @@ def test_make_dataset_splits_are_disjoint(tmp_path):
 
 def test_sim_labeller_plugs_in(tmp_path, monkeypatch):
     """The MJX labeller's interface, with the simulator's checker replaced by a stub."""
-    sim = pytest.importorskip("hgd_jax.sim")
+    from hgd_jax import sim
     seen = {}
 
     class Stub:
@@ -200,7 +200,7 @@ def test_sim_labeller_plugs_in(tmp_path, monkeypatch):
 
 def test_mujoco_labeller_routes_each_object(monkeypatch):
     """The plain-MuJoCo labeller checks each object's own grasps (reference_check stubbed)."""
-    sim = pytest.importorskip("hgd_jax.sim")
+    from hgd_jax import sim
     seen = []
 
     def fake_check(obj, poses, config=None):
@@ -217,7 +217,7 @@ def test_mujoco_labeller_routes_each_object(monkeypatch):
 
 def test_plain_mujoco_labels_real_candidates():
     """End to end with the real plain-MuJoCo protocol (no compilation): valid codes per grasp."""
-    sim = pytest.importorskip("hgd_jax.sim")
+    from hgd_jax import sim
     recs = label_objects([make_object("can", 1)], generate.MujocoLabeller(), 3, 64, seed=0)
     r = recs[0]
     assert len(r.grasps) == 3 and r.outcome.shape == (3,)

@@ -115,8 +115,6 @@ def test_supported():
 
 
 def test_model_dispatches_to_the_kernel():
-    if not hasattr(model.ModelConfig(), "kernel"):
-        pytest.skip("model.ModelConfig has no 'kernel' switch")
     cfg = dataclasses.replace(CONFIGS["small"], kernel="pallas")
     p = _random_params(cfg, 5)
     cond, rot, trans = _inputs(cfg, p, 2, False, 6)

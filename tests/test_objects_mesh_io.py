@@ -54,7 +54,6 @@ def test_errors(tmp_path):
 
 
 def test_user_mesh_becomes_a_simulator_object(tmp_path, box_mm):
-    pytest.importorskip("hgd_jax.sim")
     box_mm.export(tmp_path / "thing.obj")
     obj = load_object(tmp_path / "thing.obj", units="mm", category="box")
     assert obj.name == "thing" and obj.category == "box"
