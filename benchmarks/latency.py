@@ -8,7 +8,19 @@ objects).  For each: compile time, median / p10 / p90 / min of >= 20 timed runs 
 warm-up (``block_until_ready``; a fresh key each run), FLOPs per call and the achieved
 rate, and the paper's times (RTX 3090, PyTorch: 0.191 s for 1 grasp, 0.716 s for 100)
 divided by ours.  On the CPU it also divides the authors' PyTorch sampler timed on this
-project's 2-core CPU machine (FACTS.md) by ours.
+project's 2-core CPU machine by ours.  Both reference sets are for the paper-size model,
+the paper's schedule and a 1024-point cloud, one object, guided; the ratios are printed
+and recorded only for rows of that configuration (``reference_ratios``), never for
+``--model small``, ``--schedule small`` or other cloud sizes, which do different work.
+
+Reference numbers and their sources:
+- ``PAPER_GPU_S``: the HGDiffuser paper's headline table (RTX 3090, PyTorch): 0.191 s for
+  1 sample, 0.716 s for 100 samples.
+- ``AUTHORS_CPU_S``: the authors' public PyTorch sampler (their DiT and MLP models, random
+  weights, 70 levels x 2 steps + 50 x 2 refinement steps, 1024-point cloud, guided), timed on
+  this project's 2-core x86_64 CPU machine with torch 2.14.1, median of 5 runs (a measurement
+  made for this project with the authors' code as published).  That sampler takes 240 steps where the paper
+  schedule here takes 190 (70 x 2 + 50), so rows also carry the per-step ratio.
 """
 from __future__ import annotations
 
@@ -30,8 +42,39 @@ from hgd_jax.nn import score_network as model_lib
 from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.diffusion import grasp_sampler as sampling
 
-PAPER_GPU_S = {1: 0.191, 100: 0.716}  # HGDiffuser, RTX 3090, PyTorch
+PAPER_GPU_S = {1: 0.191, 100: 0.716}  # HGDiffuser paper, RTX 3090, PyTorch: seconds for 1 / 100 samples
+# The authors' PyTorch sampler on this project's 2-core CPU machine (torch 2.14.1, median of 5), seconds
 AUTHORS_CPU_S = {"dit": {1: 4.03, 10: 6.66, 100: 36.4}, "mlp": {1: 4.32, 10: 9.41, 100: 24.9}}
+AUTHORS_CPU_STEPS = 70 * 2 + 50 * 2  # Langevin steps of that timed sampler
+REFERENCE_POINTS = 1024  # cloud size of both reference sets
+
+
+def reference_ratios(model: str, schedule: str, points: int, on_cpu: bool, backbone: str,
+                     n_obj: int, n_grasp: int, median_s: float, num_steps: int) -> dict:
+    """Reference time / our median for a row, only where the reference did the same work.
+
+    The paper's RTX 3090 times and the authors' CPU times are for the paper-size model, the
+    paper's schedule, a 1024-point cloud and one object; any other ``model`` / ``schedule`` /
+    ``points`` / ``n_obj`` gives ``{}``.  ``median_s``: our median call time (s);
+    ``num_steps``: our Langevin steps per call.  Keys: ``paper_1_grasp_over_ours``,
+    ``paper_100_grasps_over_ours`` (any device; a different card, so a rough ratio), and on
+    the CPU ``authors_pytorch_same_cpu_over_ours`` and
+    ``authors_pytorch_same_cpu_per_step_over_ours`` (both per-step times compared).
+    """
+    if median_s <= 0:
+        raise ValueError(f"median_s must be > 0, got {median_s}")
+    if model != "paper" or schedule != "paper" or points != REFERENCE_POINTS or n_obj != 1:
+        return {}
+    out = {}
+    if n_grasp == 1:
+        out["paper_1_grasp_over_ours"] = PAPER_GPU_S[1] / median_s
+    if n_grasp == 100:
+        out["paper_100_grasps_over_ours"] = PAPER_GPU_S[100] / median_s
+    ref = AUTHORS_CPU_S.get(backbone, {}).get(n_grasp)
+    if on_cpu and ref is not None:
+        out["authors_pytorch_same_cpu_over_ours"] = ref / median_s
+        out["authors_pytorch_same_cpu_per_step_over_ours"] = (ref / AUTHORS_CPU_STEPS) / (median_s / num_steps)
+    return out
 
 
 def device_name() -> str:
@@ -171,11 +214,9 @@ def main(argv=None):
                 "min_s": min(times), "compile_s": compile_s, "flops": flops,
                 "xla_whole_call_flops": _flops(compiled),
                 "tflops_per_s": None if flops is None else flops / med / 1e12,
-                "paper_1_grasp_over_ours": PAPER_GPU_S[1] / med if n_obj == 1 and n_grasp == 1 else None,
-                "paper_100_grasps_over_ours": PAPER_GPU_S[100] / med if n_obj == 1 and n_grasp == 100 else None,
             }
-            if on_cpu and n_obj == 1 and n_grasp in AUTHORS_CPU_S[bb]:
-                row["authors_pytorch_same_cpu_over_ours"] = AUTHORS_CPU_S[bb][n_grasp] / med
+            row.update(reference_ratios(args.model, args.schedule, args.points, on_cpu, bb, n_obj, n_grasp,
+                                        med, sc.num_steps))
             rows.append(row)
             write_json()
             print(f"{bb:4s} {kern:6s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
@@ -183,14 +224,19 @@ def main(argv=None):
 
     print(f"\nDevice: {dev}; jax {jax.__version__}; model {args.model}; schedule {sc.num_levels}x{sc.steps_per_level}"
           f"+{sc.refine_steps} steps; cloud {args.points} points; guided; {args.repeats} timed runs")
+    if not any(reference_ratios(args.model, args.schedule, args.points, on_cpu, bb, 1, g, 1.0, sc.num_steps)
+               for bb in backbones for g in (1, 10, 100)):
+        print(f"(no reference ratios: the paper's and the authors' times are for --model paper --schedule paper "
+              f"--points {REFERENCE_POINTS})")
     hdr = f"| backbone | kernel | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | TFLOP/s | paper/ours |"
     print(hdr)
     print("|" + "---|" * 9)
     for r in rows:
-        ratio = r["paper_1_grasp_over_ours"] or r["paper_100_grasps_over_ours"]
+        ratio = r.get("paper_1_grasp_over_ours") or r.get("paper_100_grasps_over_ours")
         extra = f"{ratio:.2f}x" if ratio else "-"
         if "authors_pytorch_same_cpu_over_ours" in r:
-            extra += f" (authors' PyTorch, same CPU: {r['authors_pytorch_same_cpu_over_ours']:.1f}x)"
+            extra += (f" (authors' PyTorch, same CPU: {r['authors_pytorch_same_cpu_over_ours']:.1f}x per call, "
+                      f"{r['authors_pytorch_same_cpu_per_step_over_ours']:.1f}x per step)")
         gf = "-" if r["flops"] is None else f"{r['flops']/1e9:.2f}"
         tf = "-" if r["tflops_per_s"] is None else f"{r['tflops_per_s']:.2f}"
         print(f"| {r['backbone']} | {r['kernel']} | {r['objects']} x {r['grasps']} | {r['median_s']*1e3:.2f} | "

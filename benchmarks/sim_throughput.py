@@ -103,7 +103,8 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
 def agreement_objects(n_mixed: int, thin: list[str]) -> tuple[list, list[str]]:
     """The agreement set: ``n_mixed`` demo objects (box, heavy bar, sphere, capsule, mug, cone)
     and one validation-split procedural object per ``thin`` category (pen, pincer, ...: thin,
-    light parts, where session 9 found MJX and plain MuJoCo disagreeing); -> (objects, set names)."""
+    light parts, where MJX and plain MuJoCo part most: docs/sim.md, agreement tables);
+    -> (objects, set names)."""
     objs = scenes.demo_objects(n_mixed, seed=2, kind="mixed") if n_mixed else []
     val = procedural.SPLIT_SEED_OFFSET["val"]
     objs += [procedural.make_object(c, val + i) for i, c in enumerate(thin)]
