@@ -112,6 +112,31 @@ def test_attention_is_permutation_equivariant():
     np.testing.assert_allclose(layers.attention(p, x[:, perm], 4), layers.attention(p, x, 4)[:, perm], atol=1e-5)
 
 
+def test_attention_is_softmax_qk_v_per_head():
+    """The attention core against the formula written out: softmax(Q K^T / sqrt(d_head)) V,
+    heads split from the fused qkv projection, for (G, D) and (B1, B2, G, D) inputs."""
+    d, heads = 16, 4
+    hd = d // heads
+    p = layers.attention_init(jax.random.PRNGKey(2), d)
+    p = jax.tree.map(lambda a: a + 0.1 * jax.random.normal(jax.random.PRNGKey(3), a.shape), p)  # nonzero biases
+
+    def reference(x):
+        *batch, g, _ = x.shape
+        qkv = (x @ p["qkv"]["w"] + p["qkv"]["b"]).reshape(*batch, g, 3, heads, hd)
+        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+        w = jax.nn.softmax(jnp.einsum("...qhd,...khd->...hqk", q, k) / np.sqrt(hd), axis=-1)
+        y = jnp.einsum("...hqk,...khd->...qhd", w, v).reshape(*batch, g, d)
+        return y @ p["out"]["w"] + p["out"]["b"]
+
+    for shape in ((7, d), (2, 3, 7, d)):
+        x = jax.random.normal(jax.random.PRNGKey(4), shape)
+        y = layers.attention(p, x, heads)
+        chex.assert_shape(y, shape)
+        np.testing.assert_allclose(y, reference(x), atol=1e-5, rtol=1e-5)
+    x = jax.random.normal(jax.random.PRNGKey(5), (2, 7, d))
+    assert not np.allclose(layers.attention(p, x, heads), layers.attention(p, x, 2), atol=1e-3)  # heads matter
+
+
 def test_sinusoidal_embedding_shape_and_range():
     e = layers.sinusoidal_embedding(jnp.array([0.0, 10.0, 999.0]), 33)
     chex.assert_shape(e, (3, 33))

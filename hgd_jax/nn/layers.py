@@ -71,15 +71,12 @@ def attention_init(key: jax.Array, d: int) -> Params:
 
 
 def attention(p: Params, x: jax.Array, num_heads: int) -> jax.Array:
-    """Multi-head self-attention over tokens. x: (..., G, D) -> (..., G, D)."""
+    """Multi-head self-attention over tokens, softmax(Q K^T / sqrt(d_head)) V per head
+    (:func:`jax.nn.dot_product_attention`). x: (..., G, D) -> (..., G, D)."""
     *batch, g, d = x.shape
     hd = d // num_heads
-    qkv = dense(p["qkv"], x)  # (..., G, 3D)
-    qkv = qkv.reshape(*batch, g, 3, num_heads, hd)  # (..., G, 3, H, hd)
-    q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]  # (..., G, H, hd)
-    logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / math.sqrt(hd)  # (..., H, G, G)
-    w = jax.nn.softmax(logits, axis=-1)  # (..., H, G, G)
-    y = jnp.einsum("...hqk,...khd->...qhd", w, v)  # (..., G, H, hd)
+    qkv = dense(p["qkv"], x).reshape(-1, g, 3, num_heads, hd)  # (B, G, 3, H, hd), B = prod(batch)
+    y = jax.nn.dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2])  # (B, G, H, hd)
     return dense(p["out"], y.reshape(*batch, g, d))  # (..., G, D)
 
 
