@@ -1,7 +1,9 @@
-"""Input checks for the public entry points: clear ``ValueError``s instead of NaNs later.
+"""Input checks for the public entry points (sampling, the hand, the baselines): clear
+``ValueError``s instead of NaNs later.
 
-These run on concrete (non-traced) inputs only; under ``jit``/``vmap`` tracing they
-check shapes and dtypes but skip value checks, which cannot be done on tracers.
+Shape and dtype checks always run (both are static under ``jit`` / ``vmap``); value checks
+(NaN / inf, degenerate clouds, units) run only on concrete arrays and are skipped on
+tracers, which hold no values.
 """
 from __future__ import annotations
 
@@ -11,8 +13,25 @@ import numpy as np
 MIN_CLOUD_POINTS = 16
 
 
-def _concrete(x) -> bool:
+def concrete(x) -> bool:
+    """True when ``x`` holds values (not a tracer under jit / vmap)."""
     return not isinstance(x, jax.core.Tracer)
+
+
+def shape_of(x) -> tuple:
+    """The shape of an array, a tracer or a nested sequence."""
+    s = getattr(x, "shape", None)
+    return tuple(np.shape(x)) if s is None else tuple(s)
+
+
+def check_vector(x, length: int, name: str):
+    """A (..., length) float array with finite values; returns it unchanged."""
+    s = shape_of(x)
+    if len(s) < 1 or s[-1] != length:
+        raise ValueError(f"{name} must have length {length} in its last axis, got shape {s}")
+    if concrete(x) and not np.all(np.isfinite(np.asarray(x, dtype=np.float64))):
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
 
 
 def check_cloud(cloud, name: str = "cloud"):
@@ -30,7 +49,7 @@ def check_cloud(cloud, name: str = "cloud"):
     dtype = np.dtype(getattr(cloud, "dtype", np.float32))
     if not np.issubdtype(dtype, np.floating):
         raise ValueError(f"{name} must be floating point, got {dtype}")
-    if _concrete(cloud):
+    if concrete(cloud):
         c = np.asarray(cloud)
         if not np.all(np.isfinite(c)):
             raise ValueError(f"{name} contains NaN or inf")
@@ -46,7 +65,7 @@ def check_poses(poses, name: str = "poses", atol: float = 1e-3):
     shape = getattr(poses, "shape", np.shape(poses))
     if len(shape) < 2 or tuple(shape[-2:]) != (4, 4):
         raise ValueError(f"{name} must have shape (..., 4, 4), got {tuple(shape)}")
-    if _concrete(poses):
+    if concrete(poses):
         p = np.asarray(poses, np.float64)
         if not np.all(np.isfinite(p)):
             raise ValueError(f"{name} contains NaN or inf")
@@ -65,6 +84,6 @@ def check_finite_array(x, shape: tuple, name: str):
     s = tuple(getattr(x, "shape", np.shape(x)))
     if len(s) != len(shape) or any(a != b and b != -1 for a, b in zip(s, shape)):
         raise ValueError(f"{name} must have shape {shape}, got {s}")
-    if _concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+    if concrete(x) and not np.all(np.isfinite(np.asarray(x))):
         raise ValueError(f"{name} contains NaN or inf")
     return x

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from hgd_jax import gripper, se3
-from hgd_jax.hand._checks import check_cloud
+from hgd_jax.validation import check_cloud
 from hgd_jax.hand.contacts import ContactParams, contacts, default_config, masked_mean
 from hgd_jax.hand.mano import INDEX_JOINTS, THUMB_JOINTS, TIP21, HandModel, HandOutput, ManoParams
 from hgd_jax.hand.targets import posed_hand, wrist_orientation

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax.hand._checks import check_cloud, shape_of
+from hgd_jax.validation import check_cloud, shape_of
 from hgd_jax.hand.mano import HandOutput
 
 

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax import se3
-from hgd_jax.hand._checks import check_vector, concrete, shape_of
+from hgd_jax.validation import check_vector, concrete, shape_of
 
 NUM_JOINTS = 16
 NUM_BETAS = 10
@@ -378,8 +378,15 @@ def load_mano(path: str | os.PathLike | None = None, side: str = "right",
               dtype=jnp.float32) -> HandModel:
     """Load ``MANO_RIGHT.pkl`` / ``MANO_LEFT.pkl`` (no chumpy needed) as a :class:`HandModel`.
 
-    ``path``: the .pkl or its folder; defaults to ``$HGD_MANO_PATH``.
+    ``path``: the .pkl or its folder; defaults to ``$HGD_MANO_PATH``.  The model's arrays
+    are always concrete: when called inside a ``jax.jit`` / ``vmap`` / ``grad`` trace it is
+    built eagerly (``jax.ensure_compile_time_eval``), so it may be cached and reused.
     """
+    with jax.ensure_compile_time_eval():
+        return _load_mano(path, side, dtype)
+
+
+def _load_mano(path, side, dtype) -> HandModel:
     p = resolve_mano_path(path, side)
     if p is None:
         raise FileNotFoundError(f"no MANO path given and ${MANO_ENV_VAR} is not set")

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax.hand._checks import check_cloud
+from hgd_jax.validation import check_cloud
 from hgd_jax.hand.contacts import ContactParams, contacts, default_config, nearest_point
 from hgd_jax.hand.mano import HandModel, HandOutput, ManoParams, forward
 
