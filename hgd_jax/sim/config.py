@@ -25,7 +25,8 @@ class SimConfig:
     cannot spin freely); ``multiccd`` gives plain MuJoCo several contact points per
     convex pair, as MJX's manifolds have; ``contact_midpoint`` moves MJX's box / convex
     face contacts midway between the surfaces, where C MuJoCo puts them
-    (:mod:`hgd_jax.sim.contacts`; off reproduces results before session 10).
+    (:func:`hgd_jax.sim.mjx_adapter.midpoint_contacts`; off leaves them on the reference face, as
+    MJX places them).
     Physics (MuJoCo option): ``timestep`` s, ``solver_iterations`` / ``ls_iterations``
     of the Newton solver, float32 in MJX.  Hand: ``grip_force`` N per finger (Franka
     datasheet: 70 N continuous), ``finger_damping`` N s/m sets the closing speed
@@ -34,8 +35,8 @@ class SimConfig:
     ``min_mass`` kg is simulated at ``min_mass`` (density scaled up: same centre of mass and
     principal axes), because MuJoCo's soft contacts sink the 70 N pads by depths that grow
     as 1/mass (4.3 mm per side into a 2.7 g toothbrush, about 0.6 mm at 20 g), and at
-    millimetre depths MJX and plain MuJoCo part; 0 turns the floor off (the check before
-    session 11).  Protocol (seconds / metres /
+    millimetre depths MJX and plain MuJoCo part; 0 turns the floor off (every object at its
+    own mass).  Protocol (seconds / metres /
     radians / Hz): closing for ``close_time`` with gravity off, then gravity on and a
     lift of ``lift_height`` over ``lift_time``, a shake for ``shake_time`` (translation
     ``shake_amplitude`` along the lift axis and rotation ``shake_angle`` about the
@@ -168,6 +169,9 @@ class GraspResult(NamedTuple):
     rotation_shaking: (B,) rad, object rotation relative to the hand over the same span.
     penetration: (B,) m, deepest initial hand-object penetration (>= 0).
     opening: (B,) m, finger opening (sum of both fingers) at the end of closing.
+    warnings: (B,) int32, MuJoCo warning messages raised while simulating the grasp (plain
+        MuJoCo's ``reference_check``: sent to the ``hgd_jax.sim.mujoco`` logger, see
+        :mod:`hgd_jax.sim.mujoco_log`; MJX raises none, so always 0 there).
     """
 
     outcome: np.ndarray
@@ -177,3 +181,4 @@ class GraspResult(NamedTuple):
     rotation_shaking: np.ndarray
     penetration: np.ndarray
     opening: np.ndarray
+    warnings: np.ndarray

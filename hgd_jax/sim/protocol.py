@@ -15,28 +15,36 @@ Protocol per grasp H (gripper -> object frame, metres):
    ``slip_distance`` / turned at most ``slip_angle`` -> SUCCESS, else SLIPPED.  Non-finite states or
    an object faster than ``max_speed`` -> UNSTABLE (checked before 2-4's codes).
 
-Batched: one jitted function vmaps this over a chunk of grasps; the per-object model
-fields are stacked (same-structure models, :class:`hgd_jax.sim.objects.Layout`) and
-gathered per grasp by ``obj_index``, so one compilation checks many objects x grasps.
+Two entry points share one traced function (:func:`_check_core`):
+
+- :func:`make_check_fn` -> ``check(obj_index, poses) -> GraspResult``: pure JAX, no host
+  work per call, callable inside ``jax.jit`` / ``jax.vmap`` / ``lax`` code; no value checks
+  (a traced function cannot raise on values: out-of-range indices are clamped by JAX's
+  gather, non-rigid poses simulate whatever they describe).
+- :class:`GraspChecker` (``make_checker``): validates with NumPy, then runs the same function
+  jitted in padded chunks on the host (``check``), optionally skipping collisions.
+
+The per-object model fields are stacked (same-structure models,
+:class:`hgd_jax.sim.objects.Layout`) and gathered per grasp by ``obj_index``, so one
+compilation checks many objects x grasps.  MJX internals: :mod:`hgd_jax.sim.mjx_adapter` only.
 """
 from __future__ import annotations
 
 import functools
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from hgd_jax import se3
 from hgd_jax.shapes import CompoundObject
-from hgd_jax.sim import cpu_deadlock, mjcf, objects
-from hgd_jax.sim.contacts import midpoint_manifolds
+from hgd_jax.sim import cpu_deadlock, mjcf, mjx_adapter, mujoco_log, objects
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, SLIPPED, SUCCESS, UNSTABLE, GraspResult, SimConfig,
                                 default_config)
+from hgd_jax.sim.mjx_adapter import mjx
 from hgd_jax.sim.trajectory import hand_motion, motion_time
 
 
@@ -60,26 +68,42 @@ def validate_poses(poses) -> np.ndarray:
     return p
 
 
-def start_object_pose(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Object position (B, 3) and quaternion wxyz (B, 4) in the start gripper frame (H^-1)."""
-    r, t = poses[:, :3, :3], poses[:, :3, 3]
-    rt = np.swapaxes(r, 1, 2)
-    pos = -np.einsum("bij,bj->bi", rt, t)
-    quat = np.asarray(se3.matrix_to_quat(jnp.asarray(rt)), np.float64)
+def validate_obj_index(obj_index, n_grasps: int, n_objects: int) -> np.ndarray:
+    """``obj_index`` (B,) ints in [0, n_objects) (a scalar: every grasp) -> int numpy array, else ValueError."""
+    oi = np.asarray(obj_index)
+    if oi.ndim == 0:
+        oi = np.full(n_grasps, oi)
+    if oi.shape != (n_grasps,) or not np.issubdtype(oi.dtype, np.integer):
+        raise ValueError(f"obj_index must be an int array of shape ({n_grasps},), got {oi.shape} {oi.dtype}")
+    if np.any((oi < 0) | (oi >= n_objects)):
+        raise ValueError(f"obj_index must lie in [0, {n_objects})")
+    return oi
+
+
+def start_object_pose(poses, xp=np):
+    """Object position (..., 3) m and quaternion wxyz (..., 4) in the start gripper frame (H^-1)
+    of poses H (..., 4, 4); ``xp`` numpy (float64 out) or jax.numpy (traceable)."""
+    r, t = poses[..., :3, :3], poses[..., :3, 3]
+    rt = xp.swapaxes(r, -1, -2)
+    pos = -xp.einsum("...ij,...j->...i", rt, t)
+    quat = se3.matrix_to_quat(jnp.asarray(rt)) if xp is jnp else np.asarray(se3.matrix_to_quat(jnp.asarray(rt)),
+                                                                            np.float64)
     return pos, quat
 
 
-def gravity_dir_gripper(poses: np.ndarray, cfg: SimConfig) -> np.ndarray:
-    """Unit gravity direction (B, 3) in the start gripper frame: R^T g_obj."""
-    return np.einsum("bji,j->bi", poses[:, :3, :3], np.asarray(cfg.gravity_dir, float))
+def gravity_dir_gripper(poses, cfg: SimConfig, xp=np):
+    """Unit gravity direction (..., 3) in the start gripper frame: R^T g_obj."""
+    return xp.einsum("...ji,j->...i", poses[..., :3, :3], xp.asarray(cfg.gravity_dir, poses.dtype))
 
 
 # --- model building ----------------------------------------------------------------------
 
 def build_mj_model(obj: CompoundObject, cfg: SimConfig, layout: objects.Layout | None = None) -> mujoco.MjModel:
-    """Compile the scene (hand + ``obj``) as a plain MuJoCo model."""
+    """Compile the scene (hand + ``obj``) as a plain MuJoCo model (compiler warnings go to
+    :mod:`hgd_jax.sim.mujoco_log`'s logger)."""
     assets, body = objects.object_xml(obj, cfg, layout)
-    return mujoco.MjModel.from_xml_string(mjcf.scene_xml(cfg, assets, body))
+    with mujoco_log.routed():
+        return mujoco.MjModel.from_xml_string(mjcf.scene_xml(cfg, assets, body))
 
 
 class SceneIndex:
@@ -102,30 +126,15 @@ class SceneIndex:
         self.object_geoms = np.where(m.geom_bodyid == self.obj_body)[0]
 
 
-def _pad_to(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """Pad by repeating the last entry along each axis ('edge'), which adds only duplicates."""
-    return np.pad(x, [(0, s - d) for d, s in zip(x.shape, shape)], mode="edge")
-
-
 def stack_models(mx_list: list) -> tuple[object, object]:
     """Stack same-structure MJX models: (stacked model, per-leaf bool 'varies' pytree).
 
-    Convex-hull arrays are padded with duplicates to common shapes first; leaves equal
-    across all models stay unstacked.  Static (numpy) fields are taken from the first
-    model - they agree for one layout except for mesh data that MJX only reads at
-    put_model.
+    Convex-hull arrays are padded with duplicates to common shapes first
+    (:func:`hgd_jax.sim.mjx_adapter.pad_convex_meshes`); leaves equal across all models stay
+    unstacked.  Static (numpy) fields are taken from the first model - they agree for one
+    layout except for mesh data that MJX only reads at put_model.
     """
-    # pad convex meshes slot by slot
-    conv = [m._impl.mesh_convex for m in mx_list]
-    if conv and len(conv[0]):
-        new = [list(c) for c in conv]
-        for k in range(len(conv[0])):
-            for field in ("vert", "face", "face_normal", "edge", "edge_face_normal"):
-                arrs = [np.asarray(getattr(c[k], field)) for c in conv]
-                shape = tuple(np.max([a.shape for a in arrs], axis=0))
-                for i, a in enumerate(arrs):
-                    new[i][k] = new[i][k].replace(**{field: jnp.asarray(_pad_to(a, shape))})
-        mx_list = [m.replace(_impl=m._impl.replace(mesh_convex=tuple(n))) for m, n in zip(mx_list, new)]
+    mx_list = mjx_adapter.pad_convex_meshes(mx_list)
     leaves0, treedef = jax.tree_util.tree_flatten(mx_list[0])
     all_leaves = [jax.tree_util.tree_leaves(m) for m in mx_list]
     if any(len(lv) != len(leaves0) for lv in all_leaves):
@@ -163,7 +172,7 @@ def _start_state(m, d0, idx: SceneIndex, obj_pos, obj_quat):
     qpos = qpos.at[idx.obj_qpos + 3:idx.obj_qpos + 7].set(obj_quat)
     qpos = qpos.at[jnp.asarray(idx.finger_qpos)].set(FINGER_OPEN)
     d = mjx.forward(m, d0.replace(qpos=qpos, ctrl=jnp.zeros_like(d0.ctrl)))
-    return d, jnp.maximum(-jnp.min(d._impl.contact.dist), 0.0)
+    return d, jnp.maximum(-jnp.min(mjx_adapter.contact_dist(d)), 0.0)
 
 
 def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_quat, gdir):
@@ -175,7 +184,7 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
     mass = m.body_mass[idx.obj_body]
 
     def touches(d):
-        dist = d._impl.contact.dist
+        dist = mjx_adapter.contact_dist(d)
         dl = jnp.min(jnp.where(left_mask, dist, jnp.inf))
         dr = jnp.min(jnp.where(right_mask, dist, jnp.inf))
         return (dl < cfg.touch_dist) & (dr < cfg.touch_dist)
@@ -209,7 +218,7 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
 
     def finger_contact(d):
         """Any finger geom in penetrating contact with the object (last step's contacts)."""
-        return jnp.any((left_mask | right_mask) & (d._impl.contact.dist < 0.0))
+        return jnp.any((left_mask | right_mask) & (mjx_adapter.contact_dist(d) < 0.0))
 
     d1, v1, touched = run_phase(d, cfg.n_ticks(cfg.close_time), 0.0, False)
     d1 = mjx.forward(m, d1)  # contacts at the final closing state
@@ -245,23 +254,14 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
         rotation_shaking=sim(rot_shake),
         penetration=penetration,
         opening=jnp.where(outcome == COLLISION, 2 * FINGER_OPEN, opening),
+        warnings=jnp.zeros((), jnp.int32),  # MJX raises no MuJoCo warnings
     )
 
 
-def _without_hfield_bounds(mx, m: mujoco.MjModel):
-    """Zero the static per-geom bounding radii MJX keeps for height-field collisions only.
-
-    Our scenes have no height field, so MJX never reads them; as static (numpy) model data
-    they would otherwise make every object's model a different jit key and recompile."""
-    if np.any(np.asarray(m.geom_type) == mujoco.mjtGeom.mjGEOM_HFIELD):
-        return mx
-    return mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=np.zeros_like(mx._impl.geom_rbound_hfield)))
-
-
 class _ChunkStatic:
-    """The static part of a checker's compiled function (config, scene addresses, which
-    model leaves vary per object), hashable by value: checkers of objects with one layout
-    share one compiled function (``_chunk``'s jit cache) instead of compiling their own."""
+    """The static part of a check's traced function (config, scene addresses, which model
+    leaves vary per object), hashable by value: checkers of objects with one layout share one
+    compiled function (``_chunk``'s jit cache) instead of compiling their own."""
 
     def __init__(self, cfg: SimConfig, idx: SceneIndex, varies: tuple):
         self.cfg, self.idx, self.varies = cfg, idx, varies
@@ -275,26 +275,121 @@ class _ChunkStatic:
         return isinstance(other, _ChunkStatic) and self._key == other._key
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _chunk(static: _ChunkStatic, model, d0, masks, obj_index, obj_pos, obj_quat, gdir):
-    """Outcomes of a chunk of grasps (B,) on the stacked ``model`` (the traced, batched check)."""
+def _start_from_poses(cfg: SimConfig, poses):
+    """Start object position (B, 3), quaternion (B, 4) and gravity direction (B, 3), all in the
+    start gripper frame, from grasp poses (B, 4, 4) (traced)."""
+    pos, quat = start_object_pose(poses, xp=jnp)
+    return pos, quat, gravity_dir_gripper(poses, cfg, xp=jnp)
+
+
+def _check_core(static: _ChunkStatic, model, d0, masks, obj_index, poses) -> GraspResult:
+    """The protocol for grasps ``poses`` (B, 4, 4) float32 on objects ``obj_index`` (B,) int32 of
+    the stacked ``model`` (traced; vmapped over the grasps)."""
     varies = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), static.varies)
+    pos, quat, gdir = _start_from_poses(static.cfg, poses)
 
     def one(i, p, q, g):
         return _simulate_one(_object_model(model, varies, i), d0, static.idx, static.cfg, masks, p, q, g)
 
-    return jax.vmap(one)(obj_index, obj_pos, obj_quat, gdir)
+    with mjx_adapter.midpoint_contacts(static.cfg.contact_midpoint):  # read while this traces
+        return GraspResult(**jax.vmap(one)(obj_index, pos, quat, gdir))
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _start_penetration(static: _ChunkStatic, model, d0, obj_index, obj_pos, obj_quat):
-    """Start penetrations (B,) m of a chunk: one ``mjx.forward`` per grasp, no stepping."""
+def _penetration_core(static: _ChunkStatic, model, d0, obj_index, poses):
+    """Start penetrations (B,) m: one ``mjx.forward`` per grasp, no stepping (traced)."""
     varies = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), static.varies)
+    pos, quat, _ = _start_from_poses(static.cfg, poses)
 
     def one(i, p, q):
         return _start_state(_object_model(model, varies, i), d0, static.idx, p, q)[1]
 
-    return jax.vmap(one)(obj_index, obj_pos, obj_quat)
+    with mjx_adapter.midpoint_contacts(static.cfg.contact_midpoint):
+        return jax.vmap(one)(obj_index, pos, quat)
+
+
+_chunk = jax.jit(_check_core, static_argnums=0)
+_start_penetration = jax.jit(_penetration_core, static_argnums=0)
+
+
+# --- scenes: the host-side build shared by make_check_fn and GraspChecker ----------------------------
+
+class _Scene:
+    """Everything built on the host for a set of objects: plain MuJoCo models, scene addresses,
+    the stacked MJX model, the start data and the finger contact-slot masks."""
+
+    def __init__(self, objs: Sequence[CompoundObject], config: SimConfig | None):
+        mjx_adapter.require_known_version()
+        objs = tuple(objs)
+        if len(objs) == 0:
+            raise ValueError("the MJX check needs at least one object")
+        if not all(isinstance(o, CompoundObject) for o in objs):
+            raise ValueError(f"objects must be CompoundObjects, got {sorted({type(o).__name__ for o in objs})}")
+        self.config = cfg = config or default_config()
+        if not isinstance(cfg, SimConfig):
+            raise ValueError(f"config must be a SimConfig (hgd_jax.sim.default_config), got {type(cfg).__name__}")
+        self.objects = objs
+        self.layout = objects.Layout.union(objs)
+        self.mj_models = [build_mj_model(o, cfg, self.layout) for o in objs]
+        self.index = SceneIndex(self.mj_models[0])
+        mx = [mjx_adapter.put_model(m) for m in self.mj_models]
+        self.model, varies = stack_models(mx)
+        template = mx[0]
+        d0 = jax.jit(mjx.forward)(template, mjx_adapter.make_data(template))
+        geom = np.asarray(mjx_adapter.contact_geom(d0))
+        self.n_contacts = geom.shape[0]
+        in_l = np.isin(geom, self.index.left_geoms).any(1)
+        in_r = np.isin(geom, self.index.right_geoms).any(1)
+        self.masks = (jnp.asarray(in_l), jnp.asarray(in_r))
+        self.d0 = d0
+        self.static = _ChunkStatic(cfg, self.index, tuple(jax.tree_util.tree_leaves(varies)))
+
+    def bind(self) -> Callable[..., GraspResult]:
+        """The pure check function over this scene (see :func:`make_check_fn`)."""
+        static, model, d0, masks, n = self.static, self.model, self.d0, self.masks, len(self.objects)
+
+        def check(obj_index, poses) -> GraspResult:
+            """Simulated outcomes of grasps ``poses`` (..., 4, 4; gripper -> object frame, metres) on
+            objects ``obj_index`` (int, broadcast to the poses' batch shape ...): GraspResult of
+            arrays of shape (...).  Pure JAX: jit / vmap / grad-free composition welcome; no value
+            checks (indices outside [0, n_objects) are clamped)."""
+            poses = jnp.asarray(poses)
+            obj_index = jnp.asarray(obj_index)
+            if poses.ndim < 2 or poses.shape[-2:] != (4, 4):
+                raise ValueError(f"poses must have shape (..., 4, 4), got {poses.shape}")
+            if not jnp.issubdtype(obj_index.dtype, jnp.integer):
+                raise ValueError(f"obj_index must be integer, got dtype {obj_index.dtype}")
+            batch = poses.shape[:-2]
+            try:
+                obj_index = jnp.broadcast_to(obj_index, batch)
+            except ValueError:
+                raise ValueError(f"obj_index of shape {obj_index.shape} does not broadcast to the poses' "
+                                 f"batch shape {batch}") from None
+            flat = _check_core(static, model, d0, masks, obj_index.reshape(-1).astype(jnp.int32),
+                               poses.reshape(-1, 4, 4).astype(jnp.float32))
+            return jax.tree_util.tree_map(lambda x: x.reshape(batch), flat)
+
+        check.n_objects = n
+        check.config = self.config
+        return check
+
+
+def make_check_fn(objs: Sequence[CompoundObject], config: SimConfig | None = None) -> Callable[..., GraspResult]:
+    """A pure, jittable, vmappable MJX grasp check over ``objs``.
+
+    Builds the stacked models on the host once (the objects padded to one layout, see
+    :class:`hgd_jax.sim.objects.Layout`) and returns ``check(obj_index, poses) -> GraspResult``:
+    ``poses`` (..., 4, 4) float (gripper -> object frame, ``p_obj = R p_grip + t``, metres),
+    ``obj_index`` int broadcastable to ``...`` (which of ``objs`` each grasp is on); every
+    GraspResult field has shape ``...`` (``warnings`` is always 0: MJX raises none).  ``check``
+    does no host work, so it can be called inside ``jax.jit``, ``jax.vmap`` and ``lax`` control
+    flow of other JAX code; it runs every grasp through the whole protocol (there is no
+    collision prescreen under tracing) and does not check values: validate poses (finite, rigid)
+    and indices (in range; out-of-range ones are clamped) first, or use
+    :class:`GraspChecker`, which validates and chunks.  ``check.n_objects`` / ``check.config``
+    say what it was built with.  Raises :class:`hgd_jax.sim.mjx_adapter.UnsupportedMJXError`
+    on an mujoco-mjx version whose internals are not known.
+    """
+    return _Scene(objs, config).bind()
 
 
 def _chunks(n: int, chunk_size: int) -> int:
@@ -317,36 +412,54 @@ def _chunk_lengths(n: int, chunk_size: int) -> list[int]:
     return [c] * full + ([min(c, max(_chunks(rem, c), c // TAIL_FLOOR))] if rem else [])
 
 
+def run_chunks(fn, arrays, chunk_size: int) -> dict:
+    """``fn(*arrays)`` (-> dict of arrays) over chunks of ``arrays`` (numpy, leading axis n) of the
+    lengths :func:`_chunk_lengths` gives, a short one padded with its last grasp; -> dict of numpy
+    arrays (n, ...)."""
+    dtypes = (jnp.int32,) + (jnp.float32,) * (len(arrays) - 1)
+    lengths = _chunk_lengths(len(arrays[0]), chunk_size)
+    cpu_deadlock.warn_if_unsafe(max(lengths, default=0))  # large chunks can hang jaxlib 0.10's CPU LAPACK
+    outs, s = [], 0
+    for c in lengths:
+        sl = slice(s, min(s + c, len(arrays[0])))
+        k, s = sl.stop - sl.start, s + c
+        pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]
+        r = fn(*(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
+        outs.append({key: np.asarray(v)[:k] for key, v in r.items()})
+    return {key: np.concatenate([o[key] for o in outs]) for key in outs[0]}
+
+
+_INT_FIELDS = ("outcome", "warnings")
+
+
+def _empty_result(n: int) -> dict:
+    return {k: np.zeros(n, np.int32 if k in _INT_FIELDS else np.float32) for k in GraspResult._fields}
+
+
 class GraspChecker:
     """Stacked same-structure MJX models of several objects and a jitted batched check.
 
-    ``check(obj_index (B,), poses (B, 4, 4))`` -> :class:`GraspResult` (numpy arrays).
+    ``check(obj_index (B,), poses (B, 4, 4))`` -> :class:`GraspResult` (numpy arrays): validates
+    on the host, then runs the traced function of :func:`make_check_fn` jitted, in chunks.
+    ``check_fn`` is that pure function over this checker's objects.
     """
 
     def __init__(self, objs: Sequence[CompoundObject], config: SimConfig | None = None):
-        if len(objs) == 0:
-            raise ValueError("make_checker needs at least one object")
-        self.config = cfg = config or default_config()
-        self.objects = tuple(objs)
-        self.layout = objects.Layout.union(self.objects)
-        self.mj_models = [build_mj_model(o, cfg, self.layout) for o in self.objects]
-        self.index = SceneIndex(self.mj_models[0])
-        mx = [_without_hfield_bounds(mjx.put_model(m, impl="jax"), m) for m in self.mj_models]
-        self.model, self._varies = stack_models(mx)
-        template = mx[0]
-        d0 = mjx.make_data(template, impl="jax")
-        d0 = jax.jit(mjx.forward)(template, d0)
-        geom = np.asarray(d0._impl.contact.geom)
-        self.n_contacts = geom.shape[0]
-        in_l = np.isin(geom, self.index.left_geoms).any(1)
-        in_r = np.isin(geom, self.index.right_geoms).any(1)
-        self._masks = (jnp.asarray(in_l), jnp.asarray(in_r))
-        self._d0 = jax.tree_util.tree_map(lambda x: x, d0)
-        self._static = _ChunkStatic(cfg, self.index, tuple(jax.tree_util.tree_leaves(self._varies)))
+        scene = _Scene(objs, config)
+        self._scene = scene
+        self.config, self.objects, self.layout = scene.config, scene.objects, scene.layout
+        self.mj_models, self.index, self.model, self.n_contacts = (scene.mj_models, scene.index, scene.model,
+                                                                   scene.n_contacts)
+        self.check_fn = scene.bind()
 
-    def _fn(self, model, obj_index, obj_pos, obj_quat, gdir):
-        with midpoint_manifolds(self.config.contact_midpoint):  # read while jit traces _chunk
-            return _chunk(self._static, model, self._d0, self._masks, obj_index, obj_pos, obj_quat, gdir)
+    def _fn(self, obj_index, poses) -> dict:
+        """The jitted protocol on one chunk: obj_index (c,) int32, poses (c, 4, 4) float32."""
+        s = self._scene
+        return _chunk(s.static, s.model, s.d0, s.masks, obj_index, poses)._asdict()
+
+    def _penetration(self, obj_index, poses) -> dict:
+        s = self._scene
+        return {"penetration": _start_penetration(s.static, s.model, s.d0, obj_index, poses)}
 
     def check(self, obj_index, poses, chunk_size: int | None = None, prescreen: bool = True) -> GraspResult:
         """Outcomes of grasps ``poses`` (B, 4, 4; object frame, metres) on objects ``obj_index`` (B,).
@@ -360,56 +473,30 @@ class GraspChecker:
         ``prescreen`` (default): a first pass computes every grasp's start penetration (one
         ``mjx.forward`` each) and only the grasps that are not collisions run the protocol,
         packed into full chunks; collisions get their fields from the first pass.  Same
-        results as ``prescreen=False`` (every grasp through the whole protocol), less work
-        when many grasps collide.
+        results as ``prescreen=False`` (every grasp through the whole protocol, as
+        ``check_fn`` does), less work when many grasps collide.
         """
         p = validate_poses(poses)
-        oi = np.asarray(obj_index)
-        if oi.ndim == 0:
-            oi = np.full(len(p), int(oi))
-        if oi.shape != (len(p),) or not np.issubdtype(oi.dtype, np.integer):
-            raise ValueError(f"obj_index must be an int array of shape ({len(p)},), got {oi.shape} {oi.dtype}")
-        if np.any((oi < 0) | (oi >= len(self.objects))):
-            raise ValueError(f"obj_index must lie in [0, {len(self.objects)})")
-        pos, quat = start_object_pose(p)
-        gdir = gravity_dir_gripper(p, self.config)
+        oi = validate_obj_index(obj_index, len(p), len(self.objects))
         chunk = int(chunk_size or self.config.chunk_size)
+        if chunk < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
         if len(p) == 0:
-            return GraspResult(np.zeros(0, np.int32), *(np.zeros(0, np.float32) for _ in GraspResult._fields[1:]))
+            return GraspResult(**_empty_result(0))
         if not prescreen:
-            return GraspResult(**self._run(self._fn, (oi, pos, quat, gdir), chunk))
-        pen = self._run(self._penetration, (oi, pos, quat), chunk)["penetration"]
+            return GraspResult(**run_chunks(self._fn, (oi, p), chunk))
+        pen = run_chunks(self._penetration, (oi, p), chunk)["penetration"]
         free = np.flatnonzero(~(pen > self.config.collision_depth))  # NaN-safe: same test as the protocol's
-        out = {k: np.zeros(len(p), np.float32) for k in GraspResult._fields}
-        out["outcome"] = np.full(len(p), COLLISION, np.int32)
+        out = _empty_result(len(p))
+        out["outcome"][:] = COLLISION
         out["penetration"] = pen.astype(np.float32)
         out["opening"][:] = 2 * FINGER_OPEN  # fingers stay open
         if len(free):
-            r = self._run(self._fn, (oi[free], pos[free], quat[free], gdir[free]), chunk)
+            r = run_chunks(self._fn, (oi[free], p[free]), chunk)
             for k, v in r.items():
                 out[k] = out[k].astype(v.dtype)
                 out[k][free] = v
         return GraspResult(**out)
-
-    def _penetration(self, model, obj_index, obj_pos, obj_quat):
-        with midpoint_manifolds(self.config.contact_midpoint):
-            return {"penetration": _start_penetration(self._static, model, self._d0, obj_index, obj_pos, obj_quat)}
-
-    def _run(self, fn, arrays, chunk_size: int):
-        """``fn(model, *arrays)`` over chunks of ``arrays`` (leading axis n) of the lengths
-        :func:`_chunk_lengths` gives, a short one padded with its last grasp;
-        -> dict of numpy arrays (n, ...)."""
-        dtypes = (jnp.int32,) + (jnp.float32,) * (len(arrays) - 1)
-        lengths = _chunk_lengths(len(arrays[0]), chunk_size)
-        cpu_deadlock.warn_if_unsafe(max(lengths, default=0))  # large chunks can hang jaxlib 0.10's CPU LAPACK
-        outs, s = [], 0
-        for c in lengths:
-            sl = slice(s, min(s + c, len(arrays[0])))
-            k, s = sl.stop - sl.start, s + c
-            pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][-1:], c - k, 0)]) if k < c else x[sl]
-            r = fn(self.model, *(jnp.asarray(pad(x), dt) for x, dt in zip(arrays, dtypes)))
-            outs.append({key: np.asarray(v)[:k] for key, v in r.items()})
-        return {key: np.concatenate([o[key] for o in outs]) for key in outs[0]}
 
     __call__ = check
 

@@ -3,6 +3,9 @@
 Same scene, same hand motion (:mod:`hgd_jax.sim.trajectory`), same thresholds as the
 MJX check, one grasp at a time; the object is built without layout padding.  Finger
 "touch" uses ``mujoco.mj_geomDistance`` between each finger's geoms and the object's.
+MuJoCo's warnings (an unstable state, ...) go to the ``hgd_jax.sim.mujoco`` logger, not to the
+console or ``MUJOCO_LOG.TXT``, and each grasp's count is its ``GraspResult.warnings``
+(:mod:`hgd_jax.sim.mujoco_log`).
 """
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import mujoco
 import numpy as np
 
 from hgd_jax.shapes import CompoundObject
+from hgd_jax.sim import mujoco_log
 from hgd_jax.sim.config import COLLISION, NO_CONTACT, SLIPPED, SUCCESS, UNSTABLE, GraspResult, SimConfig, default_config
 from hgd_jax.sim.protocol import (SceneIndex, build_mj_model, gravity_dir_gripper, start_object_pose,
                                   validate_poses)
@@ -39,7 +43,7 @@ def _run_one(m, d, idx: SceneIndex, cfg: SimConfig, pos, quat, gdir) -> dict:
     mujoco.mj_forward(m, d)
     pen = max(0.0, -min((d.contact.dist[i] for i in range(d.ncon)), default=np.inf))
     out = dict(outcome=COLLISION, displacement_closing=0.0, rotation_closing=0.0, displacement_shaking=0.0,
-               rotation_shaking=0.0, penetration=pen, opening=0.08)
+               rotation_shaking=0.0, penetration=pen, opening=0.08, warnings=0)
     if pen > cfg.collision_depth:
         return out
     com0, q0 = d.xipos[idx.obj_body].copy(), d.xquat[idx.obj_body].copy()
@@ -114,6 +118,12 @@ def reference_check(obj: CompoundObject, poses, config: SimConfig | None = None)
     idx = SceneIndex(m)
     pos, quat = start_object_pose(p)
     gdir = gravity_dir_gripper(p, cfg)
-    rows = [_run_one(m, d, idx, cfg, pos[b], quat[b], gdir[b]) for b in range(len(p))]
-    return GraspResult(**{k: np.array([r[k] for r in rows], np.int32 if k == "outcome" else np.float64)
+    rows = []
+    with mujoco_log.routed() as count:
+        for b in range(len(p)):
+            before = count.n
+            rows.append(_run_one(m, d, idx, cfg, pos[b], quat[b], gdir[b]))
+            rows[-1]["warnings"] = count.n - before
+    ints = ("outcome", "warnings")
+    return GraspResult(**{k: np.array([r[k] for r in rows], np.int32 if k in ints else np.float64).reshape(len(rows))
                           for k in GraspResult._fields})
