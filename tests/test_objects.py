@@ -101,3 +101,30 @@ def test_trimesh_has_per_face_part_labels(cat):
         cols = [i for i, p in enumerate(obj.primitives) if p.part == name]
         d = np.abs(per[fp == k][:, cols]).min(-1)
         assert d.max() < 2e-3, (name, d.max())  # tessellated spheres/capsules sit within ~1 mm
+
+
+def test_quaternion_helpers_follow_the_wxyz_convention():
+    """geometry's quaternions are scalar-first (MuJoCo): checked against Rodrigues' formula."""
+    from hgd_jax.objects.geometry import quat_axis_angle, quat_multiply, quat_to_matrix, quat_z_to
+    axis, ang = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5]), 2.3
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rodrigues = np.eye(3) + np.sin(ang) * k + (1 - np.cos(ang)) * k @ k
+    q = quat_axis_angle(3 * axis, ang)
+    np.testing.assert_allclose(q[0], np.cos(ang / 2), atol=1e-15)
+    np.testing.assert_allclose(quat_to_matrix(q), rodrigues, atol=1e-14)
+    np.testing.assert_allclose(quat_to_matrix(2 * np.asarray(q)), rodrigues, atol=1e-14)  # normalised
+    q2 = quat_axis_angle([0.0, 0.0, 1.0], 0.7)
+    np.testing.assert_allclose(quat_to_matrix(quat_multiply(q, q2)), rodrigues @ quat_to_matrix(q2), atol=1e-14)
+    for d in ([0.3, -0.4, 0.2], [0.0, 0.0, 2.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]):
+        z = quat_to_matrix(quat_z_to(d))[:, 2]
+        np.testing.assert_allclose(z, np.asarray(d) / np.linalg.norm(d), atol=1e-14)
+
+
+@pytest.mark.parametrize("category,index,quat", [
+    ("scissors", 0, (0.7064133590310772, 0.706413359031077, -0.031307605823993355, -0.03130760582399336)),
+    ("scissors", 2, (0.7071067811865476, -0.5720614028176843, -0.41562693777745346, 0.0)),
+    ("power_drill", 2, (0.9950041652780258, 0.0, 0.09983341664682815, 0.0)),
+])
+def test_procedural_orientations_are_pinned(category, index, quat):
+    """Primitive orientations of seed-0 objects (composed and axis-angle quaternions) keep their values."""
+    np.testing.assert_allclose(make_object(category, 0).primitives[index].quat, quat, rtol=0, atol=1e-12)

@@ -11,50 +11,50 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
 
 from hgd_jax.shapes import CompoundObject, Primitive
 
 # --------------------------------------------------------------------------- quaternions
+# Thin wrappers of scipy's Rotation in MuJoCo's scalar-first order (w, x, y, z); scipy's
+# own order is (x, y, z, w).
+
+
+def _rotation(q) -> Rotation:
+    return Rotation.from_quat(np.roll(np.asarray(q, float), -1))
+
+
+def _wxyz(r: Rotation) -> tuple[float, float, float, float]:
+    return tuple(float(c) for c in np.roll(r.as_quat(), 1))
 
 
 def quat_to_matrix(q) -> np.ndarray:
-    """Unit quaternion wxyz (4,) -> rotation matrix (3, 3)."""
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    """Quaternion wxyz (4,) (normalised here) -> rotation matrix (3, 3)."""
+    return _rotation(q).as_matrix()
 
 
 def quat_axis_angle(axis, angle: float) -> tuple[float, float, float, float]:
     """Quaternion wxyz of a rotation by `angle` (rad) about `axis` (3,)."""
     a = np.asarray(axis, float)
-    a = a / np.linalg.norm(a)
-    s = np.sin(angle / 2)
-    return (float(np.cos(angle / 2)), float(a[0] * s), float(a[1] * s), float(a[2] * s))
+    return _wxyz(Rotation.from_rotvec(angle * a / np.linalg.norm(a)))
 
 
 def quat_z_to(direction) -> tuple[float, float, float, float]:
-    """Quaternion wxyz of the shortest rotation taking the local +z axis onto `direction`."""
+    """Quaternion wxyz of the shortest rotation taking the local +z axis onto `direction`
+    (a half turn about x when `direction` is -z)."""
     d = np.asarray(direction, float)
     d = d / np.linalg.norm(d)
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(np.dot(z, d))
+    c = float(d[2])
     if c > 1 - 1e-12:
         return (1.0, 0.0, 0.0, 0.0)
     if c < -1 + 1e-12:
         return (0.0, 1.0, 0.0, 0.0)
-    axis = np.cross(z, d)
-    return quat_axis_angle(axis, float(np.arccos(np.clip(c, -1, 1))))
+    return quat_axis_angle(np.cross([0.0, 0.0, 1.0], d), float(np.arccos(np.clip(c, -1, 1))))
 
 
 def quat_multiply(q1, q2) -> tuple[float, float, float, float]:
-    """Hamilton product q1 * q2 (wxyz): rotate by q2 first, then q1."""
-    w1, x1, y1, z1 = q1
-    w2, x2, y2, z2 = q2
-    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+    """Product q1 * q2 (wxyz): rotate by q2 first, then q1."""
+    return _wxyz(_rotation(q1) * _rotation(q2))
 
 
 # --------------------------------------------------------------------------- bounds
