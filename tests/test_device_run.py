@@ -1,0 +1,263 @@
+"""benchmarks.device_run (the lent-GPU runner) and benchmarks.attention, on the CPU.
+
+The runner tests inject a registry of tiny stages (their commands are ``python -c`` one-liners)
+and a fixed DeviceInfo, so they exercise the loop, the budget, the records and the pack, not
+the benchmarks.  One test runs the real ``attention`` stage end to end through ``main``.
+"""
+import importlib.metadata
+import json
+import math
+import os
+import sys
+import tarfile
+
+import jax
+import numpy as np
+import pytest
+
+from benchmarks import attention, device_run
+from benchmarks.device_run import Stage, StageError
+
+DEV = device_run.DeviceInfo(card="test card", jax=jax.__version__, devices=["cpu:0"], platform="cpu", mujoco=None)
+
+
+def _py(code: str) -> list:
+    return [sys.executable, "-c", code]
+
+
+def write_json(name: str, value) -> Stage:
+    """A stage whose one command writes ``{"value": value}`` to ``name`` in the output folder."""
+    def fn(ctx):
+        ctx.run(_py(f"import json; json.dump({{'value': {value!r}}}, open({ctx.path(name)!r}, 'w'))"), name + ".log")
+    return Stage(fn, 30, f"writes {name}")
+
+
+def inspect_previous(seen: dict) -> Stage:
+    """A stage that records what the output folder holds when it starts."""
+    def fn(ctx):
+        seen["files"] = sorted(p.name for p in ctx.out_dir.iterdir())
+        seen["summary"] = json.loads((ctx.out_dir / device_run.SUMMARY).read_text())
+        with tarfile.open(ctx.out_dir / device_run.PACK) as tar:
+            seen["packed"] = tar.getnames()
+    return Stage(fn, 30, "looks at the folder")
+
+
+def run(tmp_path, registry, names, budget_s=120.0, options=None):
+    return device_run.run_stages(names, registry, budget_s, tmp_path, DEV, {}, options)
+
+
+def by_stage(summary):
+    return {r["stage"]: r for r in summary["stages"]}
+
+
+def test_a_stage_json_and_pack_exist_before_the_next_stage_starts(tmp_path):
+    seen = {}
+    reg = {"first": write_json("first.json", 1), "second": inspect_previous(seen)}
+    summary = run(tmp_path, reg, ["first", "second"])
+    assert "first.json" in seen["files"]
+    assert [r["stage"] for r in seen["summary"]["stages"]] == ["first", "second"]
+    first = seen["summary"]["stages"][0]
+    assert first["status"] == "ok" and first["files"] == ["first.json", "first.json.log"]
+    assert seen["summary"]["stages"][1]["status"] == "running"
+    assert "first.json" in seen["packed"] and device_run.SUMMARY in seen["packed"]
+    assert [r["status"] for r in summary["stages"]] == ["ok", "ok"]
+    for r in summary["stages"]:
+        assert r["card"] == "test card" and r["jax"] == jax.__version__ and r["date"]
+
+
+def test_a_stage_over_the_budget_is_skipped_and_the_next_one_still_runs(tmp_path):
+    reg = {"big": Stage(write_json("big.json", 0).fn, 1000, "too long"), "small": write_json("small.json", 2)}
+    summary = run(tmp_path, reg, ["big", "small"], budget_s=100)
+    rec = by_stage(summary)
+    assert rec["big"]["status"] == "skipped" and "1000" in rec["big"]["reason"]
+    assert not (tmp_path / "big.json").exists()
+    assert rec["small"]["status"] == "ok"
+    assert json.loads((tmp_path / "small.json").read_text()) == {"value": 2}
+    # a --set timeout that fits brings it back
+    summary = run(tmp_path, reg, ["big"], budget_s=100, options={"big": {"timeout": "20"}})
+    assert by_stage(summary)["big"]["status"] == "ok" and by_stage(summary)["big"]["timeout_s"] == 20
+
+
+def test_failed_raising_and_timed_out_stages_are_recorded_and_later_stages_run(tmp_path):
+    def exits_3(ctx):
+        ctx.run(_py("import sys; sys.exit(3)"), "exit3.log")
+
+    def raises(ctx):
+        raise StageError("no dataset folder")
+
+    def sleeps(ctx):
+        ctx.run(_py(f"import os, time; open({ctx.path('pid.txt')!r}, 'w').write(str(os.getpid())); time.sleep(60)"),
+                "sleep.log")
+
+    def finding(ctx):  # exit status 1 declared acceptable (lapack_deadlock's "deadlocked")
+        ctx.run(_py("import sys; sys.exit(1)"), "finding.log", ok_codes=(0, 1))
+
+    reg = {"exits": Stage(exits_3, 30, ""), "raises": Stage(raises, 30, ""), "sleeps": Stage(sleeps, 2, ""),
+           "finding": Stage(finding, 30, ""), "last": write_json("last.json", 3)}
+    summary = run(tmp_path, reg, list(reg))
+    rec = by_stage(summary)
+    assert rec["exits"]["status"] == "failed" and rec["exits"]["returncode"] == 3
+    assert rec["raises"]["status"] == "failed" and "no dataset folder" in rec["raises"]["error"]
+    assert rec["sleeps"]["status"] == "timeout" and rec["sleeps"]["commands"][0]["timed_out"]
+    with pytest.raises(ProcessLookupError):  # killed at its deadline, not left running
+        os.kill(int((tmp_path / "pid.txt").read_text()), 0)
+    assert rec["finding"]["status"] == "ok" and rec["finding"]["returncode"] == 1
+    assert rec["last"]["status"] == "ok"
+    assert json.loads((tmp_path / device_run.SUMMARY).read_text()) == json.loads(json.dumps(summary))
+
+
+def test_pack_holds_the_results_but_not_parameters_or_archives(tmp_path):
+    def many(ctx):
+        for name in ("a.json", "sub/b.json", "params.npz", "cache.tgz"):
+            with open(ctx.path(name), "w") as f:
+                f.write("x")
+    summary = run(tmp_path, {"many": Stage(many, 30, "")}, ["many"])
+    assert by_stage(summary)["many"]["files"] == ["a.json", "cache.tgz", "params.npz", "sub/b.json"]
+    with tarfile.open(tmp_path / device_run.PACK) as tar:
+        names = set(tar.getnames())
+    assert {"a.json", "sub/b.json", device_run.SUMMARY} <= names
+    assert not {"params.npz", "cache.tgz", device_run.PACK} & names
+
+
+def test_bad_stage_lists_and_options_raise_clear_errors(tmp_path):
+    reg = {"one": write_json("one.json", 1)}
+    with pytest.raises(ValueError, match="unknown stages"):
+        run(tmp_path, reg, ["one", "two"])
+    with pytest.raises(ValueError, match="named twice"):
+        run(tmp_path, reg, ["one", "one"])
+    with pytest.raises(ValueError, match="unknown stage"):
+        device_run.parse_sets(["nope.grasps=1"], device_run.STAGES)
+    with pytest.raises(ValueError, match="has no option"):
+        device_run.parse_sets(["sim.nope=1"], device_run.STAGES)
+    with pytest.raises(ValueError, match="STAGE.KEY=VALUE"):
+        device_run.parse_sets(["sim"], device_run.STAGES)
+    with pytest.raises(ValueError, match="positive"):
+        device_run.parse_sets(["sim.timeout=-3"], device_run.STAGES)
+    assert device_run.parse_sets(["sim.batch_sizes=1,2", "sim.timeout=9", "agreement.sets=min_mass=0+x=1"],
+                                 device_run.STAGES) == {"sim": {"batch_sizes": "1,2", "timeout": "9"},
+                                                        "agreement": {"sets": "min_mass=0+x=1"}}
+    with pytest.raises(SystemExit):
+        device_run.main(["nope", "--out", str(tmp_path)])
+
+
+def test_list_names_every_registered_stage(capsys):
+    assert device_run.main(["--list"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split("|")[1].strip() for line in out.splitlines()[2:]]
+    assert rows == list(device_run.STAGES)
+    for name, st in device_run.STAGES.items():
+        assert st.description and st.timeout_s > 0 and name in out
+    # every stage the shell family ran, and the new one
+    assert {"latency", "latency_pallas", "latency_objects", "latency_cmdbuf", "profile_step", "sim", "agreement",
+            "recheck_tog", "eval_sampler", "benchmark_tog", "train", "multi_gpu", "lapack_deadlock", "jax_cache",
+            "attention"} <= set(device_run.STAGES)
+
+
+def test_stage_helpers():
+    assert device_run.agreement_sets("default,min_mass=0.02+contact_midpoint=false") == [
+        ("", []), ("-min_mass-0.02-contact_midpoint-false", ["min_mass=0.02", "contact_midpoint=false"])]
+    with pytest.raises(StageError):
+        device_run.agreement_sets("min_mass")
+    plain = {"rows": [{"backbone": "dit", "kernel": "xla", "objects": 1, "grasps": g, "median_s": s}
+                      for g, s in ((1, 0.02), (100, 0.05))]}
+    cmd = {"rows": [{"backbone": "dit", "kernel": "xla", "objects": 1, "grasps": 1, "median_s": 0.03}]}
+    (r,) = device_run.cmdbuf_ratios(plain, cmd)
+    assert r["grasps"] == 1 and math.isclose(r["cmdbuf_over_plain"], 1.5)
+
+
+def test_checkpoint_args(tmp_path):
+    assert device_run.checkpoint_args("shipped", tmp_path) == []
+    with pytest.raises(StageError, match="missing"):
+        device_run.checkpoint_args(str(tmp_path), tmp_path)
+    for bb in ("dit", "mlp"):
+        (tmp_path / f"{bb}_params.npz").write_bytes(b"")
+        (tmp_path / "train" / bb).mkdir(parents=True)
+        (tmp_path / "train" / bb / "params.npz").write_bytes(b"")
+    assert device_run.checkpoint_args(str(tmp_path), tmp_path) == [
+        "--params", str(tmp_path / "dit_params.npz"), "--params-mlp", str(tmp_path / "mlp_params.npz")]
+    assert device_run.checkpoint_args("train", tmp_path)[1] == str(tmp_path / "train" / "dit" / "params.npz")
+
+
+def test_train_resume_copies_the_state_and_passes_resume(tmp_path):
+    data, resume, out = tmp_path / "data", tmp_path / "resume", tmp_path / "out"
+    data.mkdir()
+    (resume / "mlp").mkdir(parents=True)
+    (resume / "mlp" / "state.npz").write_bytes(b"state")
+    (resume / "mlp" / "log.csv").write_text("step,loss\n")
+    opts = {**device_run.STAGES["train"].options, "backbones": "mlp", "data": str(data), "resume": str(resume)}
+    ctx = device_run.StageContext("train", out, 0.0, opts, {})
+    ((argv, log),) = device_run.train_jobs(ctx, 100)
+    assert "--resume" in argv and argv[argv.index("--out") + 1] == str(out / "train" / "mlp")
+    assert (out / "train" / "mlp" / "state.npz").read_bytes() == b"state" and log == "train_mlp.log"
+    with pytest.raises(StageError, match="state.npz"):
+        device_run.train_jobs(device_run.StageContext("train", out, 0.0, {**opts, "backbones": "dit"}, {}), 100)
+    with pytest.raises(StageError, match="dataset"):
+        device_run.train_jobs(device_run.StageContext("train", out, 0.0, {**opts, "data": str(tmp_path / "x")}, {}), 100)
+
+
+def test_download_command_pins_the_versions_tested_here():
+    cmd = device_run.download_wheels_command("w")
+    assert cmd[cmd.index("-d") + 1] == "w" and "--no-deps" in cmd and "3.12" in cmd
+    pins = dict(w.split("==") for w in device_run.WHEELS)
+    for dist in ("mujoco", "mujoco-mjx", "trimesh"):
+        assert pins[dist] == importlib.metadata.version(dist)
+        assert f"{dist}=={pins[dist]}" in cmd
+
+
+def _numpy_attention(p, x, heads):
+    """softmax(Q K^T / sqrt(hd)) V with the project's parameter layout, in float64 numpy."""
+    p = {k: {kk: np.asarray(vv, np.float64) for kk, vv in v.items()} for k, v in p.items()}
+    x = np.asarray(x, np.float64)
+    b, g, d = x.shape
+    qkv = (x @ p["qkv"]["w"] + p["qkv"]["b"]).reshape(b, g, 3, heads, d // heads)
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    logits = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(d // heads)
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    return np.einsum("bhqk,bkhd->bqhd", w, v).reshape(b, g, d) @ p["out"]["w"] + p["out"]["b"]
+
+
+def test_attention_variants_compute_the_dit_attention(tmp_path):
+    shapes = attention.dit_shapes("paper")
+    key = jax.random.PRNGKey(1)
+    from hgd_jax.nn import layers
+    p = layers.attention_init(key, shapes.width)
+    x = jax.random.normal(key, (3, shapes.tokens, shapes.width))
+    want = _numpy_attention(p, x, shapes.heads)
+    for name in ("project", "einsum", "jax_default", "jax_xla"):
+        got = np.asarray(attention.make_variant(name, shapes.heads)(p, x))
+        np.testing.assert_allclose(got, want, atol=1e-4, err_msg=name)
+    with pytest.raises(ValueError):
+        attention.make_variant("flash", shapes.heads)
+
+
+def test_attention_benchmark_runs_on_cpu_and_agrees(tmp_path):
+    out = tmp_path / "att.json"
+    rep = attention.main(["--grasps", "1,3", "--reps", "2", "--inner", "2", "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(rep))
+    assert rep["shapes"] == {"width": 128, "heads": 8, "tokens": 30, "head_dim": 16}
+    rows = {(r["grasps"], r["variant"]): r for r in rep["rows"]}
+    assert set(rows) == {(g, v) for g in (1, 3) for v in attention.VARIANTS}
+    for (g, v), r in rows.items():
+        if v == "jax_cudnn":
+            assert r["skipped"] == "GPU only"
+            continue
+        assert r["max_abs_diff_vs_project"] < 1e-4 and r["max_abs_output"] > 1e-2
+        assert r["median_ms"] > 0 and r["time_over_project"] > 0
+    assert all(rows[(g, "project")]["time_over_project"] == 1.0 for g in (1, 3))
+
+
+def test_main_runs_the_attention_stage_end_to_end(tmp_path, capsys):
+    rc = device_run.main(["attention", "--budget-s", "300", "--out", str(tmp_path),
+                          "--set", "attention.grasps=2", "--set", "attention.reps=2",
+                          "--set", "attention.variants=project,jax_xla"])
+    assert rc == 0
+    summary = json.loads((tmp_path / device_run.SUMMARY).read_text())
+    (rec,) = summary["stages"]
+    assert rec["status"] == "ok" and "attention.json" in rec["files"] and rec["jax"] == jax.__version__
+    assert summary["argv"][0] == "attention"
+    assert json.loads((tmp_path / "device.json").read_text())["platform"] == "cpu"
+    rep = json.loads((tmp_path / "attention.json").read_text())
+    assert [(r["grasps"], r["variant"]) for r in rep["rows"]] == [(2, "project"), (2, "jax_xla")]
+    with tarfile.open(tmp_path / device_run.PACK) as tar:
+        assert {"attention.json", "attention.log", "device.json", device_run.SUMMARY} <= set(tar.getnames())
