@@ -97,6 +97,7 @@ class StageContext:
     options: dict  # str -> str, the stage's defaults updated by --set
     env: dict  # environment of the subprocesses
     commands: list = dataclasses.field(default_factory=list)
+    dry_run: bool = False  # record and print the commands, run none
 
     def remaining(self) -> float:
         return self.deadline - time.monotonic()
@@ -140,6 +141,12 @@ class StageContext:
             limit = min(limit, timeout)
         full_env = {**self.env, **(env or {})}
         records = [CommandRecord([str(a) for a in argv], log, None, 0.0, True, tuple(ok_codes)) for argv, log in jobs]
+        if self.dry_run:
+            for r in records:
+                _log(f"  $ {shlex.join(r.argv)}  (dry run; env {dict(env or {})})")
+                r.returncode, r.timed_out = 0, False
+            self.commands += records
+            return records
         if limit < 1.0:
             for r in records:
                 _log(f"  {self.name}: no time left for {shlex.join(r.argv)[:200]}")
@@ -419,6 +426,9 @@ def stage_jax_cache(ctx: StageContext) -> None:
     """Pack /tmp/jax_cache into jax_cache.tgz (if under max_mb) for the next call to carry."""
     src = Path(JAX_CACHE_DIR)
     info = {"cache_dir": str(src), "entries": 0, "bytes": 0, "saved": False}
+    if ctx.dry_run:
+        _log(f"  would pack {src} into jax_cache.tgz (dry run)")
+        return
     if src.is_dir():
         tmp = Path("/tmp/jax_cache.tgz")
         with tarfile.open(tmp, "w:gz") as tar:
@@ -610,9 +620,10 @@ def stage_status(commands: list, error: str | None) -> tuple:
 
 def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device: DeviceInfo, env: Mapping,
                options: Mapping | None = None, setup_record: Mapping | None = None, reserve_s: float = 5.0,
-               t0: float | None = None, argv=None) -> dict:
+               t0: float | None = None, argv=None, dry_run: bool = False) -> dict:
     """Run ``names`` in order under ``budget_s`` seconds counted from ``t0`` (default now);
-    ``reserve_s`` kept for the last pack. Writes summary.json and results.tgz after each stage."""
+    ``reserve_s`` kept for the last pack. Writes summary.json and results.tgz after each stage.
+    ``dry_run``: the stages build and record their commands, none runs."""
     unknown = [n for n in names if n not in registry]
     if unknown:
         raise ValueError(f"unknown stages {unknown}; stages: {', '.join(registry)}")
@@ -644,7 +655,7 @@ def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device:
         _log(f"[{time.monotonic() - t0:4.0f} s] {name} (limit {timeout:g} s): {st.description}")
         before = _snapshot(out_dir)
         start = time.monotonic()
-        ctx = StageContext(name, out_dir, start + timeout, opts, dict(env))
+        ctx = StageContext(name, out_dir, start + timeout, opts, dict(env), dry_run=dry_run)
         error = None
         try:
             st.fn(ctx)
@@ -681,6 +692,7 @@ def main(argv=None, registry: Mapping | None = None) -> int:
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.KEY=VALUE",
                     help="a stage option (repeatable); STAGE.timeout=S for any stage")
     ap.add_argument("--list", action="store_true", help="print the stage table and exit")
+    ap.add_argument("--dry-run", action="store_true", help="print and record each stage's commands, run none, no setup")
     ap.add_argument("--download-wheels", action="store_true", help=f"pip download the pinned wheels into {WHEEL_DIR}/")
     args = ap.parse_args(argv)
     if args.list:
@@ -703,10 +715,14 @@ def main(argv=None, registry: Mapping | None = None) -> int:
         ap.error(str(e))
     out_dir = (Path(args.out) if args.out else default_out_dir()).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    env, dev, rec = setup(out_dir)
-    _write_atomic(out_dir / "device.json", json.dumps({**dev._asdict(), "setup": rec, "date": _now()}, indent=1))
+    if args.dry_run:
+        env, rec = dict(os.environ), {"dry_run": True}
+        dev = DeviceInfo(card="dry run", jax="-", devices=[], platform="-", mujoco=None)
+    else:
+        env, dev, rec = setup(out_dir)
+        _write_atomic(out_dir / "device.json", json.dumps({**dev._asdict(), "setup": rec, "date": _now()}, indent=1))
     summary = run_stages(args.stages, registry, args.budget_s, out_dir, dev, env, options, rec, t0=t0,
-                         argv=sys.argv[1:] if argv is None else argv)
+                         argv=sys.argv[1:] if argv is None else argv, dry_run=args.dry_run)
     counts = {s: sum(r["status"] == s for r in summary["stages"]) for s in STATUSES}
     print(f"done in {time.monotonic() - t0:.0f} s: {counts}; {out_dir / SUMMARY}, {out_dir / PACK}", flush=True)
     return 1 if counts["failed"] or counts["timeout"] else 0

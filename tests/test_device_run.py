@@ -153,6 +153,28 @@ def test_list_names_every_registered_stage(capsys):
             "attention"} <= set(device_run.STAGES)
 
 
+def test_dry_run_builds_every_stage_command_with_flags_its_module_has(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    out = tmp_path / "out"
+    rc = device_run.main([*device_run.STAGES, "--dry-run", "--budget-s", "100000", "--out", str(out),
+                          "--set", f"train.data={data}"])
+    assert rc == 0
+    summary = json.loads((out / device_run.SUMMARY).read_text())
+    assert [r["stage"] for r in summary["stages"]] == list(device_run.STAGES)
+    assert {r["status"] for r in summary["stages"]} == {"ok"}
+    n = 0
+    for r in summary["stages"]:
+        for c in r["commands"]:
+            module = c["argv"][c["argv"].index("-m") + 1]
+            src = (device_run.REPO / (module.replace(".", "/") + ".py")).read_text()
+            for flag in [a for a in c["argv"] if a.startswith("--")]:
+                assert f'"{flag}"' in src, (module, flag)
+                n += 1
+    assert n > 50
+    assert not list(out.glob("*.log"))  # nothing ran
+
+
 def test_stage_helpers():
     assert device_run.agreement_sets("default,min_mass=0.02+contact_midpoint=false") == [
         ("", []), ("-min_mass-0.02-contact_midpoint-false", ["min_mass=0.02", "contact_midpoint=false"])]
