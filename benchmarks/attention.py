@@ -178,14 +178,14 @@ def run(grasps: list[int], shapes: Shapes, reps: int, inner: int, dtype: str = "
                 except Exception as e:  # a core this jaxlib / card cannot compile: record it, go on
                     row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
                 else:
-                    if ref is None:
+                    if name == "project":
                         ref = y
                     med = statistics.median(times) / inner
                     project_med = med if name == "project" else project_med
                     row.update(median_ms=1e3 * med, p10_ms=1e3 * float(np.percentile(times, 10)) / inner,
                                p90_ms=1e3 * float(np.percentile(times, 90)) / inner, compile_s=compile_s,
                                time_over_project=None if project_med is None else med / project_med,
-                               max_abs_diff_vs_project=float(np.max(np.abs(y - ref))),
+                               max_abs_diff_vs_project=None if ref is None else float(np.max(np.abs(y - ref))),
                                max_abs_output=float(np.max(np.abs(y))))
             report["rows"].append(row)
             sink(report)
@@ -201,8 +201,9 @@ def format_table(report: dict) -> str:
             lines.append(f"| {r['grasps']} | {r['variant']} | - | - | - | {r.get('skipped') or r.get('error', '')[:80]} |")
             continue
         ratio = "-" if r["time_over_project"] is None else f"{r['time_over_project']:.2f}"
+        diff = "-" if r["max_abs_diff_vs_project"] is None else f"{r['max_abs_diff_vs_project']:.2e}"
         lines.append(f"| {r['grasps']} | {r['variant']} | {r['median_ms']:.4f} | {r['p10_ms']:.4f}-{r['p90_ms']:.4f} | "
-                     f"{ratio} | {r['max_abs_diff_vs_project']:.2e} |")
+                     f"{ratio} | {diff} |")
     return "\n".join(lines)
 
 

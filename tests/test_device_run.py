@@ -283,3 +283,19 @@ def test_main_runs_the_attention_stage_end_to_end(tmp_path, capsys):
     assert [(r["grasps"], r["variant"]) for r in rep["rows"]] == [(2, "project"), (2, "jax_xla")]
     with tarfile.open(tmp_path / device_run.PACK) as tar:
         assert {"attention.json", "attention.log", "device.json", device_run.SUMMARY} <= set(tar.getnames())
+
+
+def test_latency_reference_ratios_only_for_the_configuration_they_were_measured_in():
+    from benchmarks import latency
+    args = dict(on_cpu=True, backbone="dit", n_obj=1, median_s=0.5, num_steps=190)
+    full = latency.reference_ratios("paper", "paper", 1024, n_grasp=1, **args)
+    assert math.isclose(full["authors_pytorch_same_cpu_over_ours"], 4.03 / 0.5)
+    assert math.isclose(full["authors_pytorch_same_cpu_per_step_over_ours"], (4.03 / 240) / (0.5 / 190))
+    assert math.isclose(full["paper_1_grasp_over_ours"], 0.191 / 0.5)
+    assert "paper_100_grasps_over_ours" in latency.reference_ratios("paper", "paper", 1024, n_grasp=100, **args)
+    for model, schedule, points in (("small", "paper", 1024), ("paper", "small", 1024), ("paper", "paper", 512)):
+        assert latency.reference_ratios(model, schedule, points, n_grasp=1, **args) == {}
+    assert latency.reference_ratios("paper", "paper", 1024, n_grasp=1, **{**args, "n_obj": 4}) == {}
+    gpu = latency.reference_ratios("paper", "paper", 1024, n_grasp=1, **{**args, "on_cpu": False})
+    assert set(gpu) == {"paper_1_grasp_over_ours"}
+    assert latency.reference_ratios("paper", "paper", 1024, n_grasp=1000, **args) == {}
