@@ -44,18 +44,14 @@ def _as_rng(seed) -> np.random.Generator:
     return seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
 
 
-def _sample_triangles(verts, faces, count, rng):
-    tri = verts[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
-    if area.sum() <= 0:
+def _sample_faces(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """`count` points uniform on the mesh's surface (area-weighted faces, uniform in each
+    triangle: :func:`trimesh.sample.sample_surface` drawing from `rng`) -> (points (count, 3),
+    face index (count,))."""
+    if not mesh.area > 0:
         raise ValueError("mesh has zero surface area")
-    f = rng.choice(len(faces), size=count, p=area / area.sum())
-    u, v = rng.random(count), rng.random(count)
-    flip = u + v > 1
-    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
-    t = tri[f]
-    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
-    return pts, f, area
+    pts, f = trimesh.sample.sample_surface(mesh, count, seed=rng)
+    return np.asarray(pts, float), np.asarray(f)
 
 
 class _Surface:
@@ -74,7 +70,7 @@ class _Surface:
         for i, (m, k) in enumerate(zip(self.meshes, n_prim)):
             if k == 0:
                 continue
-            p, f, _ = _sample_triangles(np.asarray(m.vertices), np.asarray(m.faces), int(k), rng)
+            p, f = _sample_faces(m, int(k), rng)
             n = np.asarray(m.face_normals)[f]
             if self.sdf.kinds[i] in ("sphere", "capsule"):
                 p = self.sdf.project(p, i)
@@ -218,7 +214,7 @@ def sample_mesh_surface(mesh: trimesh.Trimesh, n: int = DEFAULT_POINTS, seed=0, 
     if face_parts is None and "face_parts" in mesh.metadata:
         face_parts = mesh.metadata["face_parts"]
         part_names = tuple(mesh.metadata.get("part_names", part_names))
-    pts, f, _ = _sample_triangles(np.asarray(mesh.vertices, float), np.asarray(mesh.faces), n, rng)
+    pts, f = _sample_faces(mesh, n, rng)
     parts = np.zeros(n, np.int32) if face_parts is None else np.asarray(face_parts, np.int32)[f]
     return PointCloud(pts.astype(np.float32), np.asarray(mesh.face_normals, np.float32)[f], parts,
                       tuple(part_names))
