@@ -280,25 +280,67 @@ def _check_key(key):
     return key
 
 
-def sample(params, cloud, mano, *, key, num_grasps: int = 1, num_keep: int | None = None,
+DEFAULT_SEED = 0  # key=None in sample() means jax.random.PRNGKey(DEFAULT_SEED)
+
+
+def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int | None = None,
            config: SampleConfig | None = None, knobs: Knobs | None = None,
            hand: mano_lib.HandModel | None = None) -> SampleResult:
     """Sample grasps for one object from one human demonstration (jitted, cached).
 
-    params: score-network parameters for ``config.model``; cloud (N, 3) metres, object
-    frame (N >= 16, finite); mano: :class:`ManoParams` or OakInk dict (pose (48,), shape
-    (10,), tsl (3,) m); key: PRNG key; num_grasps: chains; num_keep: keep only the
-    ``num_keep`` lowest-loss grasps (implies sorting); config: :class:`SampleConfig`
-    (default: paper schedule, guided, prior init, default ModelConfig); knobs:
-    :class:`Knobs` (traced; default :func:`default_knobs`); hand: a :class:`HandModel`
-    overriding ``config.mano_path``.  Raises ValueError on bad inputs.
+    Composes with JAX: callable eagerly or inside ``jax.jit`` / ``jax.vmap`` / ``jax.grad``
+    (the first call may be inside a trace; nothing traced is cached).  Static arguments
+    (``num_grasps``, ``num_keep``, ``config``, ``hand`` choice) select a compiled function;
+    array arguments (``params``, ``cloud``, ``mano``, ``key``, ``knobs``) may be tracers.
+
+    Args:
+      params: score-network parameters (a pytree of arrays) for ``config.model``.
+      cloud: (N, 3) object point cloud, metres, object frame; N >= 16, finite.
+      mano: the demonstrating hand in the object frame: :class:`ManoParams` or OakInk's
+        dict (pose (48,) axis-angle [rad], shape (10,), tsl (3,) [m]).
+      key: PRNG key (``jax.random.PRNGKey`` or ``jax.random.key``); None means the fixed
+        key ``jax.random.PRNGKey(DEFAULT_SEED)`` (DEFAULT_SEED = 0), so the three-argument
+        call ``sample(params, cloud, mano)`` is deterministic.  May be passed positionally.
+      num_grasps: number of Langevin chains (static).
+      num_keep: keep only the ``num_keep`` lowest-loss grasps (implies sorting; static).
+      config: :class:`SampleConfig` (static; default: paper schedule, guided, prior init,
+        default ModelConfig).
+      knobs: :class:`Knobs` (traced; default :func:`default_knobs`).
+      hand: a :class:`HandModel` overriding ``config.mano_path`` (default: the model of
+        :func:`resolve_hand`, built once, eagerly).
+
+    Returns:
+      :class:`SampleResult`: grasps (K, 4, 4) gripper -> object frame [m] with K =
+      num_keep or num_grasps, per-grasp region_distance [m], angle [rad], loss,
+      penetration [m], chain index, the target (P_region [m], D_direct), its source and
+      the number of contact points.
+
+    Differentiability (``jax.grad`` through ``sample``; the sampler is a deterministic
+    function of its inputs for a fixed key):
+      * w.r.t. ``cloud``, ``params`` and the continuous knobs (step_size, noise_scale,
+        guidance_scale, refine_guidance, beta, tau_region, tau_direct, gamma,
+        collision_margin, pad_weight): nonzero, finite gradients.
+      * w.r.t. the hand's global rotation ``mano.pose[:3]``: nonzero through D_direct
+        (``R_root @ HAND_TO_GRIPPER``), which steers the guided grasps and is returned.
+      * w.r.t. the hand's translation ``mano.trans``, finger pose ``mano.pose[3:]``,
+        shape ``mano.shape`` and the contact knobs (contact_dist, max_angle,
+        touch_dist): exactly 0, and that is the true derivative: these enter only through
+        the contact selection, a discrete mask of cloud points (P_region is the mean of
+        the selected cloud points, or the cloud point nearest the palm centre when none
+        is selected), so the target is piecewise constant in them -- it jumps when a
+        point enters or leaves the contact set and does not move in between.
+      * integer outputs (``index``, ``source``, ``num_contacts``) and the ``select``
+        order carry no gradient.
+
+    Raises:
+      ValueError on bad inputs (value checks are skipped for tracers; shape checks always run).
     """
     config = SampleConfig() if config is None else config
     if not isinstance(config, SampleConfig):
         raise ValueError(f"config must be a SampleConfig, got {type(config).__name__}")
     validation.check_cloud(cloud)
     mano = _as_mano(mano)
-    key = _check_key(key)
+    key = jax.random.PRNGKey(DEFAULT_SEED) if key is None else _check_key(key)
     _check_params(params, config.model)
     knobs = default_knobs() if knobs is None else _as_knobs(knobs)
     if hand is None:

@@ -26,6 +26,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hgd_jax import se3
 from hgd_jax.diffusion import score_matching as diffusion
@@ -53,12 +54,16 @@ class SamplerConfig:
         return self.num_levels * self.steps_per_level + self.refine_steps
 
 
-def level_times(cfg: SamplerConfig) -> jax.Array:
-    """Diffusion times of the levels, then t_min for the refinement steps: (num_levels + 1,)."""
-    return jnp.concatenate([jnp.linspace(cfg.t_max, cfg.t_min, cfg.num_levels), jnp.array([cfg.t_min])])
+def level_times(cfg: SamplerConfig) -> np.ndarray:
+    """Diffusion times of the levels, then t_min for the refinement steps: (num_levels + 1,) float32.
+
+    A NumPy constant (a function of the static config only), so factories can build it at
+    any time, inside a trace or not, and close over it without capturing a tracer."""
+    return np.concatenate([np.linspace(cfg.t_max, cfg.t_min, cfg.num_levels), [cfg.t_min]]).astype(np.float32)
 
 
 def small_sampler_config() -> SamplerConfig:
+    """A short schedule (20 levels x 2 steps + 10 refine steps = 50 steps) for CPU tests and smoke runs."""
     return SamplerConfig(num_levels=20, steps_per_level=2, refine_steps=10)
 
 
@@ -122,9 +127,12 @@ class LangevinState(NamedTuple):
 
 
 def make_langevin_sampler(cfg: SamplerConfig):
-    """Factory: returns ``run(score_fn, rot0, trans0, key, knobs) -> (rot, trans)``."""
-    times = level_times(cfg)  # (K + 1,)
-    sig_min = diffusion.sigma(cfg.t_min)
+    """Factory: returns ``run(score_fn, rot0, trans0, key, knobs) -> (rot, trans)``.
+
+    The factory does no array work (its constants are NumPy / Python floats), so it may be
+    called inside a trace and its result cached and reused by later traces."""
+    times = level_times(cfg)  # (K + 1,) NumPy
+    sig_min = diffusion.sigma_static(cfg.t_min)  # Python float
 
     def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs):
         def step(state: LangevinState, level: diffusion.NoiseLevel, noise):

@@ -35,6 +35,12 @@ def sigma(t: jax.Array) -> jax.Array:
     return jnp.sqrt((jnp.power(0.5, 2.0 * t) - 1.0) / (2.0 * math.log(0.5)))
 
 
+def sigma_static(t: float) -> float:
+    """:func:`sigma` of a static (Python) time as a Python float, for constants built
+    outside any trace."""
+    return math.sqrt((0.5 ** (2.0 * float(t)) - 1.0) / (2.0 * math.log(0.5)))
+
+
 class Normalized(NamedTuple):
     cloud: jax.Array  # (N, 3) network units, centred
     center: jax.Array  # (3,) metres, object frame

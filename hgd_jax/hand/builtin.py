@@ -31,6 +31,7 @@ from __future__ import annotations
 import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -238,6 +239,13 @@ def _buried(verts, part, segments, margin=0.9):
 
 @functools.lru_cache(maxsize=4)
 def _build(dtype_name: str) -> mano.HandModel:
+    # Eager even when first called inside a jit / vmap / grad trace: the cached model must
+    # hold concrete arrays, never tracers (and the NumPy steps below need concrete values).
+    with jax.ensure_compile_time_eval():
+        return _build_eager(dtype_name)
+
+
+def _build_eager(dtype_name: str) -> mano.HandModel:
     segments = _segments()
     v0, j0 = _vertices(np.zeros(mano.NUM_BETAS), segments)
     nv = len(v0)
@@ -281,5 +289,6 @@ def _build(dtype_name: str) -> mano.HandModel:
 
 
 def builtin_hand(dtype=jnp.float32) -> mano.HandModel:
-    """The built-in right hand as a :class:`~hgd_jax.hand.mano.HandModel` (cached)."""
+    """The built-in right hand as a :class:`~hgd_jax.hand.mano.HandModel` (cached per dtype;
+    concrete arrays, also when first called inside a trace)."""
     return _build(jnp.dtype(dtype).name)
