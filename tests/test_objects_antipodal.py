@@ -4,9 +4,9 @@ import pytest
 
 from hgd_jax import gripper
 from hgd_jax.objects import ObjectSDF, categories, make_object
-from hgd_jax.objects.antipodal import (GRIPPER_BOXES, default_config, grasp_poses, hand_contains,
-                                       sample_antipodal)
-from hgd_jax.objects.pointcloud import sample_surface
+from hgd_jax.objects.antipodal import (CLOUD_CONFIG, GRIPPER_BOXES, default_config, grasp_poses, hand_contains,
+                                       sample_antipodal, sample_antipodal_cloud)
+from hgd_jax.objects.pointcloud import random_camera, sample_partial, sample_surface
 
 FAST = default_config(batch=256, max_rounds=12)
 
@@ -81,3 +81,43 @@ def test_grasp_pose_construction_and_hand_boxes():
 def test_bad_request():
     with pytest.raises(ValueError):
         sample_antipodal(make_object("mug", 0), 0)
+    with pytest.raises(ValueError):
+        sample_antipodal_cloud(np.zeros((10, 3)), np.zeros((10, 3)), 0)
+
+
+@pytest.mark.parametrize("views", [1, 4])
+def test_cloud_candidates_pair_opposite_cloud_points(views):
+    obj = make_object("mug", 2_000_000)
+    vs = [sample_partial(obj, 512, camera=random_camera(np.random.default_rng([0, k])), seed=k) for k in range(views)]
+    pts = np.concatenate([v.points for v in vs]).astype(float)
+    nrm = np.concatenate([v.normals for v in vs]).astype(float)
+    cfg = CLOUD_CONFIG
+    g = sample_antipodal_cloud(pts, nrm, 100, seed=1)
+    if views == 1:  # one view sees a mug's outside only: few or no opposite pairs
+        assert len(g) < 100
+    else:
+        assert len(g) == 100
+    if len(g) == 0:
+        return
+    p, q = g.contacts[:, 0], g.contacts[:, 1]
+    # both contacts are cloud points, their normals the cloud's
+    for c, n in ((p, g.normals[:, 0]), (q, g.normals[:, 1])):
+        i = np.linalg.norm(pts[None] - c[:, None], axis=-1).argmin(1)
+        np.testing.assert_allclose(pts[i], c, atol=1e-12)
+        np.testing.assert_allclose(nrm[i], n, atol=1e-12)
+    w = np.linalg.norm(q - p, axis=-1)
+    np.testing.assert_allclose(w, g.widths, atol=1e-12)
+    n_p = g.normals[:, 0]
+    s = -np.einsum("ij,ij->i", q - p, n_p)  # q lies along the ray p - s n_p, within line_radius of it
+    assert np.all((s > cfg.min_width) & (s < cfg.max_width))
+    assert np.all(np.linalg.norm(q - p + s[:, None] * n_p, axis=-1) < cfg.line_radius)
+    assert np.all(-np.einsum("ij,ij->i", g.normals[:, 1], n_p) >= np.cos(cfg.cone_angle) - 1e-9)
+    R, t = g.poses[:, :3, :3], g.poses[:, :3, 3]
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", R[:, :, 0], (q - p) / w[:, None])), 1.0, atol=1e-9)
+    mid = t + (gripper.GRASP_CENTER[2] + g.depth)[:, None] * R[:, :, 2]
+    np.testing.assert_allclose(mid, (p + q) / 2, atol=1e-9)
+    assert np.all((g.depth >= cfg.depth_range[0]) & (g.depth <= cfg.depth_range[1]))
+    assert not hand_contains(g.poses, pts).any()  # the open hand holds no cloud point
+    assert np.all(g.parts == -1) and g.part_names == ()
+    np.testing.assert_array_equal(g.poses, sample_antipodal_cloud(pts, nrm, 100, seed=1).poses)
+    assert not np.array_equal(g.poses, sample_antipodal_cloud(pts, nrm, 100, seed=2).poses)

@@ -1,14 +1,22 @@
 """Antipodal grasp candidates for the Franka hand, sampled as ACRONYM did.
 
-A surface point p with outward normal n is picked uniformly on the exposed surface; a
-ray from p along -n finds where it leaves the object (q, normal n_q).  The pair is kept
-when the jaw width |q - p| fits the open hand and n_q lies within `cone_angle` of the
-closing axis (both contacts inside a friction-cone-like tolerance).  The gripper's
+A surface point p with outward normal n is picked uniformly on the surface; the ray from
+p along -n gives the opposite contact q (normal n_q).  The pair is kept when the jaw width
+|q - p| fits the open hand and n_q lies within `cone_angle` of the ray (both contacts
+inside a friction-cone-like tolerance).  Two sources give p and q:
+
+- an object (:func:`sample_antipodal`): p on its exposed surface, q where the ray leaves
+  the object (ray marching its signed distance);
+- a point cloud with normals (:func:`sample_antipodal_cloud`, e.g. a camera's view): p a
+  cloud point, q the first cloud point along the ray within `line_radius` of it.
+
+The gripper's
 closing axis x is q - p (randomly flipped: the hand is symmetric under a half turn
 about its approach axis), its approach axis z is a random direction perpendicular to
 x, and the contact midpoint sits at the grasp centre (0, 0, 0.1034) shifted by a random
-depth offset along z.  Candidates whose open hand would contain object surface points
-are dropped (an approximate pre-filter; the simulator has the final word).
+depth offset along z.  Candidates whose open hand would contain surface points (and, for
+an object, whose hand surface would lie inside it) are dropped (an approximate
+pre-filter; the simulator has the final word).
 
 Poses are (K, 4, 4) gripper-to-object transforms (object frame, metres).
 """
@@ -39,6 +47,8 @@ class AntipodalConfig:
       (`collision_points` of them, with `collision_margin` metres of slack) or whose
       hand surface points (5 mm grid) lie inside the object.
     batch: surface points tried per round; max_rounds bounds the work.
+    min_step: smallest ray-marching step (m), object source.
+    line_radius: largest distance (m) of the opposite contact from the ray, cloud source.
     """
 
     min_width: float = 0.002
@@ -51,6 +61,7 @@ class AntipodalConfig:
     batch: int = 2048
     max_rounds: int = 40
     min_step: float = 2e-4
+    line_radius: float = 0.004
 
 
 def default_config(**overrides) -> AntipodalConfig:
@@ -58,11 +69,19 @@ def default_config(**overrides) -> AntipodalConfig:
     return AntipodalConfig(**overrides)
 
 
+# Candidates from a partial cloud (the two-stage antipodal baseline): 3-80 mm jaw widths,
+# opposite normals within 20 deg, the contact midpoint 0-2 cm deeper than the grasp centre,
+# 4 rounds of 200 points; collisions against the whole cloud.
+CLOUD_CONFIG = AntipodalConfig(min_width=0.003, max_width=0.08, cone_angle=float(np.deg2rad(20.0)),
+                               depth_range=(0.0, 0.02), batch=200, max_rounds=4, line_radius=0.004)
+
+
 @dataclasses.dataclass(frozen=True)
 class GraspCandidates:
     """K candidates: poses (K, 4, 4) float64 gripper->object; contacts (K, 2, 3) [p, q] and
     normals (K, 2, 3) outward, object frame, metres; widths (K,) = |q - p|; depth (K,) offset
-    along approach; parts (K, 2) int32 indices into part_names of the two contacts."""
+    along approach; parts (K, 2) int32 indices into part_names of the two contacts (-1 and
+    no part names for a cloud without labels)."""
 
     poses: np.ndarray
     contacts: np.ndarray
@@ -130,6 +149,16 @@ def grasp_poses(p, q, angle, depth, flip) -> np.ndarray:
     poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = x, y, z
     poses[:, :3, 3] = 0.5 * (p + q) - (gripper.GRASP_CENTER[2] + depth)[:, None] * z
     return poses
+
+
+def _random_frames(p, q, rng: np.random.Generator, cfg: AntipodalConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (K, 4, 4) closing along q - p with a uniform angle about it, a uniform depth
+    in ``cfg.depth_range`` and a random half turn; -> (poses, depth (K,))."""
+    k = len(p)
+    angle = rng.uniform(0, 2 * np.pi, k)
+    depth = rng.uniform(*cfg.depth_range, k)
+    flip = rng.random(k) < 0.5
+    return grasp_poses(p, q, angle, depth, flip), depth
 
 
 def hand_contains(poses, points, margin: float = 0.0) -> np.ndarray:
@@ -212,12 +241,8 @@ def sample_antipodal(obj: CompoundObject, num_grasps: int = 2000, seed=0,
         if not ok.any():
             continue
         p, q, n, nq, idx = p[ok], q[ok], n[ok], nq[ok], idx[ok]
-        k = len(p)
-        angle = rng.uniform(0, 2 * np.pi, k)
-        depth = rng.uniform(*cfg.depth_range, k)
-        flip = rng.random(k) < 0.5
-        poses = grasp_poses(p, q, angle, depth, flip)
-        keep = np.ones(k, bool)
+        poses, depth = _random_frames(p, q, rng, cfg)
+        keep = np.ones(len(p), bool)
         if cfg.reject_collisions:
             keep = ~hand_contains(poses, coll_pts, cfg.collision_margin)
             if keep.any():
@@ -239,3 +264,58 @@ def sample_antipodal(obj: CompoundObject, num_grasps: int = 2000, seed=0,
     cat = {k: np.concatenate(v)[:num_grasps] for k, v in out.items()}
     return GraspCandidates(cat["poses"], cat["contacts"], cat["normals"], cat["widths"], cat["depth"],
                            cat["parts"].astype(np.int32), obj.parts)
+
+
+def cloud_exits(points, normals, p, n, cfg: AntipodalConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Opposite contacts in a cloud: for each p (M, 3) with outward normal n, the index (M,)
+    into `points` (N, 3) of the first point along the ray p - s n (``cfg.min_width`` < s <
+    ``cfg.max_width``) within ``cfg.line_radius`` of it whose normal lies within
+    ``cfg.cone_angle`` of -n, and whether one exists (M,) bool."""
+    rel = points[None] - p[:, None]  # (M, N, 3)
+    s = -np.einsum("mnc,mc->mn", rel, n)  # distance along the ray
+    perp = np.linalg.norm(rel + s[..., None] * n[:, None], axis=-1)  # distance from the ray
+    opp = -np.einsum("nc,mc->mn", normals, n) >= np.cos(cfg.cone_angle)
+    ok = (s > cfg.min_width) & (s < cfg.max_width) & (perp < cfg.line_radius) & opp
+    s = np.where(ok, s, np.inf)
+    j = s.argmin(1)
+    return j, np.isfinite(s[np.arange(len(p)), j])
+
+
+def sample_antipodal_cloud(points, normals, num_grasps: int = 100, seed=0,
+                           config: AntipodalConfig | None = None) -> GraspCandidates:
+    """Up to `num_grasps` antipodal candidates from a cloud with outward normals (N, 3) each,
+    object frame, metres (default settings :data:`CLOUD_CONFIG`); possibly none.  Each round
+    tries ``config.batch`` distinct cloud points; candidates whose open hand contains cloud
+    points (``collision_margin`` of slack) are dropped when ``reject_collisions``."""
+    cfg = CLOUD_CONFIG if config is None else config
+    if num_grasps < 1:
+        raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
+    rng = _as_rng(seed)
+    pts = np.asarray(points, float)
+    nrm = np.asarray(normals, float)
+    out = {k: [] for k in ("poses", "contacts", "normals", "widths", "depth")}
+    have = 0
+    for _ in range(cfg.max_rounds):
+        if have >= num_grasps:
+            break
+        i = rng.choice(len(pts), size=min(len(pts), cfg.batch), replace=False)
+        p, n = pts[i], nrm[i]
+        j, ok = cloud_exits(pts, nrm, p, n, cfg)
+        if not ok.any():
+            continue
+        p, n, j = p[ok], n[ok], j[ok]
+        q = pts[j]
+        poses, depth = _random_frames(p, q, rng, cfg)
+        keep = ~hand_contains(poses, pts, cfg.collision_margin) if cfg.reject_collisions else np.ones(len(p), bool)
+        out["poses"].append(poses[keep])
+        out["contacts"].append(np.stack([p[keep], q[keep]], 1))
+        out["normals"].append(np.stack([n[keep], nrm[j[keep]]], 1))
+        out["widths"].append(np.linalg.norm(q[keep] - p[keep], axis=-1))
+        out["depth"].append(depth[keep])
+        have += int(keep.sum())
+    if have == 0:
+        return GraspCandidates(np.zeros((0, 4, 4)), np.zeros((0, 2, 3)), np.zeros((0, 2, 3)), np.zeros(0),
+                               np.zeros(0), np.zeros((0, 2), np.int32), ())
+    cat = {k: np.concatenate(v)[:num_grasps] for k, v in out.items()}
+    return GraspCandidates(cat["poses"], cat["contacts"], cat["normals"], cat["widths"], cat["depth"],
+                           np.full((len(cat["poses"]), 2), -1, np.int32), ())

@@ -1,35 +1,19 @@
-"""Demo objects and a simple antipodal-ish grasp sampler for benchmarks and agreement runs.
+"""Demo objects and perturbed antipodal test grasps for benchmarks and agreement runs.
 
-Not a grasp planner: candidates are spread on purpose over success, slip, no-contact
+Not a grasp planner: the grasps are spread on purpose over success, slip, no-contact
 and collision outcomes so that MJX-vs-MuJoCo agreement is tested on all of them.
 """
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from hgd_jax import gripper
+from hgd_jax import gripper, se3
+from hgd_jax.objects.antipodal import default_config as antipodal_config
+from hgd_jax.objects.antipodal import sample_antipodal
 from hgd_jax.shapes import CompoundObject, Primitive
 from hgd_jax.sim.objects import from_trimesh
-
-
-def compound_to_trimesh(obj: CompoundObject) -> trimesh.Trimesh:
-    """Surface mesh of a CompoundObject (object frame, metres); parts simply concatenated."""
-    meshes = []
-    for p in obj.primitives:
-        if p.kind == "box":
-            m = trimesh.creation.box(2 * np.asarray(p.size))
-        elif p.kind == "sphere":
-            m = trimesh.creation.icosphere(2, radius=p.size[0])
-        elif p.kind == "capsule":
-            m = trimesh.creation.capsule(height=2 * p.size[1], radius=p.size[0], count=[8, 8])
-        else:
-            m = trimesh.convex.convex_hull(p.vertices)
-        t = trimesh.transformations.quaternion_matrix(p.quat)
-        t[:3, 3] = p.pos
-        m.apply_transform(t)
-        meshes.append(m)
-    return trimesh.util.concatenate(meshes)
 
 
 def demo_objects(n: int = 6, seed: int = 0, kind: str = "mixed") -> list[CompoundObject]:
@@ -64,24 +48,26 @@ def demo_objects(n: int = 6, seed: int = 0, kind: str = "mixed") -> list[Compoun
     return out
 
 
-def sample_grasps(obj: CompoundObject, n: int, seed: int = 0, noise: float = 0.3) -> np.ndarray:
-    """(n, 4, 4) grasp poses near ``obj``: closing axis near a surface normal (``noise`` rad),
-    grasp centre 0.5-3.5 cm inside the surface along it, approach roughly towards the centroid."""
+_SPREAD_CONFIG = antipodal_config(cone_angle=float(np.deg2rad(60.0)), reject_collisions=False, max_rounds=8)
+
+
+def spread_grasps(obj: CompoundObject, n: int, seed: int = 0, noise: float = 0.3, shift: float = 0.015) -> np.ndarray:
+    """(n, 4, 4) test grasps on ``obj`` (gripper -> object, metres) spread over the check's
+    outcomes: antipodal candidates (:func:`hgd_jax.objects.antipodal.sample_antipodal` with
+    a 60 deg cone, so that tapered objects have some; collisions kept) each turned about its grasp centre by a random rotation vector of
+    per-axis standard deviation ``noise / sqrt(3)`` rad and moved by a random offset of
+    per-axis standard deviation ``shift / sqrt(3)`` m.  Candidates repeat (with other
+    perturbations) when the object has fewer than ``n``."""
     rng = np.random.default_rng(seed)
-    mesh = compound_to_trimesh(obj)
-    pts, fid = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(1 << 31)))
-    nrm = mesh.face_normals[fid]
-    x = -nrm + noise * rng.normal(size=(n, 3)) / np.sqrt(3)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    centre = pts + x * rng.uniform(0.005, 0.035, size=(n, 1))
-    # approach from outside: roughly towards the centroid, perpendicular to x
-    a = (mesh.centroid - centre) + 0.03 * rng.normal(size=(n, 3))
-    a = np.where(np.linalg.norm(a, axis=1, keepdims=True) < 1e-6, rng.normal(size=(n, 3)), a)
-    z = a - np.sum(a * x, 1, keepdims=True) * x
-    z /= np.linalg.norm(z, axis=1, keepdims=True)
-    y = np.cross(z, x)
-    rot = np.stack([x, y, z], -1)
-    poses = np.tile(np.eye(4), (n, 1, 1))
+    base = sample_antipodal(obj, n, seed=rng, config=_SPREAD_CONFIG).poses
+    if len(base) == 0:
+        raise ValueError(f"{obj.name}: no antipodal candidate to perturb")
+    base = base[rng.permutation(np.arange(n) % len(base))]
+    turn = np.asarray(se3.so3_exp(jnp.asarray(noise / np.sqrt(3) * rng.normal(size=(n, 3)))), np.float64)
+    move = shift / np.sqrt(3) * rng.normal(size=(n, 3))
+    rot = turn @ base[:, :3, :3]
+    centre = base[:, :3, 3] + np.einsum("nij,j->ni", base[:, :3, :3], gripper.GRASP_CENTER) + move
+    poses = base.copy()
     poses[:, :3, :3] = rot
     poses[:, :3, 3] = centre - np.einsum("nij,j->ni", rot, gripper.GRASP_CENTER)
     return poses
