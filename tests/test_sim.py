@@ -1,5 +1,4 @@
 """Tests of the MJX grasp-success check (CPU, small batches; one compile per checker)."""
-import types
 import chex
 import numpy as np
 import pytest
@@ -87,7 +86,7 @@ def test_prescreen_gives_the_same_results(checker, result):
 def test_collisions_skip_the_protocol(checker, monkeypatch):
     calls = []
     run = checker._fn
-    monkeypatch.setattr(checker, "_fn", lambda *a: calls.append(len(a[1])) or run(*a))
+    monkeypatch.setattr(checker, "_fn", lambda *a: calls.append(len(a[0])) or run(*a))
     coll = np.repeat(POSES[2:3], 3, 0)  # palm through the box, three times
     r = checker.check(np.zeros(3, int), coll)
     assert calls == [] and list(r.outcome) == [sim.COLLISION] * 3
@@ -261,12 +260,12 @@ def test_checkers_of_one_layout_share_one_compiled_function():
 def test_chunks_pad_only_the_remainder(n, chunk, lengths):
     seen = []
 
-    def fn(model, i, x):
+    def fn(i, x):
         seen.append(len(i))
         return {"i": i, "x": 2 * x}
 
     i, x = np.arange(n), np.linspace(0.0, 1.0, n)
-    out = sim.GraspChecker._run(types.SimpleNamespace(model=None), fn, (i, x), chunk)
+    out = protocol.run_chunks(fn, (i, x), chunk)
     assert seen == lengths
     np.testing.assert_array_equal(out["i"], i)
     np.testing.assert_allclose(out["x"], 2 * x, rtol=1e-6)

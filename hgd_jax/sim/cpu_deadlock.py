@@ -9,12 +9,12 @@ pieces have no thread to run on: every XLA thread sleeps and the computation nev
 A 2-core machine has a 2-thread pool.  Native stacks of the hang and a standalone
 reproducer (``python -m benchmarks.lapack_deadlock``): ``docs/sim.md``, Known limitations.
 ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` does not prevent it (tried: it hung later).
-jaxlib 0.11.2 runs the reproducer's batch of 1024 on two pinned cores (session 14, on the GPU
-machine's CPU), hence :data:`FIXED_IN`; earlier 0.11 releases were not tried.
+jaxlib 0.11.2 runs the reproducer's batch of 1024 on two pinned cores (on the GPU machine's
+CPU), hence :data:`FIXED_IN`; earlier 0.11 releases were not tried.
 
-MJX chunks of ``CPU_SAFE_CHUNK`` grasps have never hung on a 2-core CPU (sessions 9-13); 256
-hung on the 32-object test split's union layout four times out of four, and on the throughput
-benchmark's random boxes.  The command lines
+MJX chunks of ``CPU_SAFE_CHUNK`` grasps have never hung on a 2-core CPU under jaxlib 0.10.2;
+256 hung on the 32-object test split's union layout four times out of four, and on the
+throughput benchmark's random boxes.  The command lines
 that run MJX checks default to ``CPU_SAFE_CHUNK`` there (:func:`with_safe_chunk`);
 :class:`hgd_jax.sim.GraspChecker` warns when asked for longer chunks.
 """

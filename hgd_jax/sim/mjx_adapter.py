@@ -60,8 +60,14 @@ import numpy as np
 _OPTIONAL_BACKEND_LINE = re.compile(r"Failed to import (warp|mujoco_warp): No module named 'warp'")
 
 
+def without_optional_backend_lines(text: str) -> str:
+    """``text`` less the lines that are exactly MJX's missing-Warp messages (:data:`_OPTIONAL_BACKEND_LINE`)."""
+    return "".join(ln for ln in text.splitlines(keepends=True)
+                   if not _OPTIONAL_BACKEND_LINE.fullmatch(ln.rstrip("\r\n")))
+
+
 def _import_mjx():
-    """``mujoco.mjx`` imported with MJX's missing-Warp messages (:data:`_OPTIONAL_BACKEND_LINE`) dropped."""
+    """``mujoco.mjx``, imported with MJX's missing-Warp messages dropped from its stdout."""
     if "mujoco.mjx" in sys.modules:
         return sys.modules["mujoco.mjx"]
     buf = io.StringIO()
@@ -69,10 +75,9 @@ def _import_mjx():
         with contextlib.redirect_stdout(buf):
             import mujoco.mjx as module
     finally:
-        kept = [ln for ln in buf.getvalue().splitlines(keepends=True)
-                if not _OPTIONAL_BACKEND_LINE.fullmatch(ln.rstrip("\r\n"))]
+        kept = without_optional_backend_lines(buf.getvalue())
         if kept:
-            sys.stdout.write("".join(kept))
+            sys.stdout.write(kept)
     return module
 
 

@@ -1,0 +1,101 @@
+"""The pure MJX check (hgd_jax.sim.make_check_fn) inside other JAX code: jit(vmap(...)) over objects
+x grasps gives GraspChecker.check's results, and the object index may be a traced value."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hgd_jax import sim
+from hgd_jax.shapes import CompoundObject, Primitive
+
+BOX = CompoundObject("box", "box", (Primitive("box", (0.02, 0.02, 0.04)),))  # 4 x 4 x 8 cm, 150 kg/m^3
+BAR = CompoundObject("bar", "bar", (Primitive("box", (0.15, 0.02, 0.02)),), density=2000.0)  # 30 cm, ~1 kg
+TOP_DOWN_X = np.diag([1.0, -1.0, -1.0])  # approach -z (from above), close along object x
+TOP_DOWN_Y = np.stack([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]], 1)  # approach -z, close along object y
+SIDE = np.stack([[0, 1, 0], [0, 0, 1], [1, 0, 0.0]], 1)  # approach +x, close along y
+
+
+def grasp(rot, centre):
+    """Pose whose grasp centre (0, 0, 0.1034 in the gripper frame) lies at `centre` (object frame)."""
+    h = np.eye(4)
+    h[:3, :3] = rot
+    h[:3, 3] = np.asarray(centre, float) - rot @ np.array([0, 0, 0.1034])
+    return h
+
+
+# the same 8 grasps on each object: successes, misses, collisions and slips between them
+POSES8 = np.stack([grasp(TOP_DOWN_X, [0, 0, 0]), grasp(TOP_DOWN_X, [0, 0.10, 0]), grasp(TOP_DOWN_X, [0, 0, -0.044]),
+                   grasp(TOP_DOWN_Y, [0, 0, 0]), grasp(TOP_DOWN_Y, [0.148, 0, 0]), grasp(SIDE, [0, 0, 0.01]),
+                   grasp(TOP_DOWN_X @ np.diag([-1.0, -1.0, 1.0]), [0, 0, 0]), grasp(TOP_DOWN_Y, [0.10, 0, 0])])
+POSES = np.stack([POSES8, POSES8])  # (2 objects, 8 grasps, 4, 4)
+IDX = np.repeat(np.arange(2)[:, None], 8, 1)  # (2, 8): row i on object i
+
+
+@pytest.fixture(scope="module")
+def checker():
+    return sim.make_checker([BOX, BAR], sim.default_config(chunk_size=8))
+
+
+@pytest.fixture(scope="module")
+def host(checker):
+    r = checker.check(IDX.ravel(), POSES.reshape(-1, 4, 4))
+    return jax.tree_util.tree_map(lambda x: x.reshape(2, 8), r)
+
+
+@pytest.fixture(scope="module")
+def composed(checker):
+    """One jitted function over (objects, grasps): the whole result and each row's success rate."""
+    check = checker.check_fn
+
+    def run(idx, poses):
+        r = jax.vmap(check)(idx, poses)
+        return r, jnp.mean(r.outcome == sim.SUCCESS, axis=1)
+
+    return jax.jit(run)
+
+
+def test_jit_vmap_equals_the_host_checker(composed, host):
+    r, rate = composed(jnp.asarray(IDX), jnp.asarray(POSES, jnp.float32))
+    assert isinstance(r, sim.GraspResult) and r.outcome.shape == (2, 8) and r.outcome.dtype == jnp.int32
+    np.testing.assert_array_equal(np.asarray(r.outcome), host.outcome)
+    for name in sim.GraspResult._fields[1:]:
+        # the host packs the non-colliding grasps into its own chunks, so float32 roundoff differs;
+        # contact dynamics amplify it in slipping grasps (mm, mrad), not in held ones
+        tol = dict(rtol=1e-2, atol=1e-3) if name.endswith("shaking") else dict(rtol=0, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(getattr(r, name)), getattr(host, name), err_msg=name, **tol)
+    np.testing.assert_allclose(np.asarray(rate), np.mean(host.outcome == sim.SUCCESS, axis=1))
+    # the grasps test something: several outcomes, and the two objects differ on some grasps
+    assert len(set(host.outcome.ravel().tolist())) >= 3
+    assert np.any(host.outcome[0] != host.outcome[1])
+
+
+def test_traced_object_index(composed, host):
+    # the same compiled function with the objects swapped: the rows swap, no new compilation
+    composed(jnp.asarray(IDX), jnp.asarray(POSES, jnp.float32))
+    n = composed._cache_size()
+    r, rate = composed(jnp.asarray(IDX[::-1]), jnp.asarray(POSES, jnp.float32))
+    assert composed._cache_size() == n
+    np.testing.assert_array_equal(np.asarray(r.outcome), host.outcome[::-1])
+    np.testing.assert_allclose(np.asarray(r.penetration), host.penetration[::-1], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(rate), np.mean(host.outcome == sim.SUCCESS, axis=1)[::-1])
+
+
+def test_checker_fn_is_the_pure_fn(checker):
+    assert checker.check_fn.n_objects == 2 and checker.check_fn.config == checker.config
+    assert sim.make_check_fn([BOX], sim.default_config(chunk_size=8)).n_objects == 1
+
+
+def test_bad_input_raises_at_trace_time(checker):
+    check = checker.check_fn
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4, 4\)"):
+        check(jnp.zeros(8, jnp.int32), jnp.zeros((8, 3, 4)))
+    with pytest.raises(ValueError, match="integer"):
+        check(jnp.zeros(8), jnp.zeros((8, 4, 4)))
+    with pytest.raises(ValueError, match="broadcast"):
+        check(jnp.zeros(3, jnp.int32), jnp.zeros((8, 4, 4)))
+    with pytest.raises(ValueError, match="at least one object"):
+        sim.make_check_fn([])
+    with pytest.raises(ValueError, match="CompoundObject"):
+        sim.make_check_fn([np.zeros(3)])
+    with pytest.raises(ValueError, match="SimConfig"):
+        sim.make_check_fn([BOX], {"chunk_size": 8})
