@@ -19,24 +19,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import cli
 from hgd_jax import api, metrics, viz
-from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.demos import generate_demo, task_part
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.objects import make_object
 from hgd_jax.objects.pointcloud import sample_surface
-from experiments.benchmark_tog import load_model
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--params", default=None, help="checkpoint (.npz); default load_pretrained / untrained")
+    cli.add_params_arguments(ap, "checkpoint (.npz); default load_pretrained / untrained")
     ap.add_argument("--category", default="knife")
     ap.add_argument("--task", default="use", choices=("use", "hold", "liftup", "handover"))
     ap.add_argument("--object-seed", type=int, default=2_000_000, help="test-split instance seed")
     ap.add_argument("--num-grasps", type=int, default=8)
-    ap.add_argument("--sampler", choices=("paper", "small"), default="small")
+    cli.add_sampler_argument(ap, "small", choices=("paper", "small"))
     ap.add_argument("--sim", choices=("auto", "mjx", "reference"), default="auto",
                     help="auto: MJX on a GPU, plain MuJoCo on a CPU (MJX compiles slowly there)")
     ap.add_argument("--seed", type=int, default=0)
@@ -46,7 +45,7 @@ def main(argv=None) -> dict:
     t_all = time.perf_counter()
     if a.sim == "auto":
         a.sim = "reference" if jax.default_backend() == "cpu" else "mjx"
-    params, cfg, src = load_model(a.params, "dit", small=False, seed=a.seed)
+    params, cfg, src = cli.load_model(a.params, "dit", small=False, seed=a.seed)
     obj = make_object(a.category, a.object_seed)
     tp = task_part(a.category, a.task)
     hand = builtin_hand()
@@ -56,8 +55,7 @@ def main(argv=None) -> dict:
     print(f"demonstration: penetration {demo.penetration * 1000:.1f} mm, {demo.num_contacts} contacts, "
           f"P_region on {tp.part}: {demo.region_on_part} ({time.perf_counter() - t0:.1f} s)")
     cloud = sample_surface(obj, 1024, seed=a.seed).points
-    sc = api.SampleConfig(model=cfg, sampler=sampler_lib.SamplerConfig() if a.sampler == "paper"
-                          else sampler_lib.small_sampler_config(), select="best")
+    sc = api.SampleConfig(model=cfg, sampler=cli.sampler_config(a.sampler), select="best")
     mano = mano_lib.ManoParams(*(jnp.asarray(x) for x in demo.params))
     key = jax.random.PRNGKey(a.seed)
     k1, k2 = jax.random.split(key)
@@ -77,7 +75,7 @@ def main(argv=None) -> dict:
     t_sim = time.perf_counter() - t0
     comp = metrics.task_compliance(obj, grasps, tp.part, np.asarray(res.target.rot))
     ok = metrics.task_success(np.asarray(out) == sim_lib.SUCCESS, comp.compliant)
-    print(f" #  loss   dist[cm] angle[deg]  sim          pads(part)        approach  task-success")
+    print(" #  loss   dist[cm] angle[deg]  sim          pads(part)        approach  task-success")
     for i in range(len(grasps)):
         pads = "/".join("-" if p < 0 else obj.parts[p] for p in comp.pad_parts[i])
         print(f"{i:2d} {float(res.loss[i]):6.3f} {100 * float(res.region_distance[i]):7.2f} "

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import cli
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax.train import checkpoint
 from hgd_jax.diffusion import guidance
@@ -33,15 +34,14 @@ from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
 from hgd_jax.sim import cpu_deadlock
-from hgd_jax.sim.config import add_sim_set_argument
 
 PAPER = {"dit": 80.65, "mlp": 71.35}
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--params", default=None, help="DiT parameter file (default: the shipped checkpoint)")
-    p.add_argument("--params-mlp", default=None, help="MLP parameter file (default: the shipped one, if any)")
+    cli.add_params_arguments(p, "DiT parameter file (default: the shipped checkpoint)",
+                             mlp_help="MLP parameter file (default: the shipped one, if any)")
     p.add_argument("--objects-per-category", type=int, default=4)
     p.add_argument("--categories", default="all")
     p.add_argument("--grasps", type=int, default=32, help="grasps sampled per object")
@@ -51,7 +51,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--labeller", choices=["auto", "mjx", "mujoco"], default="auto",
                    help="auto: MJX on a GPU, plain MuJoCo on the CPU (same protocol)")
-    add_sim_set_argument(p)
+    cli.add_sim_set_argument(p)
     p.add_argument("--out", default="experiments/results/eval_sampler.json")
     p.add_argument("--report", default=None, help="markdown table path (default: next to --out)")
     p.add_argument("--plot", default=None, help="bar plot PNG (default: next to --out)")

@@ -29,12 +29,12 @@ import sys
 
 from tqdm import tqdm
 
+from experiments import cli
 from hgd_jax.data.dataset import DatasetWriter
 from hgd_jax.data.generate import (GeometricLabeller, MujocoLabeller, SimLabeller, label_procedural,
                                    prepare_procedural)
 from hgd_jax.objects.antipodal import default_config as antipodal_config
 from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_name, object_split
-from hgd_jax.sim.config import add_sim_set_argument
 
 
 def parse_args(argv=None):
@@ -52,7 +52,7 @@ def parse_args(argv=None):
                         "heuristic for smoke tests")
     p.add_argument("--objects-per-chunk", type=int, default=4, help="objects labelled by one compiled checker")
     p.add_argument("--sim-chunk-size", type=int, default=None, help="grasps per vmapped simulator call")
-    add_sim_set_argument(p, "the manifest")
+    cli.add_sim_set_argument(p, "the manifest")
     p.add_argument("--workers", type=int, default=1,
                    help="processes preparing candidates and clouds (ahead of the simulator); 1 = in-process")
     p.add_argument("--overwrite", action="store_true", help="discard an existing manifest with other settings")

@@ -27,8 +27,9 @@ import time
 
 import numpy as np
 
-from experiments import benchmark_tog as bt
+from experiments import cli
 from hgd_jax.atomic import atomic_write_text
+from hgd_jax.demos import cases as cases_lib
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.metrics import task_compliance
 from hgd_jax.objects.antipodal import sample_antipodal
@@ -103,19 +104,13 @@ def report_markdown(res: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description="Upper bound on task-oriented success: feasible demonstrations.")
-    ap.add_argument("--demos", default="data_cache/demos_val_1", help="demo-set dir (written if missing)")
+    cli.add_demo_set_arguments(ap, "data_cache/demos_val_1")
     ap.add_argument("--split", choices=("train", "val", "test"), default="val")
-    ap.add_argument("--objects-per-category", type=int, default=1)
-    ap.add_argument("--demo-seed", type=int, default=0)
-    ap.add_argument("--max-demos", type=int, default=None)
     ap.add_argument("--num-candidates", type=int, default=2000, help="antipodal candidates per object")
     ap.add_argument("--sim-per-demo", type=int, default=16, help="compliant candidates simulated per demonstration")
-    ap.add_argument("--sim", choices=("mjx", "reference"), default="reference")
-    ap.add_argument("--num-points", type=int, default=1024)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="experiments/results/oracle_tog_val_cpu.json")
-    ap.add_argument("--report", default=None)
-    ap.add_argument("--quiet", action="store_true")
+    cli.add_sim_argument(ap, "reference")
+    cli.add_cloud_and_seed_arguments(ap)
+    cli.add_output_arguments(ap, "experiments/results/oracle_tog_val_cpu.json")
     return ap
 
 
@@ -123,14 +118,15 @@ def main(argv=None) -> dict:
     import jax
     args = parser().parse_args(argv)
     report = args.report or os.path.splitext(args.out)[0] + ".md"
-    cases, _ = bt.load_cases(args.demos, args.split, args.objects_per_category, args.demo_seed, None, None,
-                             builtin_hand(), args.num_points, args.seed, args.max_demos, progress=not args.quiet)
+    cases, _ = cases_lib.load_cases(args.demos, args.split, args.objects_per_category, args.demo_seed, None, None,
+                                    builtin_hand(), args.num_points, args.seed, args.max_demos,
+                                    progress=not args.quiet)
     t0 = time.perf_counter()
     rows = oracle(cases, args.num_candidates, args.sim_per_demo, args.sim, args.seed, progress=not args.quiet)
     meta = {"split": args.split, "sim": args.sim, "num_candidates": args.num_candidates,
             "sim_per_demo": args.sim_per_demo, "seed": args.seed, "backend": jax.default_backend(),
             "seconds": time.perf_counter() - t0, "argv": sys.argv[1:] if argv is None else list(argv),
-            "demo_set": bt.demo_set_meta(args.demos)}
+            "demo_set": cases_lib.demo_set_meta(args.demos)}
     res = {"meta": meta, "summary": summarize(rows), "rows": rows}
     atomic_write_text(args.out, json.dumps(res, indent=1))
     atomic_write_text(report, report_markdown(res))

@@ -22,8 +22,13 @@ import time
 
 import numpy as np
 
-from experiments import benchmark_tog as bt
+from experiments import cli
+from experiments.tog_methods import label
+from experiments.tog_report import report_markdown
 from hgd_jax.atomic import atomic_write_text
+from hgd_jax.demos import cases as cases_lib
+from hgd_jax.demos import scoring
+from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand.builtin import builtin_hand
 
 # per-case keys that summarize_method writes itself; the rest are the method's extras
@@ -33,7 +38,7 @@ _OWN_KEYS = {"object", "task", "part", "outcome", "compliant", "time", "demo_reg
 
 def pose_from_rows(rows) -> np.ndarray:
     """(4, 4) pose from the 12 stored numbers (rows 0-2), the rotation re-orthonormalised:
-    the JSON rounds (to 1e-9; files before session 9 to 1e-6), which a strict rigidity check
+    the JSON rounds (to 1e-9, or to 1e-6 in older files), which a strict rigidity check
     would otherwise reject."""
     top = np.asarray(rows, np.float64).reshape(3, 4)
     u, _, vt = np.linalg.svd(top[:, :3])
@@ -65,18 +70,18 @@ def cases_of(res: dict, demo_dir: str | None = None, mano: str | None = None):
     meta = res["meta"]
     ds = meta["demo_set"]
     demo_dir = demo_dir or ds["dir"]
-    have = bt.demo_set_meta(demo_dir)
+    have = cases_lib.demo_set_meta(demo_dir)
     if have.get("digest") != ds.get("digest"):
         raise SystemExit(f"demo set at {demo_dir} has digest {have.get('digest')!r}, the result was made on "
                          f"{ds.get('digest')!r}")
     if mano is None and meta.get("mano"):
         raise SystemExit("the result used a MANO model: pass --mano")
-    hand = builtin_hand() if mano is None else bt.hand_loader.hand_model(mano)
+    hand = builtin_hand() if mano is None else hand_loader.hand_model(mano)
     cats = meta["categories"] if meta.get("small") else None
     tasks = meta["tasks"] if meta.get("small") else None
     per_cat = -(-meta["num_cases"] // (len(meta["categories"]) * len(meta["tasks"])))  # objects per category
-    cases, _ = bt.load_cases(demo_dir, ds.get("split", "test"), per_cat, ds.get("seed", 0), cats, tasks, hand,
-                             meta["num_points"], meta["seed"], meta["num_cases"], progress=False)
+    cases, _ = cases_lib.load_cases(demo_dir, ds.get("split", "test"), per_cat, ds.get("seed", 0), cats, tasks, hand,
+                                    meta["num_points"], meta["seed"], meta["num_cases"], progress=False)
     first = next(iter(res["methods"].values()))["cases"]
     got = [(c.record.spec.object_name, c.record.spec.task) for c in cases]
     want = [(c["object"], c["task"]) for c in first]
@@ -96,9 +101,10 @@ def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = N
     if unknown:
         raise SystemExit(f"not in the result: {', '.join(unknown)}")
     poses = np.stack([[pose_from_rows(c["pose"]) for c in res["methods"][m]["cases"]] for m in methods])
-    sim_cfg = bt.check_config({**dict(overrides or {}), **({"chunk_size": int(chunk_size)} if chunk_size else {})}, sim)
-    checker = bt.case_checker(cases, sim_cfg) if sim == "mjx" else None
-    outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = bt.evaluate(cases, poses, sim, checker, sim_cfg)
+    sim_cfg = scoring.check_config({**dict(overrides or {}), **({"chunk_size": int(chunk_size)} if chunk_size else {})},
+                                   sim)
+    checker = scoring.case_checker(cases, sim_cfg) if sim == "mjx" else None
+    outcome, comp, pads_ok, appr_ok, region_ok, pad_parts, t_sim = scoring.evaluate(cases, poses, sim, checker, sim_cfg)
     out = copy.deepcopy(res)
     out["meta"]["sim"] = sim
     out["meta"]["rechecked_from"] = {"sim": res["meta"]["sim"], "seconds_sim": t_sim}
@@ -108,8 +114,8 @@ def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = N
         old = res["methods"][m]
         times = np.array([c["time"] for c in old["cases"]])
         extras = [{k: v for k, v in c.items() if k not in _OWN_KEYS} for c in old["cases"]]
-        new = bt.summarize_method(m, cases, outcome[mi], comp[mi], pads_ok[mi], appr_ok[mi], times, extras,
-                                  region_ok[mi], pad_parts[mi], poses[mi])
+        new = scoring.summarize_method(label(m), cases, outcome[mi], comp[mi], pads_ok[mi], appr_ok[mi], times, extras,
+                                       region_ok[mi], pad_parts[mi], poses[mi])
         was = np.array([c["outcome"] for c in old["cases"]])
         new["seconds"] = old.get("seconds")
         new["agreement"] = float((was == outcome[mi]).mean())
@@ -138,19 +144,17 @@ def agreement_markdown(out: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    from hgd_jax import sim as sim_lib
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("result", help="a benchmark_tog JSON")
-    ap.add_argument("--sim", choices=("mjx", "reference"), default="mjx")
+    cli.add_sim_argument(ap, "mjx")
     ap.add_argument("--methods", default=None, help="comma-separated (default: all in the result)")
     ap.add_argument("--demos", default=None, help="the demo set (default: the result's meta.demo_set.dir)")
     ap.add_argument("--mano", default=None)
     ap.add_argument("--chunk", type=int, default=None,
                     help="MJX grasps per compiled call (default: SimConfig's; 128 on a CPU backend whose "
                          "jaxlib can deadlock, hgd_jax.sim.cpu_deadlock)")
-    sim_lib.add_sim_set_argument(ap)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--report", default=None)
+    cli.add_sim_set_argument(ap)
+    cli.add_output_arguments(ap, None, quiet=False)
     args = ap.parse_args(argv)
     res = load_result(args.result)
     t0 = time.perf_counter()
@@ -161,7 +165,7 @@ def main(argv=None) -> dict:
     atomic_write_text(args.out, json.dumps(out, indent=1))
     md = agreement_markdown(out)
     if args.report:
-        atomic_write_text(args.report, md + "\n" + bt.report_markdown(out))
+        atomic_write_text(args.report, md + "\n" + report_markdown(out))
     print(md)
     return out
 

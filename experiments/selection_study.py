@@ -5,7 +5,7 @@
 
 For every validation demonstration, HGDiffuser draws N guided chains (one sampler call, the
 same guidance as ``hgd_N``); *every* chain's grasp is checked in simulation and for task
-compliance with :mod:`experiments.benchmark_tog`'s own functions.  Then selection rules are
+compliance as the benchmark scores them (:mod:`hgd_jax.demos.scoring`).  Then selection rules are
 scored on the same grasps:
 
 - ``first``: chain 0, what HGDiffuser-1 returns (same distribution, not the same key);
@@ -21,6 +21,7 @@ Writes JSON (``--out``) and a markdown table (``--report``, default: --out with 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -30,9 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import benchmark_tog as bt
+from experiments import cli
 from hgd_jax import api
 from hgd_jax.atomic import atomic_write_text
+from hgd_jax.demos import cases as cases_lib
+from hgd_jax.demos import scoring
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
 
@@ -80,20 +83,14 @@ def report_markdown(res: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description="Selection rules among N guided samples (validation split).")
-    ap.add_argument("--demos", default="data_cache/demos_val_1", help="validation demo-set dir (written if missing)")
-    ap.add_argument("--objects-per-category", type=int, default=1)
-    ap.add_argument("--demo-seed", type=int, default=0)
-    ap.add_argument("--max-demos", type=int, default=None)
-    ap.add_argument("--params", default=None, help="DiT checkpoint (default: the shipped one)")
-    ap.add_argument("--sampler", choices=("paper", "small", "tiny"), default="paper")
+    cli.add_demo_set_arguments(ap, "data_cache/demos_val_1", "validation demo-set dir (written if missing)")
+    cli.add_params_arguments(ap, "DiT checkpoint (default: the shipped one)")
+    cli.add_sampler_argument(ap, "paper")
     ap.add_argument("--num-grasps", type=int, default=16)
     ap.add_argument("--clear-mm", type=float, default=1.0, help="penetration [mm] that still counts as clear")
-    ap.add_argument("--sim", choices=("mjx", "reference"), default="reference")
-    ap.add_argument("--num-points", type=int, default=1024)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="experiments/results/selection_study_cpu.json")
-    ap.add_argument("--report", default=None)
-    ap.add_argument("--quiet", action="store_true")
+    cli.add_sim_argument(ap, "reference")
+    cli.add_cloud_and_seed_arguments(ap)
+    cli.add_output_arguments(ap, "experiments/results/selection_study_cpu.json")
     return ap
 
 
@@ -102,10 +99,10 @@ def main(argv=None) -> dict:
     if args.num_grasps < 1 or not args.clear_mm >= 0:
         raise SystemExit("--num-grasps must be >= 1 and --clear-mm >= 0")
     hand_model = builtin_hand()
-    cases, _ = bt.load_cases(args.demos, SPLIT, args.objects_per_category, args.demo_seed, None, None, hand_model,
-                             args.num_points, args.seed, args.max_demos, progress=not args.quiet)
-    params, cfg, src = bt.load_model(args.params, "dit", False, args.seed)
-    sampler_cfg = bt.sampler_config(args.sampler)
+    cases, _ = cases_lib.load_cases(args.demos, SPLIT, args.objects_per_category, args.demo_seed, None, None,
+                                    hand_model, args.num_points, args.seed, args.max_demos, progress=not args.quiet)
+    params, cfg, src = cli.load_model(args.params, "dit", False, args.seed)
+    sampler_cfg = cli.sampler_config(args.sampler)
     knobs = api.default_knobs()
     f = jax.jit(api.make_sample_fn(api.SampleConfig(model=cfg, sampler=sampler_cfg), args.num_grasps))
     N, C = args.num_grasps, len(cases)
@@ -115,16 +112,16 @@ def main(argv=None) -> dict:
     from tqdm import tqdm
     for ci, case in enumerate(tqdm(cases, desc="sampling", disable=args.quiet)):
         key, k = jax.random.split(key)
-        r = f(params, jnp.asarray(case.cloud, jnp.float32), case.record.params_j, k, knobs, hand_model)
+        r = f(params, jnp.asarray(case.cloud, jnp.float32), case.hand, k, knobs, hand_model)
         poses[:, ci], loss[:, ci], pen[:, ci] = np.asarray(r.grasps), np.asarray(r.loss), np.asarray(r.penetration)
     t_sample = time.perf_counter() - t0
-    outcome, comp, *_, t_sim = bt.evaluate(cases, poses, args.sim)
+    outcome, comp, *_, t_sim = scoring.evaluate(cases, poses, args.sim)
     rules = choose(loss, pen, args.clear_mm * 1e-3)
     held = outcome == SUCCESS
     res = {"meta": {"split": SPLIT, "backend": jax.default_backend(), "device": str(jax.devices()[0]),
-                    "params": src, "sampler": bt.dataclasses.asdict(sampler_cfg), "sim": args.sim,
+                    "params": src, "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim,
                     "num_grasps": N, "num_cases": C, "clear_mm": args.clear_mm, "seed": args.seed,
-                    "demo_set": bt.demo_set_meta(args.demos), "seconds": {"sample": t_sample, "sim": t_sim},
+                    "demo_set": cases_lib.demo_set_meta(args.demos), "seconds": {"sample": t_sample, "sim": t_sim},
                     "argv": sys.argv[1:] if argv is None else list(argv)},
            "per_sample": {"success": 100.0 * float((held & comp).mean()), "sim": 100.0 * float(held.mean()),
                           "compliant": 100.0 * float(comp.mean())},

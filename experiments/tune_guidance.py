@@ -8,7 +8,8 @@ x ``--noise-scales`` x ``--gammas``, the collision term's weight) the ``--method
 :mod:`experiments.benchmark_tog` (default ``hgd_1``: guided sampling from the prior, 1 chain;
 ``hgd_100``: 100 chains, the lowest guidance loss kept) runs on every validation demonstration with the *same*
 PRNG key sequence (the one benchmark_tog gives its first method), then every grasp is
-checked in simulation and for task compliance with benchmark_tog's own functions.  All
+checked in simulation and for task compliance as the benchmark scores them
+(:mod:`hgd_jax.demos.scoring`).  All
 knobs are traced, so the sampler is compiled once for the whole sweep.
 
 Outputs: JSON (``--out``, rewritten after every setting; ``--resume`` keeps the settings
@@ -19,6 +20,7 @@ a reference for where the hand itself points (``--no-demograsp`` to skip).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import os
@@ -28,13 +30,14 @@ import time
 import jax
 import numpy as np
 
-from experiments import benchmark_tog as bt
+from experiments import cli, tog_methods
 from hgd_jax import api
 from hgd_jax.atomic import atomic_write_text
+from hgd_jax.demos import cases as cases_lib
 from hgd_jax.demos import dataset as demo_data
-from hgd_jax.hand import mano as mano_lib
+from hgd_jax.demos import scoring
 from hgd_jax.hand.builtin import builtin_hand
-from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
+from hgd_jax.sim import OUTCOME_NAMES
 
 # The swept knobs: (knob field, --option dest, key tag, always in the key, report column).  Optional
 # tags enter a setting's key only when that knob is off its default, so older keys stay valid.
@@ -82,7 +85,8 @@ def grid(args) -> list[dict]:
 
 def entry(name: str, st: dict | None, cases, outcome, comp, pads, appr, times, extras, seconds: float,
           method: str = "hgd_1") -> dict:
-    s = bt.summarize_method(method if st else name, cases, outcome, comp, pads, appr, times, extras)
+    s = scoring.summarize_method(tog_methods.label(method if st else name), cases, outcome, comp, pads, appr, times,
+                                 extras)
     n = len(cases)
     out = {"name": name, "knobs": st, **{k: s[k] for k in ("n", "success", "sim", "compliant", "pads_on_part",
                                                             "approach_ok", "time_mean")},
@@ -100,7 +104,7 @@ def report_markdown(res: dict) -> str:
     rows = res["settings"]
     dflt = next((r for r in rows if is_default(r["knobs"])), None)
     best = res.get("best")
-    out = [f"### Guidance-knob sweep, {bt.label(meta.get('method', 'hgd_1'))}, {meta['split']} split "
+    out = [f"### Guidance-knob sweep, {tog_methods.label(meta.get('method', 'hgd_1'))}, {meta['split']} split "
            f"({meta['num_cases']} demonstrations, {len(meta['categories'])} categories, {meta['backend']})", "",
            f"Checkpoint `{meta['params']}`; sampler {meta['sampler']['num_levels']} x "
            f"{meta['sampler']['steps_per_level']} + {meta['sampler']['refine_steps']}; sim: {meta['sim']}; "
@@ -147,20 +151,16 @@ def pick_best(rows: list[dict]) -> str | None:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description="Guidance-knob sweep of HGDiffuser-1 on the validation split.")
-    ap.add_argument("--demos", default="data_cache/demos_val_1", help="validation demo-set dir (written if missing)")
-    ap.add_argument("--objects-per-category", type=int, default=1)
-    ap.add_argument("--categories", default=None, help="comma-separated (default all)")
-    ap.add_argument("--tasks", default=None, help="comma-separated (default all four)")
-    ap.add_argument("--demo-seed", type=int, default=0)
-    ap.add_argument("--max-demos", type=int, default=None)
-    ap.add_argument("--params", default=None, help="DiT checkpoint (default: the shipped one)")
-    ap.add_argument("--sampler", choices=("paper", "small", "tiny"), default="paper")
+    cli.add_demo_set_arguments(ap, "data_cache/demos_val_1", "validation demo-set dir (written if missing)",
+                               categories_help="comma-separated (default all)",
+                               tasks_help="comma-separated (default all four)")
+    cli.add_params_arguments(ap, "DiT checkpoint (default: the shipped one)")
+    cli.add_sampler_argument(ap, "paper")
     ap.add_argument("--method", default="hgd_1",
                     help="hgd_N (N chains, lowest guidance loss kept), hgd_hand_N, hgdc_N (+ collision term) "
                          "or hgdp_N (+ pad-contact term)")
-    ap.add_argument("--sim", choices=("mjx", "reference"), default="reference")
-    ap.add_argument("--num-points", type=int, default=1024)
-    ap.add_argument("--seed", type=int, default=0)
+    cli.add_sim_argument(ap, "reference")
+    cli.add_cloud_and_seed_arguments(ap)
     ap.add_argument("--alphas", default="5,10,20,40", help="guidance scales alpha")
     ap.add_argument("--betas", default="3,10", help="beta [1/m] (weight of L_region)")
     ap.add_argument("--step-sizes", default="1e-3")
@@ -176,9 +176,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
     ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
     ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")
-    ap.add_argument("--out", default="experiments/results/tune_guidance_cpu.json")
-    ap.add_argument("--report", default=None, help="markdown path (default: --out with .md)")
-    ap.add_argument("--quiet", action="store_true")
+    cli.add_output_arguments(ap, "experiments/results/tune_guidance_cpu.json",
+                             report_help="markdown path (default: --out with .md)")
     return ap
 
 
@@ -190,32 +189,32 @@ def main(argv=None) -> dict:
         settings.append(dict(DEFAULT))
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     hand_model = builtin_hand()
-    cases, t_demos = bt.load_cases(args.demos, SPLIT, args.objects_per_category, args.demo_seed,
-                                   None if args.categories is None else args.categories.split(","),
-                                   None if args.tasks is None else args.tasks.split(","),
-                                   hand_model, args.num_points, args.seed, args.max_demos,
-                                   progress=not args.quiet)
+    cases, t_demos = cases_lib.load_cases(args.demos, SPLIT, args.objects_per_category, args.demo_seed,
+                                          None if args.categories is None else args.categories.split(","),
+                                          None if args.tasks is None else args.tasks.split(","),
+                                          hand_model, args.num_points, args.seed, args.max_demos,
+                                          progress=not args.quiet)
     manifest = demo_data.read_manifest(args.demos)
     if manifest.get("split") != SPLIT:
         raise SystemExit(f"{args.demos} is a {manifest.get('split')!r} demo set; tuning uses {SPLIT!r} only")
     log(f"{len(cases)} {SPLIT} demonstrations ({t_demos:.1f} s)")
-    params, cfg, src = bt.load_model(args.params, "dit", False, args.seed)
-    sampler_cfg = bt.sampler_config(args.sampler)
+    params, cfg, src = cli.load_model(args.params, "dit", False, args.seed)
+    sampler_cfg = cli.sampler_config(args.sampler)
     base = api.default_knobs()
-    fam, _ = bt.parse_method(args.method)
-    if fam not in bt.GUIDED_DIT_FAMILIES:
+    fam, _ = tog_methods.parse_method(args.method)
+    if fam not in tog_methods.GUIDED_DIT_FAMILIES:
         raise SystemExit(f"--method must be a guided DiT method (hgd_N, hgd_hand_N, hgdc_N, hgdp_N), got {args.method!r}")
     if fam != "hgdc" and any(st["gamma"] != 0 for st in settings):
         raise SystemExit("--gammas acts only with the collision term: use --method hgdc_N")
     if fam != "hgdp" and any(st["pad_weight"] != 0 for st in settings):
         raise SystemExit("--pad-weights acts only with the pad-contact term: use --method hgdp_N")
-    fns = bt.build_methods((args.method,) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
-                           sampler_cfg, hand_model, base)
+    fns = tog_methods.build_methods((args.method,) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
+                                    sampler_cfg, hand_model, base)
     cats = sorted({c.record.spec.category for c in cases})
     meta = {"split": SPLIT, "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
-            "params": src, "model": cfg.to_dict(), "sampler": bt.dataclasses.asdict(sampler_cfg), "sim": args.sim,
+            "params": src, "model": cfg.to_dict(), "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim,
             "num_points": args.num_points, "seed": args.seed, "method": args.method,
-            "demo_set": bt.demo_set_meta(args.demos),
+            "demo_set": cases_lib.demo_set_meta(args.demos),
             "num_cases": len(cases), "categories": cats, "tasks": sorted({c.record.spec.task for c in cases}),
             "fixed": {k: float(v) for k, v in base.guidance._asdict().items() if k not in DEFAULT},
             "argv": sys.argv[1:] if argv is None else list(argv)}
@@ -237,8 +236,8 @@ def main(argv=None) -> dict:
 
     if not args.no_demograsp and not res["reference"]:
         t0 = time.perf_counter()
-        poses, times, extras, _ = bt.run_method(fns["demograsp"], cases, jax.random.PRNGKey(args.seed))
-        o, c, p, a, *_ = bt.evaluate(cases, poses[None], args.sim)
+        poses, times, extras, _ = tog_methods.run_method(fns["demograsp"], cases, jax.random.PRNGKey(args.seed))
+        o, c, p, a, *_ = scoring.evaluate(cases, poses[None], args.sim)
         res["reference"].append(entry("demograsp", None, cases, o[0], c[0], p[0], a[0], times, extras,
                                       time.perf_counter() - t0))
         r = res["reference"][-1]
@@ -254,8 +253,8 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         kn = api.default_knobs(**st)  # traced float32 leaves: no recompile
         # same key for every setting: the sequence benchmark_tog gives its first method
-        poses, times, extras, _ = bt.run_method(fns[args.method], cases, jax.random.PRNGKey(args.seed), kn=kn)
-        o, c, p, a, *_ = bt.evaluate(cases, poses[None], args.sim)
+        poses, times, extras, _ = tog_methods.run_method(fns[args.method], cases, jax.random.PRNGKey(args.seed), kn=kn)
+        o, c, p, a, *_ = scoring.evaluate(cases, poses[None], args.sim)
         res["settings"].append(entry(name, st, cases, o[0], c[0], p[0], a[0], times, extras,
                                      time.perf_counter() - t0, args.method))
         done.add(name)

@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import cli
 from hgd_jax import api, viz
-from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.demos import generate_demo, read_demo_set, task_part
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
@@ -33,7 +33,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--demos", default=None, help="demo-set directory (use its --index-th demonstration)")
     ap.add_argument("--index", type=int, default=0)
     ap.add_argument("--grasps", default=None, help=".npy of (G, 4, 4) grasp poses")
-    ap.add_argument("--params", default=None)
+    cli.add_params_arguments(ap, "checkpoint (.npz); default load_pretrained / untrained")
     ap.add_argument("--num-grasps", type=int, default=4, help="grasps to sample when --grasps is not given")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="visualize.png")
@@ -56,9 +56,8 @@ def main(argv=None) -> dict:
     if a.grasps:
         grasps = np.load(a.grasps).reshape(-1, 4, 4)
     elif a.num_grasps > 0:
-        from experiments.benchmark_tog import load_model
-        p, cfg, _ = load_model(a.params, "dit", small=False, seed=a.seed)
-        sc = api.SampleConfig(model=cfg, sampler=sampler_lib.small_sampler_config(), select="best")
+        p, cfg, _ = cli.load_model(a.params, "dit", small=False, seed=a.seed)
+        sc = api.SampleConfig(model=cfg, sampler=cli.sampler_config("small"), select="best")
         r = api.sample(p, cl.points, mano, key=jax.random.PRNGKey(a.seed), num_grasps=a.num_grasps, config=sc,
                        hand=hand)
         grasps, target = np.asarray(r.grasps), r.target

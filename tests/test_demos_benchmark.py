@@ -1,7 +1,8 @@
 """benchmark_tog --small end to end on the CPU (tiny sizes) and the demo / visualize scripts."""
 import json
 
-from experiments import benchmark_tog
+from experiments import benchmark_tog, tog_methods
+from hgd_jax.demos import scoring
 
 
 def test_benchmark_small_runs_and_writes_every_method(tmp_path):
@@ -30,7 +31,7 @@ def test_failure_breakdown_gives_each_demo_one_reason():
     pads = [1, 0, 1, 1, 0, 1, 1]
     appr = [1, 1, 0, 1, 1, 1, 1]
     demo_on_part = [1, 1, 1, 1, 1, 1, 0]
-    f = benchmark_tog.failure_breakdown(held, pads, appr, demo_on_part)
+    f = scoring.failure_breakdown(held, pads, appr, demo_on_part)
     assert f == {"success": 2, "demo_region_off_part": 1, "held_pads_off_part": 1, "held_approach_off": 1,
                  "not_held_compliant": 1, "not_held_not_compliant": 1}
     assert sum(f.values()) == len(held)
@@ -38,14 +39,14 @@ def test_failure_breakdown_gives_each_demo_one_reason():
 
 def test_a_run_cut_short_keeps_the_methods_it_finished(tmp_path, monkeypatch):
     out = tmp_path / "tog.json"
-    real, calls = benchmark_tog.run_method, []
+    real, calls = tog_methods.run_method, []
 
     def run_method(*a, **kw):
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt  # cut during the second method
         return real(*a, **kw)
-    monkeypatch.setattr(benchmark_tog, "run_method", run_method)
+    monkeypatch.setattr(tog_methods, "run_method", run_method)
     first, second = benchmark_tog.SMALL_METHODS[:2]
     try:
         benchmark_tog.main(["--small", "--categories", "knife", "--tasks", "use", "--num-points", "256",

@@ -1,15 +1,16 @@
 """The feasibility oracle of a demo set: counts are consistent and easy demonstrations are feasible."""
 import pytest
 
-from experiments import benchmark_tog, oracle_tog
+from experiments import oracle_tog
+from hgd_jax.demos.cases import load_cases
 from hgd_jax.hand.builtin import builtin_hand
 
 
 @pytest.fixture(scope="module")
 def knife_cases(tmp_path_factory):
     d = tmp_path_factory.mktemp("demos")
-    cases, _ = benchmark_tog.load_cases(str(d), "test", 1, 0, ("knife",), ("use", "handover"), builtin_hand(),
-                                        256, 0, progress=False)
+    cases, _ = load_cases(str(d), "test", 1, 0, ("knife",), ("use", "handover"), builtin_hand(), 256, 0,
+                          progress=False)
     return cases
 
 

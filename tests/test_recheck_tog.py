@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from experiments import benchmark_tog, recheck_tog
+from hgd_jax.demos import scoring
 from hgd_jax import se3
 from hgd_jax.sim import COLLISION, NO_CONTACT
 
@@ -94,5 +95,5 @@ def test_sim_set_reaches_the_check_and_is_recorded(small_result, tmp_path, capsy
 def test_check_config_picks_a_cpu_safe_mjx_chunk(monkeypatch, sim, overrides, affected, want):
     from hgd_jax.sim import SimConfig, cpu_deadlock
     monkeypatch.setattr(cpu_deadlock, "may_deadlock", lambda backend=None, version=None: affected)
-    cfg = benchmark_tog.check_config({"min_mass": 0.0, **overrides}, sim)
+    cfg = scoring.check_config({"min_mass": 0.0, **overrides}, sim)
     assert cfg.chunk_size == (want or SimConfig().chunk_size) and cfg.min_mass == 0.0

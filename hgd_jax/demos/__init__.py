@@ -5,6 +5,8 @@
   closes the fingers onto the surface (``jax.grad`` on a contact / penetration objective).
 - :mod:`~hgd_jax.demos.dataset`: versioned demo sets in OakInk's ``hand_param.pkl`` layout.
 - :mod:`~hgd_jax.demos.sdf`: differentiable signed distance of a CompoundObject.
+- :mod:`~hgd_jax.demos.cases`: benchmark cases (a demonstration, its object, clouds, target).
+- :mod:`~hgd_jax.demos.scoring`: simulated outcome and task compliance of grasps on cases.
 
 Object frame, metres, everywhere.
 """
