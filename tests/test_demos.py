@@ -146,3 +146,12 @@ def test_load_or_write_never_narrows_or_overwrites_a_set(tmp_path, hand):
     again = load_or_write(tmp_path, "test", 1, 0, ["mug"], ["use"], model=hand, progress=False)
     assert again[0].meta["sha256"] == more[1].meta["sha256"]
     assert read_manifest(tmp_path)["digest"] == grown["digest"]
+
+
+def test_make_demos_command_writes_the_set_it_is_asked_for(tmp_path, capsys):
+    from experiments import make_demos
+    from hgd_jax.demos.dataset import read_manifest
+    m = make_demos.main(["--out", str(tmp_path), "--categories", "knife", "--tasks", "use", "--max-tries", "2"])
+    assert m["num_demos"] == 1 and read_manifest(tmp_path)["config"]["max_tries"] == 2
+    assert [(r.spec.category, r.spec.task, r.spec.seed) for r in read_demo_set(tmp_path)] == [("knife", "use", 0)]
+    assert m["digest"][:12] in capsys.readouterr().out

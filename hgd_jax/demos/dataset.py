@@ -30,7 +30,6 @@ import numpy as np
 from hgd_jax.atomic import atomic_write_bytes
 from hgd_jax.demos.generator import GENERATOR_VERSION, DemoConfig, generate_demo
 from hgd_jax.demos.tasks import INTENT_CODES, TASKS, task_part
-from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.oakink import load_hand_param, save_hand_param
 from hgd_jax.objects.procedural import categories as all_categories, make_object, object_split
@@ -205,35 +204,6 @@ def load_or_write(root, split: str = "test", per_category: int = 1, seed: int = 
     by_path = {r.spec.relpath: r for r in read_demo_set(root)}
     return [by_path[s.relpath] for s in want]
 
-
-def main(argv=None) -> None:
-    """``python -m hgd_jax.demos.dataset --out DIR [--per-category N] [--seed S]``."""
-    import argparse
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--per-category", type=int, default=1)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--categories", default=None, help="comma-separated (default all)")
-    ap.add_argument("--tasks", default=None, help="comma-separated (default use,hold,liftup,handover)")
-    ap.add_argument("--mano", default=None, help="MANO_RIGHT.pkl (default: built-in hand)")
-    ap.add_argument("--max-tries", type=int, default=None,
-                    help=f"candidates per demo (default {DemoConfig().max_tries}; 4 rebuilds the sets of sessions 1-4)")
-    a = ap.parse_args(argv)
-    model = None
-    hand = "builtin"
-    if a.mano:
-        model, hand = hand_loader.hand_model(a.mano), os.path.basename(a.mano)
-    m = write_demo_set(a.out, a.split, a.per_category, a.seed,
-                       None if a.categories is None else a.categories.split(","),
-                       None if a.tasks is None else a.tasks.split(","), model=model, hand_name=hand,
-                       config=DemoConfig() if a.max_tries is None else DemoConfig(max_tries=a.max_tries))
-    on = np.mean([e["region_on_part"] for e in m["entries"]])
-    print(f"{m['num_demos']} demos -> {a.out} (digest {m['digest'][:12]}; P_region on the part: {100 * on:.0f} %)")
-
-
-if __name__ == "__main__":
-    main()
 
 __all__ = ["DEMO_SET_VERSION", "DemoRecord", "DemoSpec", "demo_specs", "load_or_write", "read_demo_set",
            "read_manifest", "task_part", "write_demo_set"]

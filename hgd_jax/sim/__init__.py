@@ -46,8 +46,7 @@ checker), ``reference`` (plain MuJoCo), ``objects`` / ``mjcf`` (scene building),
 Protocol and design notes: ``docs/sim.md``.
 """
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, OUTCOME_NAMES, SLIPPED, SUCCESS, UNSTABLE, GraspResult,
-                                SimConfig, add_sim_set_argument, default_config, parse_override,
-                                parse_overrides)
+                                SimConfig, default_config, parse_override, parse_overrides)
 from hgd_jax.sim.mjx_adapter import UnsupportedMJXError
 from hgd_jax.sim.objects import Layout, from_trimesh
 from hgd_jax.sim.protocol import GraspChecker, check_grasps, make_check_fn, make_checker

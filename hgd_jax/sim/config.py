@@ -1,7 +1,6 @@
 """Configuration and outcome codes of the grasp-success check (units: SI - metres, seconds, N, kg)."""
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from typing import NamedTuple
 
@@ -116,13 +115,13 @@ def default_config(**overrides) -> SimConfig:
     return SimConfig(**overrides)
 
 
-class OverrideError(ValueError, argparse.ArgumentTypeError):
-    """A bad ``FIELD=VALUE`` override: a ValueError that argparse prints as it is."""
+class OverrideError(ValueError):
+    """A bad ``FIELD=VALUE`` override of a :class:`SimConfig` field."""
 
 
 def parse_override(pair: str) -> tuple[str, object]:
-    """``"min_mass=0"`` -> ``("min_mass", 0.0)``: one typed :class:`SimConfig` override (a command
-    line's ``--sim-set FIELD=VALUE``; tuples as comma-separated numbers).  OverrideError (a
+    """``"min_mass=0"`` -> ``("min_mass", 0.0)``: one typed :class:`SimConfig` override (tuples
+    as comma-separated numbers; the commands' ``--sim-set FIELD=VALUE``).  OverrideError (a
     ValueError) if bad."""
     fields = SimConfig.__dataclass_fields__
     k, sep, v = str(pair).partition("=")
@@ -141,16 +140,6 @@ def parse_override(pair: str) -> tuple[str, object]:
         return k, int(v)
     except ValueError:
         raise OverrideError(f"SimConfig.{k}: cannot read {v!r} as {type(default).__name__}") from None
-
-
-def add_sim_set_argument(parser, recorded_in: str = "the result") -> None:
-    """Add ``--sim-set FIELD=VALUE ...`` (alias ``--set``) to an argparse parser: ``args.sim_set``
-    is a list of typed ``(field, value)`` pairs (:func:`parse_override`); ``dict(args.sim_set)``
-    goes to :func:`default_config`."""
-    parser.add_argument("--sim-set", "--set", dest="sim_set", nargs="*", type=parse_override, default=[],
-                        metavar="FIELD=VALUE",
-                        help="SimConfig overrides of the grasp check, e.g. min_mass=0 (the check before session 11) "
-                             f"or solver_iterations=4; recorded in {recorded_in}")
 
 
 def parse_overrides(pairs) -> dict:
