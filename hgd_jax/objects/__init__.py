@@ -2,7 +2,7 @@
 
 Frames and units: object frame, metres, origin at the bounding-box centre (OakInk).
 """
-from hgd_jax.objects.antipodal import GraspCandidates, sample_antipodal
+from hgd_jax.objects.antipodal import GraspCandidates, sample_antipodal, sample_antipodal_cloud
 from hgd_jax.objects.geometry import ObjectSDF, object_bounds, to_trimesh
 from hgd_jax.objects.mesh_io import load_mesh, load_object
 from hgd_jax.objects.pointcloud import PointCloud, sample_mesh_surface, sample_partial, sample_surface
@@ -11,4 +11,4 @@ from hgd_jax.objects.procedural import (CATEGORIES, SPLITS, categories, category
 
 __all__ = ["CATEGORIES", "SPLITS", "GraspCandidates", "ObjectSDF", "PointCloud", "categories", "category_parts",
            "load_mesh", "load_object", "make_object", "object_bounds", "object_split", "sample_antipodal",
-           "sample_mesh_surface", "sample_partial", "sample_surface", "split_of", "to_trimesh"]
+           "sample_antipodal_cloud", "sample_mesh_surface", "sample_partial", "sample_surface", "split_of", "to_trimesh"]
