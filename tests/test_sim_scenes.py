@@ -12,8 +12,8 @@ def test_spread_grasps_are_rigid_deterministic_and_near_the_object():
     g = scenes.spread_grasps(obj, 40, seed=3)
     assert g.shape == (40, 4, 4)
     R = g[:, :3, :3]
-    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-6)
-    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
     np.testing.assert_allclose(g[:, 3], np.broadcast_to([0, 0, 0, 1.0], (40, 4)))
     np.testing.assert_array_equal(g, scenes.spread_grasps(obj, 40, seed=3))
     assert not np.array_equal(g, scenes.spread_grasps(obj, 40, seed=4))

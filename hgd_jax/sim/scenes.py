@@ -5,11 +5,11 @@ and collision outcomes so that MJX-vs-MuJoCo agreement is tested on all of them.
 """
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 import trimesh
+from scipy.spatial.transform import Rotation
 
-from hgd_jax import gripper, se3
+from hgd_jax import gripper
 from hgd_jax.objects.antipodal import default_config as antipodal_config
 from hgd_jax.objects.antipodal import sample_antipodal
 from hgd_jax.shapes import CompoundObject, Primitive
@@ -63,7 +63,7 @@ def spread_grasps(obj: CompoundObject, n: int, seed: int = 0, noise: float = 0.3
     if len(base) == 0:
         raise ValueError(f"{obj.name}: no antipodal candidate to perturb")
     base = base[rng.permutation(np.arange(n) % len(base))]
-    turn = np.asarray(se3.so3_exp(jnp.asarray(noise / np.sqrt(3) * rng.normal(size=(n, 3)))), np.float64)
+    turn = Rotation.from_rotvec(noise / np.sqrt(3) * rng.normal(size=(n, 3))).as_matrix()
     move = shift / np.sqrt(3) * rng.normal(size=(n, 3))
     rot = turn @ base[:, :3, :3]
     centre = base[:, :3, 3] + np.einsum("nij,j->ni", base[:, :3, :3], gripper.GRASP_CENTER) + move
