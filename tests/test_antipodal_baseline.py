@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax import api, se3
-from hgd_jax.baselines import antipodal_two_stage
+from hgd_jax.baselines.antipodal import antipodal_two_stage
 from hgd_jax.diffusion import guidance
 from hgd_jax.objects import make_object
 from hgd_jax.objects.antipodal import sample_antipodal_cloud
