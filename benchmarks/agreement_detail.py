@@ -24,6 +24,7 @@ from hgd_jax import sim
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax.sim import cpu_deadlock
 from hgd_jax.objects import procedural
+from experiments.cli import add_sim_set_argument
 
 
 def per_grasp(r) -> dict:
@@ -42,7 +43,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--index", type=int, default=0, help="validation-split object index (and candidate seed offset)")
     ap.add_argument("--grasps", type=int, default=60)
     ap.add_argument("--turn", type=float, default=45.0, help="closing rotation (deg) counted as a reorientation")
-    sim.add_sim_set_argument(ap, "the JSON (both simulators use them)")
+    add_sim_set_argument(ap, "the JSON (both simulators use them)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(args.sim_set))  # 128 on an affected CPU

@@ -14,7 +14,7 @@ checking O objects x G grasps twice (random boxes - the primitive fast path - un
 --objects mixed): the first call, which compiles again when its chunk is of a new shape,
 and a second, warm one (``seconds_warm``, and ``trials_per_s`` from it); ``--skip-grid``
 leaves it out.  Agreement runs the same grasps through MJX and ``reference_check`` (plain
-MuJoCo, CPU): spread-out grasps (``scenes.sample_grasps``) on ``scenes.demo_objects('mixed')``
+MuJoCo, CPU): spread-out grasps (``scenes.spread_grasps``) on ``scenes.demo_objects('mixed')``
 and antipodal candidates on thin procedural objects (``--agree-thin``), reported per set.
 ``--set FIELD=VALUE`` overrides :class:`hgd_jax.sim.SimConfig` fields.  Writes JSON to --out.
 """
@@ -36,6 +36,7 @@ from hgd_jax import atomic, sim
 from hgd_jax import objects as objects_lib
 from hgd_jax.objects import procedural
 from hgd_jax.sim import scenes
+from experiments.cli import add_sim_set_argument
 
 
 def _device_name() -> str:
@@ -57,7 +58,7 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     t0 = time.perf_counter()
     checker = sim.make_checker(objs, cfg)
     build_s = time.perf_counter() - t0
-    pool = np.concatenate([scenes.sample_grasps(o, n_grasp, seed=i) for i, o in enumerate(objs)])
+    pool = np.concatenate([scenes.spread_grasps(o, n_grasp, seed=i) for i, o in enumerate(objs)])
     pool_idx = np.repeat(np.arange(n_obj), n_grasp)
     rows = []
     part = dict(objects=args.objects, n_objects=n_obj, build_s=build_s, rows=rows)
@@ -113,13 +114,13 @@ def agreement_objects(n_mixed: int, thin: list[str]) -> tuple[list, list[str]]:
 
 def agreement(args, cfg, ref_cfg=None) -> dict:
     """MJX (``cfg``) against plain MuJoCo (``ref_cfg``, default ``cfg``) on the same grasps:
-    spread-out grasps (:func:`scenes.sample_grasps`) on the mixed objects, antipodal
+    spread-out grasps (:func:`scenes.spread_grasps`) on the mixed objects, antipodal
     candidates (as the training data's) on the thin ones."""
     ref_cfg = ref_cfg or cfg
     thin = [c for c in args.agree_thin.split(",") if c]
     objs, sets = agreement_objects(args.agree_objects, thin)
     per = max(1, args.agree_grasps // len(objs))
-    poses = [scenes.sample_grasps(o, per, seed=100 + i) if s == "mixed" else
+    poses = [scenes.spread_grasps(o, per, seed=100 + i) if s == "mixed" else
              objects_lib.sample_antipodal(o, per, seed=100 + i).poses[:per] for i, (o, s) in enumerate(zip(objs, sets))]
     checker = sim.make_checker(objs, cfg)
     idx = np.concatenate([np.full(len(p), i) for i, p in enumerate(poses)])
@@ -166,7 +167,7 @@ def main(argv=None):
     ap.add_argument("--compare-full", action="store_true",
                     help="also time every batch with prescreen=False (every grasp, collisions too, through the "
                          "whole protocol): the ratio on the same card")
-    sim.add_sim_set_argument(ap, "the JSON (the whole config)")
+    add_sim_set_argument(ap, "the JSON (the whole config)")
     ap.add_argument("--reference-default", action="store_true",
                     help="run the plain-MuJoCo reference with the default config while MJX uses --set's: "
                          "does a cheaper MJX setting still agree with the default protocol?")
