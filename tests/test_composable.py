@@ -142,7 +142,7 @@ def test_factories_do_no_array_work_inside_a_trace(small):
 
     def traced(x):
         seen["fn"] = api._jitted(cfg, 2, None)
-        seen["hand"] = builtin._build_eager("float32")  # the uncached builder, under the trace
+        seen["hand"] = builtin._build.__wrapped__("float32")  # the builder without its cache, under the trace
         return x
 
     jax.jit(traced)(1.0)

@@ -39,3 +39,39 @@ def test_unknown_backbone_is_rejected():
 def test_shipped_checkpoint_is_at_most_20_mb(name):
     import os
     assert os.path.getsize(hgd_jax.pretrained_path(name)) <= 20 * 2**20
+
+
+# Simulated-success floor of the shipped checkpoints: unguided grasps (the paper's sampler,
+# 70 x 2 + 50 steps) on four procedural test-split objects, checked by the simulator's
+# protocol.  Measured on the 2-core CPU with
+#   python -c "import tests.test_pretrained as t; print(t._success_rate('dit-small', 32), t._success_rate('dit', 16))"
+# dit-small: 0.742 (95 / 128: mug 0.66, hammer 1.0, can 1.0, bottle 0.31); dit: 0.938 (60 / 64);
+# a freshly initialised network (zero score): 0.0 (every grasp misses the object).
+# Sampling and check are deterministic on the CPU; the floors are about half the measured
+# rates, so a broken checkpoint, sampler or grasp convention fails.  The check is
+# hgd_jax.sim.reference_check, the same protocol as the MJX GraspChecker in plain MuJoCo
+# (the two agree on 96-98 % of grasps, docs/sim.md): on the CPU it checks these grasps in
+# ~8 s, where the MJX checker's compile alone takes minutes.
+SUCCESS_FLOOR = {"dit-small": (32, 0.35), "dit": (16, 0.45)}  # grasps per object, floor
+FLOOR_OBJECTS = ("mug", "hammer", "can", "bottle")
+
+
+def _success_rate(name: str, grasps_per_object: int) -> float:
+    from hgd_jax import sim
+    params, cfg, meta = hgd_jax.load_pretrained(name)
+    points = meta["sizes"]["points"]  # the training cloud size: 256 (small), 1024 (paper size)
+    outcomes = []
+    for i, category in enumerate(FLOOR_OBJECTS):
+        obj = make_object(category, 2_000_000)  # the first test-split instance
+        cloud = sample_surface(obj, points, seed=i).points
+        poses = sampling.sample_grasps(params, cloud, jax.random.PRNGKey(i), model_cfg=cfg,
+                                       sampler_cfg=sampler.SamplerConfig(), num_grasps=grasps_per_object)
+        outcomes.append(np.asarray(sim.reference_check(obj, np.asarray(poses)).outcome))
+    return float(np.mean(np.concatenate(outcomes) == sim.SUCCESS))
+
+
+@pytest.mark.parametrize("name", sorted(SUCCESS_FLOOR))
+def test_shipped_checkpoint_grasps_in_simulation(name):
+    grasps, floor = SUCCESS_FLOOR[name]
+    rate = _success_rate(name, grasps)
+    assert rate >= floor, f"{name}: simulated success {rate:.3f} < floor {floor} (measured 0.742 / 0.938)"
