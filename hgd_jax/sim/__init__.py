@@ -6,9 +6,8 @@ centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
 
 - ``default_config(**overrides) -> SimConfig`` - frozen settings (timestep, substeps,
   solver iterations, grip force, shake amplitude / frequency, thresholds, chunk size);
-  ``parse_override("min_mass=0")`` / ``parse_overrides([...])`` read command-line
-  ``--sim-set FIELD=VALUE`` pairs (argparse ``type=``); ``add_sim_set_argument(parser)``
-  adds that option to a command line.
+  ``parse_override("min_mass=0")`` / ``parse_overrides([...])`` read typed ``FIELD=VALUE``
+  overrides (the command lines' ``--sim-set``, from ``experiments.cli``).
 - ``make_check_fn(objects, config=None) -> check`` - the pure check: ``check(obj_index (...,)
   int, poses (..., 4, 4)) -> GraspResult`` of JAX arrays (...), callable inside ``jax.jit`` /
   ``jax.vmap`` of other JAX code; every grasp runs the whole protocol, and values are not
@@ -54,4 +53,4 @@ from hgd_jax.sim.reference import reference_check
 
 __all__ = ["COLLISION", "NO_CONTACT", "OUTCOME_NAMES", "SLIPPED", "SUCCESS", "UNSTABLE", "GraspResult", "SimConfig",
            "default_config", "Layout", "from_trimesh", "GraspChecker", "check_grasps", "make_check_fn",
-           "make_checker", "reference_check", "UnsupportedMJXError"]
+           "make_checker", "reference_check", "UnsupportedMJXError", "parse_override", "parse_overrides"]

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 import importlib.metadata
 import inspect
 import io
@@ -107,6 +108,7 @@ def _parse(text: str) -> tuple[int, ...]:
     return tuple(out)
 
 
+@functools.cache
 def installed_version() -> tuple[int, ...]:
     """The installed mujoco-mjx version, e.g. ``(3, 17, 0)`` (``mujoco.__version__`` for a source build)."""
     try:

@@ -30,8 +30,6 @@ compilation checks many objects x grasps.  MJX internals: :mod:`hgd_jax.sim.mjx_
 """
 from __future__ import annotations
 
-import functools
-
 from typing import Callable, Sequence
 
 import jax
@@ -350,8 +348,8 @@ class _Scene:
         def check(obj_index, poses) -> GraspResult:
             """Simulated outcomes of grasps ``poses`` (..., 4, 4; gripper -> object frame, metres) on
             objects ``obj_index`` (int, broadcast to the poses' batch shape ...): GraspResult of
-            arrays of shape (...).  Pure JAX: jit / vmap / grad-free composition welcome; no value
-            checks (indices outside [0, n_objects) are clamped)."""
+            arrays of shape (...).  Pure JAX, callable inside jit / vmap / lax control flow; shapes
+            and dtypes are checked, values are not (indices outside [0, n_objects) are clamped)."""
             poses = jnp.asarray(poses)
             obj_index = jnp.asarray(obj_index)
             if poses.ndim < 2 or poses.shape[-2:] != (4, 4):
@@ -387,7 +385,7 @@ def make_check_fn(objs: Sequence[CompoundObject], config: SimConfig | None = Non
     and indices (in range; out-of-range ones are clamped) first, or use
     :class:`GraspChecker`, which validates and chunks.  ``check.n_objects`` / ``check.config``
     say what it was built with.  Raises :class:`hgd_jax.sim.mjx_adapter.UnsupportedMJXError`
-    on an mujoco-mjx version whose internals are not known.
+    on a mujoco-mjx version whose internals are not known.
     """
     return _Scene(objs, config).bind()
 
