@@ -1,6 +1,11 @@
 """Public API: one human demonstration + an object cloud -> Franka grasps.
 
-    result = hgd_jax.sample(params, cloud, mano, key=key, num_grasps=16, config=config)
+    result = hgd_jax.sample(params, cloud, mano)             # default config and key, 1 grasp
+    result = hgd_jax.sample(params, cloud, mano, key, num_grasps=16, config=config)
+
+``sample`` composes with JAX: call it eagerly or inside ``jax.jit`` / ``jax.vmap`` /
+``jax.grad`` of other code, first call included; what is differentiable is listed in its
+docstring and in docs/composing.md.
 
 Units and frames: metres, object frame, everywhere.  ``cloud`` (N, 3) is the object's
 point cloud; ``mano`` the demonstrating hand in the same frame (:class:`ManoParams` or
@@ -28,11 +33,15 @@ How things are passed
 Batches: :func:`sample` can be ``jax.vmap``-ed over objects and hands; close over the
 static arguments (``config``, ``num_grasps``; vmap maps every keyword argument)::
 
-    run = lambda c, m, k: hgd_jax.sample(params, c, m, key=k, num_grasps=100, config=config)
+    run = lambda c, m, k: hgd_jax.sample(params, c, m, k, num_grasps=100, config=config)
     res = jax.vmap(run)(clouds (B, N, 3), manos (ManoParams with (B, ...) leaves or a dict), keys (B, 2))
 
 or use the pure :func:`make_sample_fn` and vmap / jit it yourself.  Value checks (NaN,
 degenerate clouds) are skipped on tracers; shape checks always run.
+
+Caches (compiled functions, hand models, parameter templates) are keyed by static values
+only, and no factory or cache does array work: constants are NumPy, hand models are built
+eagerly even when first requested under a trace, so nothing traced is ever cached.
 """
 from __future__ import annotations
 
@@ -292,6 +301,9 @@ def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int 
     (the first call may be inside a trace; nothing traced is cached).  Static arguments
     (``num_grasps``, ``num_keep``, ``config``, ``hand`` choice) select a compiled function;
     array arguments (``params``, ``cloud``, ``mano``, ``key``, ``knobs``) may be tracers.
+    Repeated calls on one call path give identical grasps; an eager call and one nested in
+    another ``jit`` compile different XLA programs, and the guided sampler amplifies their
+    float32 rounding differences, so their grasps differ (same target, same distribution).
 
     Args:
       params: score-network parameters (a pytree of arrays) for ``config.model``.
@@ -318,8 +330,13 @@ def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int 
     Differentiability (``jax.grad`` through ``sample``; the sampler is a deterministic
     function of its inputs for a fixed key):
       * w.r.t. ``cloud``, ``params`` and the continuous knobs (step_size, noise_scale,
-        guidance_scale, refine_guidance, beta, tau_region, tau_direct, gamma,
-        collision_margin, pad_weight): nonzero, finite gradients.
+        guidance_scale, refine_guidance, beta, tau_region, tau_direct; gamma and
+        collision_margin with ``config.collision``, pad_weight and pad_softness with
+        ``config.pads``): finite gradients.  Through the *guided* chain they are the
+        derivatives of a chaotic map and grow with the number of noisy levels (norm ~1e3
+        after 10 levels x 2 steps, ~1e7 after 20, ~1e24 with the paper's 70 x 2 + 50),
+        useless for optimisation; unguided ones stay O(1-100).
+        See docs/composing.md for the measurements and what to differentiate instead.
       * w.r.t. the hand's global rotation ``mano.pose[:3]``: nonzero through D_direct
         (``R_root @ HAND_TO_GRIPPER``), which steers the guided grasps and is returned.
       * w.r.t. the hand's translation ``mano.trans``, finger pose ``mano.pose[3:]``,

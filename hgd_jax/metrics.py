@@ -19,8 +19,9 @@ keeps z, so neither (a) nor (b) changes (the verdict is symmetric by constructio
 
 Report the two parts separately and their product (:func:`summarize`).
 
-:func:`region_criterion` is the looser check of the authors' evaluation (FACTS.md): the
-grasp centre within 5 cm of P_region and the approach within 45 deg, no part labels.
+:func:`region_criterion` is the looser check of the authors' evaluation (the authors'
+public code: evaluation thresholds angle < pi/4 and distance < 5 cm): the grasp centre
+within 5 cm of P_region and the approach within 45 deg, no part labels.
 Benchmarks report it next to the part-label metric, so our numbers can be set beside the
 paper's (which used that criterion); it is not the task-oriented success of this module.
 

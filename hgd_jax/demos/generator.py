@@ -246,13 +246,10 @@ def flexion_axes(model: mano_lib.HandModel, shape) -> np.ndarray:
     return axes
 
 
-_SETUP_CACHE: dict = {}
-
-
 def _static_setup(model: mano_lib.HandModel):
-    hit = _SETUP_CACHE.get(id(model))
-    if hit is not None and hit[0] is model:
-        return hit[1]
+    """NumPy constants of ``model`` for :func:`close_fingers`: per-finger palm-side masks
+    (5, V) bool, palm-bone palm-side mask (V,) bool, flexion limits lo / hi (15,) rad.
+    Cheap (a few vector ops over the vertices), so not cached; NumPy, so safe to build anywhere."""
     part = np.asarray(model.part)
     palm = np.asarray(model.palm_mask, bool)
     masks = []
@@ -265,10 +262,7 @@ def _static_setup(model: mano_lib.HandModel):
         lim = _THUMB_LIMITS if name == "thumb" else _FINGER_LIMITS
         for k, jt in enumerate(chain):
             lo[jt - 1], hi[jt - 1] = lim[k]
-    out = (jnp.asarray(np.stack(masks)), jnp.asarray(palm & (part == 0)), jnp.asarray(lo, jnp.float32),
-           jnp.asarray(hi, jnp.float32))
-    _SETUP_CACHE[id(model)] = (model, out)
-    return out
+    return np.stack(masks), palm & (part == 0), lo.astype(np.float32), hi.astype(np.float32)
 
 
 def _softmin(x, mask, tau):

@@ -9,7 +9,8 @@ from hgd_jax.hand.mano import HandModel, load_mano, resolve_mano_path
 
 def hand_model(path: str | os.PathLike | None = None, side: str = "right") -> HandModel:
     """The hand model to use: MANO from ``path`` or ``$HGD_MANO_PATH`` if configured,
-    else the licence-free built-in hand (right hand only)."""
+    else the licence-free built-in hand (right hand only).  Its arrays are concrete even
+    when called inside a ``jax.jit`` / ``vmap`` / ``grad`` trace (both builders run eagerly)."""
     p = resolve_mano_path(path, side)
     if p is not None:
         return load_mano(p, side)
