@@ -1,7 +1,7 @@
 """How many demonstrations of a demo set can a Franka hand satisfy at all? (an upper bound)
 
     python -m experiments.oracle_tog --demos data_cache/demos_val_1 --split val \
-        --out experiments/results/oracle_tog_val_cpu.json
+        --out experiments/results/oracle_tog_val.json
 
 No learned model: for every object, antipodal candidates on its true surface
 (:func:`hgd_jax.objects.antipodal.sample_antipodal`, collision-free by construction);
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import sys
@@ -29,13 +30,14 @@ import numpy as np
 
 from experiments import cli
 from hgd_jax.atomic import atomic_write_text
-from hgd_jax.demos import cases as cases_lib
+from hgd_jax.demos import cases as cases_lib, scoring
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.metrics import task_compliance
 from hgd_jax.objects.antipodal import sample_antipodal
 
 
-def oracle(cases, num_candidates: int, sim_per_demo: int, sim: str, seed: int, progress: bool = True) -> list[dict]:
+def oracle(cases, num_candidates: int, sim_per_demo: int, sim: str, seed: int, progress: bool = True,
+           sim_cfg=None) -> list[dict]:
     """One row per case: candidates, compliant candidates, simulated, held (and feasible)."""
     from tqdm import tqdm
     from hgd_jax import sim as sim_lib
@@ -54,9 +56,9 @@ def oracle(cases, num_candidates: int, sim_per_demo: int, sim: str, seed: int, p
         held = 0
         if len(pick):
             if sim == "mjx":
-                res = sim_lib.check_grasps(case.obj, poses[pick])
+                res = sim_lib.check_grasps(case.obj, poses[pick], sim_cfg)
             else:
-                res = sim_lib.reference_check(case.obj, poses[pick])
+                res = sim_lib.reference_check(case.obj, poses[pick], sim_cfg)
             held = int((np.asarray(res.outcome) == sim_lib.SUCCESS).sum())
         rows.append({"object": name, "category": case.record.spec.category, "task": case.record.spec.task,
                      "part": case.record.part, "candidates": int(len(poses)), "compliant": int(len(ok)),
@@ -109,21 +111,24 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--num-candidates", type=int, default=2000, help="antipodal candidates per object")
     ap.add_argument("--sim-per-demo", type=int, default=16, help="compliant candidates simulated per demonstration")
     cli.add_sim_argument(ap, "reference")
+    cli.add_sim_set_argument(ap, "the JSON")
     cli.add_cloud_and_seed_arguments(ap)
-    cli.add_output_arguments(ap, "experiments/results/oracle_tog_val_cpu.json")
+    cli.add_output_arguments(ap, "experiments/results/oracle_tog_val.json")
     return ap
 
 
 def main(argv=None) -> dict:
     import jax
     args = parser().parse_args(argv)
+    sim_cfg = scoring.check_config(args.sim_set, args.sim)
     report = args.report or os.path.splitext(args.out)[0] + ".md"
     cases, _ = cases_lib.load_cases(args.demos, args.split, args.objects_per_category, args.demo_seed, None, None,
                                     builtin_hand(), args.num_points, args.seed, args.max_demos,
                                     progress=not args.quiet)
     t0 = time.perf_counter()
-    rows = oracle(cases, args.num_candidates, args.sim_per_demo, args.sim, args.seed, progress=not args.quiet)
-    meta = {"split": args.split, "sim": args.sim, "num_candidates": args.num_candidates,
+    rows = oracle(cases, args.num_candidates, args.sim_per_demo, args.sim, args.seed, progress=not args.quiet,
+                  sim_cfg=sim_cfg)
+    meta = {"split": args.split, "sim": args.sim, "sim_config": dataclasses.asdict(sim_cfg), "num_candidates": args.num_candidates,
             "sim_per_demo": args.sim_per_demo, "seed": args.seed, "backend": jax.default_backend(),
             "seconds": time.perf_counter() - t0, "argv": sys.argv[1:] if argv is None else list(argv),
             "demo_set": cases_lib.demo_set_meta(args.demos)}

@@ -1,7 +1,7 @@
 """How much could picking the right one of N guided samples gain? (VALIDATION split)
 
     python -m experiments.selection_study --demos data_cache/demos_val_1 --num-grasps 16 \
-        --out experiments/results/selection_study_cpu.json
+        --out experiments/results/selection_study.json
 
 For every validation demonstration, HGDiffuser draws N guided chains (one sampler call, the
 same guidance as ``hgd_N``); *every* chain's grasp is checked in simulation and for task
@@ -89,13 +89,15 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--num-grasps", type=int, default=16)
     ap.add_argument("--clear-mm", type=float, default=1.0, help="penetration [mm] that still counts as clear")
     cli.add_sim_argument(ap, "reference")
+    cli.add_sim_set_argument(ap, "the JSON")
     cli.add_cloud_and_seed_arguments(ap)
-    cli.add_output_arguments(ap, "experiments/results/selection_study_cpu.json")
+    cli.add_output_arguments(ap, "experiments/results/selection_study.json")
     return ap
 
 
 def main(argv=None) -> dict:
     args = parser().parse_args(argv)
+    sim_cfg = scoring.check_config(args.sim_set, args.sim)
     if args.num_grasps < 1 or not args.clear_mm >= 0:
         raise SystemExit("--num-grasps must be >= 1 and --clear-mm >= 0")
     hand_model = builtin_hand()
@@ -115,11 +117,11 @@ def main(argv=None) -> dict:
         r = f(params, jnp.asarray(case.cloud, jnp.float32), case.hand, k, knobs, hand_model)
         poses[:, ci], loss[:, ci], pen[:, ci] = np.asarray(r.grasps), np.asarray(r.loss), np.asarray(r.penetration)
     t_sample = time.perf_counter() - t0
-    outcome, comp, *_, t_sim = scoring.evaluate(cases, poses, args.sim)
+    outcome, comp, *_, t_sim = scoring.evaluate(cases, poses, args.sim, sim_cfg=sim_cfg)
     rules = choose(loss, pen, args.clear_mm * 1e-3)
     held = outcome == SUCCESS
     res = {"meta": {"split": SPLIT, "backend": jax.default_backend(), "device": str(jax.devices()[0]),
-                    "params": src, "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim,
+                    "params": src, "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim, "sim_config": dataclasses.asdict(sim_cfg),
                     "num_grasps": N, "num_cases": C, "clear_mm": args.clear_mm, "seed": args.seed,
                     "demo_set": cases_lib.demo_set_meta(args.demos), "seconds": {"sample": t_sample, "sim": t_sim},
                     "argv": sys.argv[1:] if argv is None else list(argv)},

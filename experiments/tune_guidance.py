@@ -1,7 +1,7 @@
 """Tune the guidance knobs of HGDiffuser on the VALIDATION split (never the test split).
 
     python -m experiments.tune_guidance --demos data_cache/demos_val_1 \
-        --out experiments/results/tune_guidance_cpu.json
+        --out experiments/results/tune_guidance.json
 
 For every setting of the grid (the product of ``--alphas`` x ``--betas`` x ``--step-sizes``
 x ``--noise-scales`` x ``--gammas``, the collision term's weight) the ``--method`` of
@@ -160,6 +160,7 @@ def parser() -> argparse.ArgumentParser:
                     help="hgd_N (N chains, lowest guidance loss kept), hgd_hand_N, hgdc_N (+ collision term) "
                          "or hgdp_N (+ pad-contact term)")
     cli.add_sim_argument(ap, "reference")
+    cli.add_sim_set_argument(ap, "the JSON")
     cli.add_cloud_and_seed_arguments(ap)
     ap.add_argument("--alphas", default="5,10,20,40", help="guidance scales alpha")
     ap.add_argument("--betas", default="3,10", help="beta [1/m] (weight of L_region)")
@@ -176,13 +177,14 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
     ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
     ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")
-    cli.add_output_arguments(ap, "experiments/results/tune_guidance_cpu.json",
+    cli.add_output_arguments(ap, "experiments/results/tune_guidance.json",
                              report_help="markdown path (default: --out with .md)")
     return ap
 
 
 def main(argv=None) -> dict:
     args = parser().parse_args(argv)
+    sim_cfg = scoring.check_config(args.sim_set, args.sim)
     report = args.report or os.path.splitext(args.out)[0] + ".md"
     settings = grid(args)
     if not args.no_default and DEFAULT not in settings:
@@ -213,6 +215,7 @@ def main(argv=None) -> dict:
     cats = sorted({c.record.spec.category for c in cases})
     meta = {"split": SPLIT, "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
             "params": src, "model": cfg.to_dict(), "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim,
+            "sim_config": dataclasses.asdict(sim_cfg),
             "num_points": args.num_points, "seed": args.seed, "method": args.method,
             "demo_set": cases_lib.demo_set_meta(args.demos),
             "num_cases": len(cases), "categories": cats, "tasks": sorted({c.record.spec.task for c in cases}),
@@ -237,7 +240,7 @@ def main(argv=None) -> dict:
     if not args.no_demograsp and not res["reference"]:
         t0 = time.perf_counter()
         poses, times, extras, _ = tog_methods.run_method(fns["demograsp"], cases, jax.random.PRNGKey(args.seed))
-        o, c, p, a, *_ = scoring.evaluate(cases, poses[None], args.sim)
+        o, c, p, a, *_ = scoring.evaluate(cases, poses[None], args.sim, sim_cfg=sim_cfg)
         res["reference"].append(entry("demograsp", None, cases, o[0], c[0], p[0], a[0], times, extras,
                                       time.perf_counter() - t0))
         r = res["reference"][-1]
@@ -254,7 +257,7 @@ def main(argv=None) -> dict:
         kn = api.default_knobs(**st)  # traced float32 leaves: no recompile
         # same key for every setting: the sequence benchmark_tog gives its first method
         poses, times, extras, _ = tog_methods.run_method(fns[args.method], cases, jax.random.PRNGKey(args.seed), kn=kn)
-        o, c, p, a, *_ = scoring.evaluate(cases, poses[None], args.sim)
+        o, c, p, a, *_ = scoring.evaluate(cases, poses[None], args.sim, sim_cfg=sim_cfg)
         res["settings"].append(entry(name, st, cases, o[0], c[0], p[0], a[0], times, extras,
                                      time.perf_counter() - t0, args.method))
         done.add(name)
