@@ -4,7 +4,7 @@ test objects, the same demonstrations, the same device, one run.
     python -m experiments.benchmark_tog --small --out /tmp/tog.json --report /tmp/tog.md
     python -m experiments.benchmark_tog --params P.npz --params-mlp P_mlp.npz \
         --objects-per-category 8 --out experiments/results/benchmark_tog.json \
-        --report /tmp/benchmark_tog.md --plots experiments/results/
+        --report /tmp/benchmark_tog.md --plots experiments/results/figures
 
 Methods (ids for ``--methods``, :mod:`experiments.tog_methods`):
   hgd_1, hgd_100          HGDiffuser guided sampling, 1 / 100 chains (keep the lowest loss), prior init

@@ -35,8 +35,8 @@ from hgd_jax.hand.targets import demo_to_target
 ALL_METHODS = ("hgd_1", "hgd_100", "hgd_hand_1", "hgd_hand_100", "hgdc_1", "hgdc_100",
                "ts_100", "ts_200", "ts_500", "ts_1000", "demograsp", "rta_sv", "rta_mv", "mlp_1")
 SMALL_METHODS = ("hgd_1", "hgd_8", "hgd_hand_1", "hgdc_1", "ts_8", "ts_16", "demograsp", "rta_sv", "rta_mv", "mlp_1")
-DEFAULT_COLLISION_GAMMA = 30.0  # 1/m, hgdc_*: picked on the val split (experiments/results/tune_collision_cpu.md)
-DEFAULT_PAD_WEIGHT = 0.03  # hgdp_*: weight of L_pads, best on the val split (+1.6 points, noise: tune_pads_cpu.md)
+DEFAULT_COLLISION_GAMMA = 30.0  # 1/m, hgdc_*: picked on the val split (experiments/results/tune_collision.md)
+DEFAULT_PAD_WEIGHT = 0.03  # hgdp_*: weight of L_pads, best on the val split (+1.6 points, noise: experiments/results/tune_pads.md)
 RTA_CANDIDATES = 100  # antipodal candidates per demonstration of rta_sv / rta_mv
 PAPER = {  # the paper's Table I/II (success %, time s; RTX 3090)
     "demograsp": (27.85, None), "rta_sv": (59.06, None), "rta_mv": (71.47, 1.019),
