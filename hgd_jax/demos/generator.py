@@ -108,7 +108,7 @@ class DemoConfig:
     w_trans: float = 0.5
     w_other: float = 0.05
     max_penetration: float = 0.005
-    max_tries: int = 16  # 4 until session 5: 8 of the 128 test demos then kept P_region off the part
+    max_tries: int = 16  # candidates per demonstration (``--max-tries 4`` rebuilds the validation set 72a939d72f74)
     target_points: int = 1024
     vertex_stride: int = 2
 

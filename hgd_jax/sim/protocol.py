@@ -375,7 +375,8 @@ def make_check_fn(objs: Sequence[CompoundObject], config: SimConfig | None = Non
     """A pure, jittable, vmappable MJX grasp check over ``objs``.
 
     Builds the stacked models on the host once (the objects padded to one layout, see
-    :class:`hgd_jax.sim.objects.Layout`) and returns ``check(obj_index, poses) -> GraspResult``:
+    :class:`hgd_jax.sim.objects.Layout`; call it outside traced code, as one builds a model's
+    parameters before jitting its apply) and returns ``check(obj_index, poses) -> GraspResult``:
     ``poses`` (..., 4, 4) float (gripper -> object frame, ``p_obj = R p_grip + t``, metres),
     ``obj_index`` int broadcastable to ``...`` (which of ``objs`` each grasp is on); every
     GraspResult field has shape ``...`` (``warnings`` is always 0: MJX raises none).  ``check``
