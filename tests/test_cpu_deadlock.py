@@ -14,7 +14,7 @@ from hgd_jax.sim import cpu_deadlock
     ("0.10.2", (0, 10, 2)), ("0.11.0.dev20261001", (0, 11, 0)), ("0.12.0rc1", (0, 12, 0)), ("0.4.35", (0, 4, 35)),
 ])
 def test_version_parse(text, want):
-    assert cpu_deadlock._version(text) == want
+    assert cpu_deadlock.version_tuple(text) == want
 
 
 @pytest.mark.parametrize("backend, version, want", [

@@ -6,22 +6,7 @@ import numpy as np
 import pytest
 
 from hgd_jax import sim
-from hgd_jax.shapes import CompoundObject, Primitive
-
-BOX = CompoundObject("box", "box", (Primitive("box", (0.02, 0.02, 0.04)),))  # 4 x 4 x 8 cm, 150 kg/m^3
-BAR = CompoundObject("bar", "bar", (Primitive("box", (0.15, 0.02, 0.02)),), density=2000.0)  # 30 cm, ~1 kg
-TOP_DOWN_X = np.diag([1.0, -1.0, -1.0])  # approach -z (from above), close along object x
-TOP_DOWN_Y = np.stack([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]], 1)  # approach -z, close along object y
-SIDE = np.stack([[0, 1, 0], [0, 0, 1], [1, 0, 0.0]], 1)  # approach +x, close along y
-
-
-def grasp(rot, centre):
-    """Pose whose grasp centre (0, 0, 0.1034 in the gripper frame) lies at `centre` (object frame)."""
-    h = np.eye(4)
-    h[:3, :3] = rot
-    h[:3, 3] = np.asarray(centre, float) - rot @ np.array([0, 0, 0.1034])
-    return h
-
+from tests.test_sim import BAR, BOX, SIDE, TOP_DOWN_X, TOP_DOWN_Y, grasp
 
 # the same 8 grasps on each object: successes, misses, collisions and slips between them
 POSES8 = np.stack([grasp(TOP_DOWN_X, [0, 0, 0]), grasp(TOP_DOWN_X, [0, 0.10, 0]), grasp(TOP_DOWN_X, [0, 0, -0.044]),

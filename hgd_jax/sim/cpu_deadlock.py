@@ -31,7 +31,7 @@ CPU_SAFE_CHUNK = 128  # grasps per MJX call on an affected CPU backend
 FIXED_IN = (0, 11)  # below: splits LAPACK batches over the pool (0.10.2 deadlocks; 0.11.2 does not)
 
 
-def _version(text: str) -> tuple[int, ...]:
+def version_tuple(text: str) -> tuple[int, ...]:
     """``"0.10.2"`` -> ``(0, 10, 2)``: the leading digits of each field, up to the first field
     without any (``"0.11.0.dev1"`` -> (0, 11, 0), ``"0.12.0rc1"`` -> (0, 12, 0))."""
     out = []
@@ -46,9 +46,9 @@ def _version(text: str) -> tuple[int, ...]:
 @functools.cache
 def jaxlib_version() -> tuple[int, ...]:
     try:
-        return _version(importlib.metadata.version("jaxlib"))
+        return version_tuple(importlib.metadata.version("jaxlib"))
     except importlib.metadata.PackageNotFoundError:  # a source build: trust jax's own number
-        return _version(jax.__version__)
+        return version_tuple(jax.__version__)
 
 
 def may_deadlock(backend: str | None = None, version: tuple[int, ...] | None = None) -> bool:

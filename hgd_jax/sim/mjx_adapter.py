@@ -54,6 +54,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from hgd_jax.sim.cpu_deadlock import version_tuple
+
 # --- quiet import of MJX ------------------------------------------------------------------------
 
 # MJX's messages for the optional Warp backend when the ``warp`` package is absent (the normal
@@ -98,23 +100,13 @@ class UnsupportedMJXError(RuntimeError):
     """The installed mujoco-mjx is not one whose internals :mod:`hgd_jax.sim.mjx_adapter` knows."""
 
 
-def _parse(text: str) -> tuple[int, ...]:
-    out = []
-    for part in str(text).split("."):
-        m = re.match(r"\d+", part)
-        if not m:
-            break
-        out.append(int(m.group()))
-    return tuple(out)
-
-
 @functools.cache
 def installed_version() -> tuple[int, ...]:
     """The installed mujoco-mjx version, e.g. ``(3, 17, 0)`` (``mujoco.__version__`` for a source build)."""
     try:
-        return _parse(importlib.metadata.version("mujoco-mjx"))
+        return version_tuple(importlib.metadata.version("mujoco-mjx"))
     except importlib.metadata.PackageNotFoundError:
-        return _parse(mujoco.__version__)
+        return version_tuple(mujoco.__version__)
 
 
 _MANIFOLD = "_create_contact_manifold"
