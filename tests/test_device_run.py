@@ -168,6 +168,7 @@ def test_dry_run_builds_every_stage_command_with_flags_its_module_has(tmp_path):
         for c in r["commands"]:
             module = c["argv"][c["argv"].index("-m") + 1]
             src = (device_run.REPO / (module.replace(".", "/") + ".py")).read_text()
+            src += (device_run.REPO / "experiments" / "cli.py").read_text()  # the shared options
             for flag in [a for a in c["argv"] if a.startswith("--")]:
                 assert f'"{flag}"' in src, (module, flag)
                 n += 1
