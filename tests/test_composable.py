@@ -213,7 +213,7 @@ def _doc_blocks():
 def test_docs_composing_code_blocks_run():
     blocks = _doc_blocks()
     assert len(blocks) >= 3
-    code = "\n".join(textwrap.dedent(b) for b in blocks) + "\nprint('DOCS-OK')\n"
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert r.returncode == 0 and "DOCS-OK" in r.stdout, r.stdout[-3000:] + r.stderr[-6000:]
+    code = "\n".join(textwrap.dedent(b) for b in blocks)
+    # in this process (the fresh-process case is tested above), so the compiled samplers of the
+    # other tests are reused; the blocks' asserts are the test
+    exec(compile(code, "docs/composing.md", "exec"), {"__name__": "docs_composing"})
