@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hgd_jax.nn import score_network as model_lib
 from hgd_jax import se3
@@ -29,16 +30,19 @@ T_MIN_TRAIN = 1e-5
 T_MIN_SAMPLE = 1e-3
 
 
+def _sigma(t, xp):
+    return xp.sqrt((xp.power(0.5, 2.0 * t) - 1.0) / (2.0 * math.log(0.5)))
+
+
 def sigma(t: jax.Array) -> jax.Array:
     """Noise level of diffusion time t in (0, 1]; dimensionless (rad and network units)."""
-    t = jnp.asarray(t, jnp.float32)
-    return jnp.sqrt((jnp.power(0.5, 2.0 * t) - 1.0) / (2.0 * math.log(0.5)))
+    return _sigma(jnp.asarray(t, jnp.float32), jnp)
 
 
 def sigma_static(t: float) -> float:
-    """:func:`sigma` of a static (Python) time as a Python float, for constants built
-    outside any trace."""
-    return math.sqrt((0.5 ** (2.0 * float(t)) - 1.0) / (2.0 * math.log(0.5)))
+    """:func:`sigma` of a static (Python) time as a Python float (float64 NumPy), for
+    constants built outside any trace."""
+    return float(_sigma(np.float64(t), np))
 
 
 class Normalized(NamedTuple):
