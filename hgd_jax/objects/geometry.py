@@ -8,6 +8,8 @@ surface, a lower bound outside, so ray marching with it never steps through a su
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
@@ -109,31 +111,67 @@ def primitive_mesh(p: Primitive, sphere_subdivisions: int = 2, capsule_count: in
     return m
 
 
-def to_trimesh(obj: CompoundObject) -> trimesh.Trimesh:
-    """One triangle mesh of the object (object frame, metres) with per-face part labels.
-
-    The mesh concatenates the primitives' surfaces (no boolean union, so faces inside
-    other primitives remain).  Per-face labels: ``mesh.metadata['face_parts']`` (F,) int
-    indices into ``mesh.metadata['part_names']`` (= ``obj.parts``), also stored as
-    ``mesh.face_attributes['part']``.
-    """
-    names = obj.parts
-    meshes, labels = [], []
-    for p in obj.primitives:
-        m = primitive_mesh(p)
-        meshes.append(m)
-        labels.append(np.full(len(m.faces), names.index(p.part), np.int32))
-    verts, faces, off = [], [], 0
-    for m in meshes:
+def concatenated_mesh(obj: CompoundObject) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """The primitives' surfaces side by side (object frame, metres; faces inside other
+    primitives remain) and each face's primitive index (F,)."""
+    meshes = [primitive_mesh(p) for p in obj.primitives]
+    verts, faces, prim, off = [], [], [], 0
+    for i, m in enumerate(meshes):
         verts.append(m.vertices)
         faces.append(m.faces + off)
+        prim.append(np.full(len(m.faces), i, np.int32))
         off += len(m.vertices)
-    face_parts = np.concatenate(labels)
-    mesh = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False,
+    mesh = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)
+    return mesh, np.concatenate(prim)
+
+
+def union_mesh(obj: CompoundObject) -> trimesh.Trimesh:
+    """Outer surface of the boolean union of the primitives' meshes (manifold3d): one
+    watertight mesh, object frame, metres, with no faces inside the solid.  Raises
+    ValueError when the union engine fails or returns a non-watertight or empty mesh."""
+    meshes = [primitive_mesh(p) for p in obj.primitives]
+    if len(meshes) == 1:
+        return meshes[0]
+    try:
+        mesh = trimesh.boolean.union(meshes, engine="manifold")
+    except Exception as e:  # the engine raises its own error types
+        raise ValueError(f"object {obj.name!r}: boolean union failed: {e}") from e
+    if len(mesh.faces) == 0 or not mesh.is_watertight:
+        raise ValueError(f"object {obj.name!r}: boolean union is empty or not watertight")
+    return mesh
+
+
+def to_trimesh(obj: CompoundObject) -> trimesh.Trimesh:
+    """Outer surface of the object (object frame, metres) with per-face part labels.
+
+    The mesh is the boolean union of the primitives' meshes (:func:`union_mesh`:
+    watertight, no interior faces; spheres and capsules are tessellated, so their faces
+    sit up to ~1 mm inside the exact surface).  Each face carries the part of the
+    primitive nearest its centroid (smallest absolute signed distance, :class:`ObjectSDF`).
+    Per-face labels: ``mesh.metadata['face_parts']`` (F,) int indices into
+    ``mesh.metadata['part_names']`` (= ``obj.parts``), also ``mesh.face_attributes['part']``;
+    ``mesh.metadata['union']`` is True.  If the union fails the primitives' surfaces are
+    concatenated instead (interior faces remain; labelled by their own primitive), with a
+    warning, and ``mesh.metadata['union']`` is False.
+    """
+    names = obj.parts
+    sdf = ObjectSDF(obj)
+    try:
+        mesh = union_mesh(obj)
+        union = True
+        prim = np.abs(sdf.per_primitive(mesh.triangles_center)).argmin(-1)
+    except ValueError as e:
+        warnings.warn(f"{e}; to_trimesh concatenates the primitives' surfaces instead", RuntimeWarning,
+                      stacklevel=2)
+        mesh, prim = concatenated_mesh(obj)
+        union = False
+    face_parts = sdf.part_of_primitive[prim].astype(np.int32)
+    mesh = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False,
                            face_attributes={"part": face_parts})
     mesh.metadata["part_names"] = names
     mesh.metadata["face_parts"] = face_parts
     mesh.metadata["name"] = obj.name
+    mesh.metadata["union"] = union
     return mesh
 
 
