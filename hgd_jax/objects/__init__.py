@@ -1,4 +1,5 @@
-"""Object library: procedural categories with part labels, user meshes, point clouds, grasp candidates.
+"""Object library: procedural categories with part labels, the training world (random shape
+families, splits), user meshes, point clouds, grasp candidates.
 
 Frames and units: object frame, metres, origin at the bounding-box centre (OakInk).
 """
@@ -8,7 +9,9 @@ from hgd_jax.objects.mesh_io import load_mesh, load_object
 from hgd_jax.objects.pointcloud import PointCloud, sample_mesh_surface, sample_partial, sample_surface
 from hgd_jax.objects.procedural import (CATEGORIES, SPLITS, categories, category_parts, make_object,
                                         object_split, split_of)
+from hgd_jax.objects.world import WORLD_SPLITS, WORLD_VERSION, ObjectSpec, WorldConfig, object_specs
 
-__all__ = ["CATEGORIES", "SPLITS", "GraspCandidates", "ObjectSDF", "PointCloud", "categories", "category_parts",
+__all__ = ["CATEGORIES", "SPLITS", "WORLD_SPLITS", "WORLD_VERSION", "GraspCandidates", "ObjectSDF", "ObjectSpec",
+           "PointCloud", "WorldConfig", "object_specs", "categories", "category_parts",
            "load_mesh", "load_object", "make_object", "object_bounds", "object_split", "sample_antipodal",
            "sample_antipodal_cloud", "sample_mesh_surface", "sample_partial", "sample_surface", "split_of", "to_trimesh"]

@@ -8,6 +8,7 @@ surface, a lower bound outside, so ray marching with it never steps through a su
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -89,6 +90,41 @@ def object_bounds(obj: CompoundObject) -> np.ndarray:
     """Exact axis-aligned bounds (2, 3) of the whole object, object frame, metres."""
     b = np.stack([primitive_bounds(p) for p in obj.primitives])
     return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
+
+
+# --------------------------------------------------------------------------- scaling
+
+
+def scale_primitive(p: Primitive, factors) -> Primitive:
+    """Primitive `p` under the object-frame map x -> diag(factors) @ x (factors (3,) > 0), exactly.
+
+    Uniform factors scale every kind.  Per-axis factors keep a box a box when its axes are
+    the object's axes (its rotation a signed permutation), turn a rotated box into the
+    convex hull of its 8 corners and map a convex hull's vertices; spheres and capsules
+    have no exact per-axis image, so they raise ValueError.
+    """
+    f = np.broadcast_to(np.asarray(factors, float), (3,))
+    if not np.all(np.isfinite(f) & (f > 0)):
+        raise ValueError(f"scale factors must be finite and > 0, got {f}")
+    pos = tuple(float(c) for c in f * np.asarray(p.pos, float))
+    if np.allclose(f, f[0], rtol=1e-12, atol=0):
+        s = float(f[0])
+        verts = None if p.vertices is None else np.asarray(p.vertices, float) * s
+        return dataclasses.replace(p, size=tuple(float(v) * s for v in p.size), pos=pos, vertices=verts)
+    rot = quat_to_matrix(p.quat)
+    if p.kind in ("sphere", "capsule"):
+        raise ValueError(f"a {p.kind} has no exact per-axis scaled image (factors {f})")
+    if p.kind == "box":
+        perm = np.abs(rot)
+        if np.allclose(perm, np.round(perm), atol=1e-9):  # axis-aligned up to a signed permutation
+            local = np.round(perm).T @ f  # the factor along each local axis
+            return dataclasses.replace(p, size=tuple(float(h * k) for h, k in zip(p.size, local)), pos=pos)
+        corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
+        local_v = corners * np.asarray(p.size, float)
+    else:
+        local_v = np.asarray(p.vertices, float)
+    verts = (local_v @ rot.T) * f  # object-frame offsets from the centre, scaled
+    return Primitive("convex", (), pos, (1.0, 0.0, 0.0, 0.0), verts, part=p.part)
 
 
 # --------------------------------------------------------------------------- meshes
