@@ -89,7 +89,7 @@ def test_no_tmp_files_left_and_foreign_file_rejected(tmp_path):
     trainer.save_train_state(path, state0, base, TINY, tcfg)
     assert os.listdir(tmp_path) == ["state.npz"]
     checkpoint.save_params(str(tmp_path / "p.npz"), state0.params, TINY)
-    with pytest.raises(ValueError, match="not an hgd-jax training checkpoint"):
+    with pytest.raises(ValueError, match="not a readable hgd-jax training checkpoint"):
         trainer.load_train_state(str(tmp_path / "p.npz"), opt)
 
 

@@ -113,5 +113,5 @@ def test_param_file_round_trip_and_structure_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         checkpoint.load_params(str(tmp_path / "missing.npz"))
     np.savez(str(tmp_path / "plain.npz"), a=np.zeros(3))
-    with pytest.raises(ValueError, match="not an hgd-jax"):
+    with pytest.raises(ValueError, match="not a readable hgd-jax parameter file"):
         checkpoint.load_params(str(tmp_path / "plain.npz"))

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hgd_jax import se3
+from hgd_jax import files, se3
 from hgd_jax.validation import check_vector, concrete, shape_of
 
 NUM_JOINTS = 16
@@ -338,6 +338,7 @@ def _to_numpy(obj, key: str = "?"):
     return obj
 
 
+MANO_WHAT = "MANO model pickle"
 MANO_REQUIRED_KEYS = ("v_template", "f", "J_regressor", "weights", "kintree_table",
                       "posedirs", "shapedirs")
 
@@ -367,11 +368,13 @@ def read_mano_pickle(path: str | os.PathLike) -> dict:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"MANO model file not found: {p}")
-    with open(p, "rb") as fh:
-        raw = _MANOUnpickler(fh, encoding="latin1").load()
+    raw = files.read_pickle(p, _MANOUnpickler, MANO_WHAT, encoding="latin1")
     if not isinstance(raw, dict):
-        raise ValueError(f"{p}: expected a dict pickle, got {type(raw).__name__}")
-    return {k: _to_numpy(v, k) for k, v in raw.items()}
+        raise files.FileFormatError(p, MANO_WHAT, f"expected a dict pickle, got {type(raw).__name__}")
+    try:
+        return {k: _to_numpy(v, k) for k, v in raw.items()}
+    except (TypeError, ValueError, AttributeError, KeyError, IndexError) as e:
+        raise files.FileFormatError(p, MANO_WHAT, f"{type(e).__name__}: {e}") from None
 
 
 def load_mano(path: str | os.PathLike | None = None, side: str = "right",
@@ -391,34 +394,44 @@ def _load_mano(path, side, dtype) -> HandModel:
     if p is None:
         raise FileNotFoundError(f"no MANO path given and ${MANO_ENV_VAR} is not set")
     d = read_mano_pickle(p)
+    try:
+        return _hand_model(p, d, dtype)
+    except files.FileFormatError:
+        raise
+    except (ValueError, TypeError, IndexError, KeyError, AttributeError) as e:
+        raise files.FileFormatError(p, MANO_WHAT, f"{type(e).__name__}: {e}") from None
+
+
+def _hand_model(p, d: dict, dtype) -> HandModel:
+    """The HandModel of MANO arrays ``d`` read from ``p`` (shapes and tree checked)."""
     missing = [k for k in MANO_REQUIRED_KEYS if k not in d]
     if missing:
-        raise ValueError(f"{p}: MANO file lacks keys {missing}")
+        raise files.FileFormatError(p, MANO_WHAT, f"MANO file lacks keys {missing}")
     v = np.asarray(d["v_template"], np.float64)
     nv = v.shape[0]
     expect = {"v_template": (nv, 3), "J_regressor": (NUM_JOINTS, nv), "weights": (nv, NUM_JOINTS),
               "posedirs": (nv, 3, 9 * (NUM_JOINTS - 1)), "kintree_table": (2, NUM_JOINTS)}
     for k, s in expect.items():
         if np.shape(d[k]) != s:
-            raise ValueError(f"{p}: MANO key {k!r} has shape {np.shape(d[k])}, expected {s}")
+            raise files.FileFormatError(p, MANO_WHAT, f"MANO key {k!r} has shape {np.shape(d[k])}, expected {s}")
     shapedirs = np.asarray(d["shapedirs"], np.float64)
     if shapedirs.ndim != 3 or shapedirs.shape[:2] != (nv, 3) or shapedirs.shape[2] < NUM_BETAS:
-        raise ValueError(f"{p}: shapedirs has shape {shapedirs.shape}, expected ({nv}, 3, >=10)")
+        raise files.FileFormatError(p, MANO_WHAT, f"shapedirs has shape {shapedirs.shape}, expected ({nv}, 3, >=10)")
     parents = np.asarray(d["kintree_table"])[0].astype(np.int64)
     parents = np.where(parents >= 2**31, -1, parents)
     if tuple(int(x) for x in parents) != PARENTS:
-        raise ValueError(f"{p}: kinematic tree {parents.tolist()} differs from MANO's {list(PARENTS)}")
+        raise files.FileFormatError(p, MANO_WHAT, f"kinematic tree {parents.tolist()} differs from MANO's {list(PARENTS)}")
     faces = np.asarray(d["f"]).astype(np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= nv:
-        raise ValueError(f"{p}: faces 'f' must be (F, 3) indices into {nv} vertices")
+        raise files.FileFormatError(p, MANO_WHAT, f"faces 'f' must be (F, 3) indices into {nv} vertices")
     if max(MANO_TIP_VERTICES) >= nv:
-        raise ValueError(f"{p}: {nv} vertices is too few for MANO's fingertip ids {MANO_TIP_VERTICES}")
+        raise files.FileFormatError(p, MANO_WHAT, f"{nv} vertices is too few for MANO's fingertip ids {MANO_TIP_VERTICES}")
     weights = np.asarray(d["weights"], np.float64)
     jreg = np.asarray(d["J_regressor"], np.float64)
     comps = np.asarray(d.get("hands_components", np.eye(45)), np.float64)
     mean = np.asarray(d.get("hands_mean", np.zeros(45)), np.float64)
     if comps.shape != (45, 45) or mean.shape != (45,):
-        raise ValueError(f"{p}: hands_components / hands_mean must be (45, 45) / (45,)")
+        raise files.FileFormatError(p, MANO_WHAT, f"hands_components / hands_mean must be (45, 45) / (45,)")
     part = np.argmax(weights, 1)
     rest_j = jreg @ v
     finger_axis = np.array([np.sign(rest_j[4, 0] - rest_j[0, 0]) or -1.0, 0.0, 0.0])

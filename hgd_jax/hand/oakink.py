@@ -15,9 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hgd_jax import files
 from hgd_jax.hand.mano import ManoParams, mano_params
 
 HAND_PARAM_KEYS = ("pose", "shape", "tsl")
+HAND_PARAM_WHAT = "OakInk hand_param pickle"
 
 
 class _ArrayUnpickler(pickle.Unpickler):
@@ -34,23 +36,19 @@ def load_hand_param(path: str | os.PathLike, strict: bool = True) -> ManoParams:
 
     Leading singleton axes ((1, 48) ...) are dropped.  ``strict`` rejects keys other than
     pose / shape / tsl; ``strict=False`` ignores them.  FileNotFoundError if missing,
-    ValueError for a malformed file.
+    :class:`hgd_jax.files.FileFormatError` (a ValueError naming the file) for a malformed one.
     """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"hand_param file not found: {p}")
-    try:
-        with open(p, "rb") as fh:
-            data = _ArrayUnpickler(fh, encoding="latin1").load()
-    except (pickle.UnpicklingError, EOFError, ValueError) as e:
-        raise ValueError(f"{p}: not a readable hand_param pickle ({e})") from None
+    data = files.read_pickle(p, _ArrayUnpickler, HAND_PARAM_WHAT, encoding="latin1")
     if not isinstance(data, dict):
-        raise ValueError(f"{p}: expected a dict with keys {HAND_PARAM_KEYS}, got {type(data).__name__}")
+        raise files.FileFormatError(p, HAND_PARAM_WHAT, f"expected a dict with keys {HAND_PARAM_KEYS}, got {type(data).__name__}")
     if not strict:
         data = {k: v for k, v in data.items() if k in HAND_PARAM_KEYS}
     missing = [k for k in HAND_PARAM_KEYS if k not in data]
     if missing:
-        raise ValueError(f"{p}: hand_param lacks keys {missing}")
+        raise files.FileFormatError(p, HAND_PARAM_WHAT, f"lacks keys {missing}")
     arrays = {}
     for k, v in data.items():
         a = np.asarray(v)
@@ -59,8 +57,8 @@ def load_hand_param(path: str | os.PathLike, strict: bool = True) -> ManoParams:
         arrays[k] = a
     try:
         return mano_params(arrays)
-    except ValueError as e:
-        raise ValueError(f"{p}: {e}") from None
+    except (ValueError, TypeError) as e:
+        raise files.FileFormatError(p, HAND_PARAM_WHAT, str(e)) from None
 
 
 def save_hand_param(path: str | os.PathLike, params: ManoParams | dict) -> Path:

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from hgd_jax.nn import score_network as model_lib
+from hgd_jax import files
 from hgd_jax.atomic import atomic_write_bytes
 
 FORMAT_NAME = "hgd-jax-params"
@@ -38,18 +39,25 @@ def flatten(tree, prefix: str) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in _named_leaves(tree, prefix)}
 
 
-def unflatten_like(template, arrays: dict[str, np.ndarray], prefix: str, source: str = "file"):
-    """Rebuild a pytree with ``template``'s structure from flat arrays; clear errors if they differ."""
+def unflatten_like(template, arrays: dict[str, np.ndarray], prefix: str, source: str = "file",
+                   what: str = "hgd-jax file"):
+    """Rebuild a pytree with ``template``'s structure from flat arrays.
+
+    :class:`hgd_jax.files.FileFormatError` (naming ``source``) when the names or shapes differ
+    from the template's, or a floating-point array holds NaN or inf."""
     flat_t = dict(_named_leaves(template, prefix))
     want, have = set(flat_t), {k for k in arrays if k.startswith(prefix + "/")}
     if want != have:
         missing, extra = sorted(want - have), sorted(have - want)
-        raise ValueError(
-            f"{source}: parameter structure does not match the model config: "
+        raise files.FileFormatError(
+            source, what, f"parameter structure does not match the model config: "
             f"{len(missing)} missing (e.g. {missing[:3]}), {len(extra)} unexpected (e.g. {extra[:3]})")
     for k, v in flat_t.items():
         if tuple(arrays[k].shape) != tuple(v.shape):
-            raise ValueError(f"{source}: {k} has shape {arrays[k].shape}, the model expects {v.shape}")
+            raise files.FileFormatError(source, what, f"{k} has shape {arrays[k].shape}, the model expects {v.shape}")
+        a = arrays[k]
+        if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+            raise files.FileFormatError(source, what, f"{k} holds {int(np.sum(~np.isfinite(a)))} non-finite values")
     leaves = [arrays[k] for k in flat_t]  # same order as tree_flatten
     treedef = jax.tree_util.tree_structure(template)
     return jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
@@ -71,23 +79,37 @@ def save_params(path: str, params, cfg: model_lib.ModelConfig, meta: dict | None
     save_npz(path, arrays)
 
 
-def read_npz(path: str) -> dict[str, np.ndarray]:
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no parameter file at {path}")
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+def read_npz(path: str, what: str = "hgd-jax parameter file") -> dict[str, np.ndarray]:
+    """The arrays of ``path``: FileNotFoundError when missing, :class:`hgd_jax.files.FileFormatError`
+    when damaged (truncated, random bytes, not an npz)."""
+    return files.read_npz(path, what)
+
+
+def read_record(arrays: dict, path: str, what: str, format_name: str, max_version: int) -> dict:
+    """The JSON config record of a file of ``format_name``, its format and version checked."""
+    if str(arrays.get("__format__", "")) != format_name:
+        raise files.FileFormatError(path, what, f"no '__format__' = {format_name!r}")
+    try:
+        version = int(arrays["__version__"])
+        record = json.loads(str(arrays["__config__"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise files.FileFormatError(path, what, f"bad header: {type(e).__name__}: {e}") from None
+    if version > max_version:
+        raise files.FileFormatError(path, what, f"format version {version}; this hgd-jax reads up to {max_version}")
+    if not isinstance(record, dict):
+        raise files.FileFormatError(path, what, "'__config__' is not a JSON object")
+    return record
 
 
 def load_params(path: str):
     """Read a file written by :func:`save_params` -> (params, ModelConfig, meta)."""
-    arrays = read_npz(path)
-    if str(arrays.get("__format__", "")) != FORMAT_NAME:
-        raise ValueError(f"{path} is not an hgd-jax parameter file (no '__format__' = {FORMAT_NAME!r})")
-    version = int(arrays["__version__"])
-    if version > FORMAT_VERSION:
-        raise ValueError(f"{path} has format version {version}; this hgd-jax reads up to {FORMAT_VERSION}")
-    record = json.loads(str(arrays["__config__"]))
-    cfg = model_lib.ModelConfig.from_dict(record["model"])
+    what = "hgd-jax parameter file"
+    arrays = read_npz(path, what)
+    record = read_record(arrays, path, what, FORMAT_NAME, FORMAT_VERSION)
+    try:
+        cfg = model_lib.ModelConfig.from_dict(record["model"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise files.FileFormatError(path, what, f"bad model config: {type(e).__name__}: {e}") from None
     template = jax.eval_shape(lambda: model_lib.init(jax.random.PRNGKey(0), cfg))
-    params = unflatten_like(template, arrays, "params", source=path)
+    params = unflatten_like(template, arrays, "params", source=path, what=what)
     return params, cfg, record.get("meta", {})

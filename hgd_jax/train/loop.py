@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from hgd_jax import files
 from hgd_jax.train import checkpoint
 from hgd_jax.nn import score_network as model_lib
 from hgd_jax.train import step as training
@@ -139,15 +140,20 @@ def save_train_state(path: str, state: training.TrainState, base_key: jax.Array,
 
 def load_train_state(path: str, optimizer):
     """-> (state, base_key, model_cfg, train_cfg, record). Clear errors on a foreign file."""
-    arrays = checkpoint.read_npz(path)
-    if str(arrays.get("__format__", "")) != CKPT_FORMAT:
-        raise ValueError(f"{path} is not an hgd-jax training checkpoint")
-    record = json.loads(str(arrays["__config__"]))
-    model_cfg = model_lib.ModelConfig.from_dict(record["model"])
-    train_cfg = training.TrainConfig(**record["train"])
+    what = "hgd-jax training checkpoint"
+    arrays = checkpoint.read_npz(path, what)
+    record = checkpoint.read_record(arrays, path, what, CKPT_FORMAT, CKPT_VERSION)
+    try:
+        model_cfg = model_lib.ModelConfig.from_dict(record["model"])
+        train_cfg = training.TrainConfig(**record["train"])
+        base_key = jnp.asarray(files.field(arrays, "__base_key__", path, what))
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, files.FileFormatError):
+            raise
+        raise files.FileFormatError(path, what, f"bad config record: {type(e).__name__}: {e}") from None
     template = jax.eval_shape(lambda: training.init_state(jax.random.PRNGKey(0), model_cfg, optimizer)._asdict())
-    state = training.TrainState(**checkpoint.unflatten_like(template, arrays, "state", source=path))
-    return state, jnp.asarray(arrays["__base_key__"]), model_cfg, train_cfg, record
+    state = training.TrainState(**checkpoint.unflatten_like(template, arrays, "state", source=path, what=what))
+    return state, base_key, model_cfg, train_cfg, record
 
 
 def export_params(ckpt_path: str, out_path: str, optimizer, use_ema: bool = True, meta: dict | None = None):

@@ -1,0 +1,95 @@
+"""Reading the project's files: one error type for a file that exists but cannot be read.
+
+Every reader of a file the project writes or takes (parameter files, training states,
+dataset and label shards, manifests, MANO and OakInk pickles) raises
+
+- ``FileNotFoundError`` when the file is not there, and
+- :class:`FileFormatError` (a ``ValueError``) when it is there but is not what the reader
+  expects: truncated, random bytes, an empty file, another program's file, a file of the
+  right kind with a missing field or a wrong shape.  The message starts with the path and
+  says what is wrong; ``.path`` holds the path and ``.what`` the kind of file expected.
+
+The helpers here turn the libraries' own exceptions (``zipfile.BadZipFile``, ``EOFError``,
+``pickle.UnpicklingError``, numpy's advice about ``allow_pickle``, ``json.JSONDecodeError``)
+into that error, so a caller catches one type.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import zipfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+# What a damaged file can make the libraries raise while reading it
+_READ_ERRORS = (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError, KeyError, TypeError,
+                IndexError, AttributeError, zlib.error, UnicodeDecodeError, OSError, OverflowError,
+                MemoryError, ImportError)
+
+
+class FileFormatError(ValueError):
+    """A file exists but is not a readable ``what``: ``str(e)`` starts with the path."""
+
+    def __init__(self, path, what: str, problem: str):
+        self.path, self.what, self.problem = os.fspath(path), what, problem
+        super().__init__(f"{self.path}: not a readable {what} ({problem})")
+
+
+def _check_exists(path, what: str) -> Path:
+    p = Path(os.fspath(path))
+    if not p.is_file():
+        raise FileNotFoundError(f"no {what} at {p}")
+    return p
+
+
+def _problem(e: BaseException) -> str:
+    msg = str(e).split("\n")[0]
+    if "allow_pickle" in msg:  # numpy's advice does not apply: our files never hold objects
+        msg = "it holds Python objects or is not a numpy file"
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
+def read_npz(path, what: str = "numpy .npz file") -> dict[str, np.ndarray]:
+    """All arrays of an ``.npz`` file, read eagerly (so every member's CRC is checked).
+
+    FileNotFoundError when missing; :class:`FileFormatError` when damaged or not an npz."""
+    p = _check_exists(path, what)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise FileFormatError(p, what, "a single .npy array, not an .npz archive")
+            return {k: np.asarray(z[k]) for k in z.files}
+    except FileFormatError:
+        raise
+    except _READ_ERRORS as e:
+        raise FileFormatError(p, what, _problem(e)) from None
+
+
+def read_json(path, what: str = "JSON file"):
+    """The parsed JSON of ``path``; FileNotFoundError / :class:`FileFormatError`."""
+    p = _check_exists(path, what)
+    try:
+        return json.loads(p.read_text())
+    except _READ_ERRORS as e:
+        raise FileFormatError(p, what, _problem(e)) from None
+
+
+def read_pickle(path, unpickler: type[pickle.Unpickler], what: str, **kwargs):
+    """Unpickle ``path`` with ``unpickler`` (a restricted :class:`pickle.Unpickler` subclass:
+    callers allow only the classes their format needs); FileNotFoundError / :class:`FileFormatError`."""
+    p = _check_exists(path, what)
+    try:
+        with open(p, "rb") as fh:
+            return unpickler(fh, **kwargs).load()
+    except _READ_ERRORS as e:
+        raise FileFormatError(p, what, _problem(e)) from None
+
+
+def field(arrays: dict, key: str, path, what: str) -> np.ndarray:
+    """``arrays[key]``, or :class:`FileFormatError` naming the missing field."""
+    if key not in arrays:
+        raise FileFormatError(path, what, f"no field {key!r}")
+    return arrays[key]

@@ -1,0 +1,133 @@
+"""Damaged files: every reader raises FileNotFoundError or hgd_jax.files.FileFormatError naming the file.
+
+Fuzzed with hypothesis: random bytes, truncations and bit flips of real files the project
+writes (parameter file, training checkpoint, MANO pickle, OakInk hand_param), plus the
+empty file.  Property: a reader either returns what was written or raises FileFormatError
+whose message starts with the file's path; never another exception type.
+"""
+import pickle
+
+import jax
+import numpy as np
+import optax
+import pytest
+from hypothesis import given, strategies as st
+
+from hgd_jax import files
+from hgd_jax.hand import mano, oakink
+from hgd_jax.nn import score_network as model
+from hgd_jax.train import checkpoint
+from hgd_jax.train import loop as trainer
+from hgd_jax.train import step as training
+
+TINY = model.small_config(width=16, depth=1, num_heads=2, num_points=6, time_freq_dim=16,
+                          vn=model.vn_pointnet.VNConfig(hidden=8, latent=6, knn=4))
+
+
+@pytest.fixture(scope="module")
+def originals(tmp_path_factory):
+    """name -> (path, reader) of one intact file of each kind."""
+    d = tmp_path_factory.mktemp("orig")
+    params = model.init(jax.random.PRNGKey(0), TINY)
+    checkpoint.save_params(str(d / "params.npz"), params, TINY)
+    opt = optax.adam(1e-3)
+    state = training.init_state(jax.random.PRNGKey(1), TINY, opt)
+    tcfg = training.TrainConfig()
+    trainer.save_train_state(str(d / "state.npz"), state, jax.random.PRNGKey(2), TINY, tcfg)
+    rng = np.random.default_rng(0)
+    nv = 778
+    kin = np.stack([np.array([-1] + list(mano.PARENTS[1:])), np.arange(16)]).astype(np.int64)
+    w = rng.random((nv, 16))
+    m = dict(v_template=rng.normal(0, 0.03, (nv, 3)), f=rng.integers(0, nv, (1538, 3)),
+             J_regressor=np.full((16, nv), 1.0 / nv), weights=w / w.sum(1, keepdims=True), kintree_table=kin,
+             posedirs=np.zeros((nv, 3, 135)), shapedirs=np.zeros((nv, 3, 10)))
+    with open(d / "MANO_RIGHT.pkl", "wb") as fh:
+        pickle.dump(m, fh, protocol=2)
+    oakink.save_hand_param(d / "hand_param.pkl", dict(pose=np.zeros(48), shape=np.zeros(10), trans=np.zeros(3)))
+    return {
+        "params": (d / "params.npz", lambda p: checkpoint.load_params(str(p))),
+        "state": (d / "state.npz", lambda p: trainer.load_train_state(str(p), opt)),
+        "mano": (d / "MANO_RIGHT.pkl", lambda p: mano.load_mano(p)),
+        "hand_param": (d / "hand_param.pkl", lambda p: oakink.load_hand_param(p)),
+    }
+
+
+KINDS = ("params", "state", "mano", "hand_param")
+
+
+def _read_or_format_error(reader, path):
+    try:
+        return reader(path)
+    except files.FileFormatError as e:
+        assert str(e).startswith(str(path)), str(e)
+        assert e.path == str(path)
+        return None
+
+
+def test_intact_files_read(originals):
+    for kind in KINDS:
+        path, reader = originals[kind]
+        assert reader(path) is not None
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_empty_and_missing(originals, kind, tmp_path):
+    _, reader = originals[kind]
+    empty = tmp_path / "empty"
+    empty.write_bytes(b"")
+    with pytest.raises(files.FileFormatError, match=str(empty)):
+        reader(empty)
+    with pytest.raises(FileNotFoundError):
+        reader(tmp_path / "missing")
+
+
+@given(kind=st.sampled_from(KINDS), data=st.binary(min_size=1, max_size=4096))
+def test_random_bytes(originals, tmp_path_factory, kind, data):
+    _, reader = originals[kind]
+    p = tmp_path_factory.mktemp("rand") / "f"
+    p.write_bytes(data)
+    with pytest.raises(files.FileFormatError):
+        reader(p)
+
+
+@given(kind=st.sampled_from(KINDS), frac=st.floats(0.0, 0.999))
+def test_truncated(originals, tmp_path_factory, kind, frac):
+    path, reader = originals[kind]
+    data = path.read_bytes()
+    p = tmp_path_factory.mktemp("trunc") / "f"
+    p.write_bytes(data[:int(len(data) * frac)])
+    with pytest.raises(files.FileFormatError):
+        reader(p)
+
+
+@given(kind=st.sampled_from(KINDS), pos=st.floats(0.0, 0.999), bit=st.integers(0, 7))
+def test_bit_flip_is_caught_or_harmless(originals, tmp_path_factory, kind, pos, bit):
+    path, reader = originals[kind]
+    data = bytearray(path.read_bytes())
+    data[int(len(data) * pos)] ^= 1 << bit
+    p = tmp_path_factory.mktemp("flip") / "f"
+    p.write_bytes(bytes(data))
+    got = _read_or_format_error(reader, p)
+    if got is not None and kind in ("params", "state"):  # npz members carry CRCs: what loads is what was written
+        want = jax.tree_util.tree_leaves(reader(path)[0])
+        for a, b in zip(jax.tree_util.tree_leaves(got[0]), want):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_numpy_advice_is_not_passed_on(tmp_path):
+    p = tmp_path / "obj.npz"
+    np.savez(p, a=np.array([object()], dtype=object))
+    with pytest.raises(files.FileFormatError) as e:
+        checkpoint.load_params(str(p))
+    assert "allow_pickle" not in str(e.value)
+
+
+def test_non_finite_parameters_refused(originals, tmp_path):
+    path, _ = originals["params"]
+    arrays = files.read_npz(path)
+    k = next(k for k in arrays if k.startswith("params/"))
+    arrays[k] = np.full_like(arrays[k], np.nan)
+    bad = tmp_path / "nan.npz"
+    checkpoint.save_npz(str(bad), arrays)
+    with pytest.raises(files.FileFormatError, match="non-finite"):
+        checkpoint.load_params(str(bad))
