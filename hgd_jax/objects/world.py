@@ -60,6 +60,8 @@ class WorldConfig:
       admit a uniform scale only).
     density_range (kg/m^3, log-uniform), friction_range (uniform): the categories' materials.
     mesh_max_hulls: most convex hulls per decomposed mesh (blob, real).
+    blob_concavity: CoACD concavity threshold of the blobs (smooth shapes: coarser than the
+      default of ``hgd_jax.sim.from_trimesh``, which the real meshes keep).
     cache_dir: folder of cached decompositions (None: no cache).
     """
 
@@ -76,6 +78,7 @@ class WorldConfig:
     density_range: tuple[float, float] = fam.SOLID_DENSITY
     friction_range: tuple[float, float] = fam.FRICTION
     mesh_max_hulls: int = fam.MAX_GEOMS
+    blob_concavity: float = 0.1
     cache_dir: str | None = "data_cache/decomp"
 
     def __post_init__(self):
@@ -97,6 +100,8 @@ class WorldConfig:
             raise ValueError("scale_range must be 0 < lo <= hi and anisotropy >= 0")
         if not 0 < self.size_range[0] < self.size_range[1]:
             raise ValueError("size_range must be 0 < lo < hi (metres)")
+        if self.mesh_max_hulls < 1 or not self.blob_concavity > 0:
+            raise ValueError("mesh_max_hulls must be >= 1 and blob_concavity > 0")
 
 
 def default_config(**overrides) -> WorldConfig:
@@ -189,10 +194,10 @@ def widen(obj: CompoundObject, rng: np.random.Generator, config: WorldConfig | N
     return dataclasses.replace(obj, primitives=prims, density=density, friction=friction)
 
 
-def _mesh_object(mesh, name: str, family: str, density: float, friction: float, cfg: WorldConfig) -> CompoundObject:
+def _mesh_object(mesh, name: str, family: str, density: float, friction: float, cfg: WorldConfig,
+                 **kwargs) -> CompoundObject:
     from hgd_jax.sim import from_trimesh
 
-    kwargs = {}
     if cfg.cache_dir is not None and "cache_dir" in inspect.signature(from_trimesh).parameters:
         kwargs["cache_dir"] = cfg.cache_dir
     return from_trimesh(mesh, name=name, category=family, max_hulls=cfg.mesh_max_hulls, density=density,
@@ -228,5 +233,5 @@ def make(spec: ObjectSpec, config: WorldConfig | None = None) -> CompoundObject:
         rng = fam.family_rng(family, seed)
         mesh = fam.blob_mesh(rng)
         density, friction = fam.blob_material(rng)
-        return _mesh_object(mesh, spec.object_id, family, density, friction, cfg)
+        return _mesh_object(mesh, spec.object_id, family, density, friction, cfg, concavity=cfg.blob_concavity)
     return fam.make_family_object(family, seed, name=spec.object_id)
