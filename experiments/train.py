@@ -9,7 +9,9 @@ Paper-size model on the GPU (DiT depth 4, width 128, 30 gripper points, 32 objec
     python -m experiments.train --config paper --data data/grasps_full --steps 20000 --out runs/dit
     python -m experiments.train --config paper --backbone mlp --data data/grasps_full --out runs/mlp
 
-``--resume`` continues a run exactly (same batches, same noise) from ``<out>/state.npz``.
+``--resume`` continues a run exactly (same batches, same noise) from ``<out>/state.npz``;
+``log.csv``'s wall time goes on from its last row.  A ``--out`` folder that holds a run
+(``state.npz`` or ``log.csv``) is refused unless ``--resume`` or ``--overwrite`` is given.
 Data: a dataset directory made by ``experiments.make_dataset`` (procedural or converted
 ACRONYM), or ``--acronym DIR --mesh-root DIR`` to read ACRONYM .h5 files directly.
 Outputs in ``--out``: ``state.npz`` (full training state, atomic), ``params.npz`` (EMA
@@ -53,7 +55,8 @@ def parse_args(argv=None):
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="run directory (default runs/<backbone>-<config>)")
-    p.add_argument("--resume", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+    p.add_argument("--overwrite", action="store_true", help="start afresh in an --out that holds a run (deletes its log)")
     p.add_argument("--ckpt-every", type=int, default=None, help="steps between checkpoints (default: every call)")
     p.add_argument("--time-limit", type=float, default=None,
                    help="stop (checkpoint + export) after the call that passes this many seconds")
@@ -112,6 +115,18 @@ def plot_log(log_path: str, png_path: str, title: str) -> None:
     fig.tight_layout(); fig.savefig(png_path, dpi=120); plt.close(fig)
 
 
+def last_wall_s(log_path: str) -> float:
+    """The last row's wall_s of a training log (0 when there is none)."""
+    if not os.path.exists(log_path):
+        return 0.0
+    with open(log_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        return float(rows[-1]["wall_s"]) if rows else 0.0
+    except (KeyError, ValueError):
+        return 0.0
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     sz = dict(SIZES[args.config])
@@ -122,6 +137,12 @@ def main(argv=None) -> int:
     out = args.out or os.path.join("runs", f"{args.backbone}-{args.config}")
     os.makedirs(out, exist_ok=True)
     state_path, log_path = os.path.join(out, "state.npz"), os.path.join(out, "log.csv")
+    if args.resume and args.overwrite:
+        raise SystemExit("--resume and --overwrite exclude each other")
+    held = [f for f in (state_path, log_path) if os.path.exists(f)]
+    if held and not (args.resume or args.overwrite):
+        raise SystemExit(f"{out} holds a run ({', '.join(os.path.basename(f) for f in held)}): pass --resume to "
+                         f"continue it or --overwrite to start afresh there")
 
     if args.config == "paper":
         model_cfg = model_lib.ModelConfig(backbone=args.backbone, compute_dtype=args.dtype)
@@ -167,6 +188,7 @@ def main(argv=None) -> int:
     extra = {"data_hash": data_hash, "data": args.acronym or args.data, "sizes": sz}
     bar = tqdm(total=total, initial=start, desc=f"train {model_cfg.backbone}", unit="step")
     t0 = time.perf_counter()
+    wall_before = last_wall_s(log_path)  # seconds the run had taken before this call (resume)
     last_ckpt = start
     step = start
     while step < total:
@@ -180,7 +202,7 @@ def main(argv=None) -> int:
             bar.close()
             raise SystemExit(f"non-finite loss near step {step}; last good checkpoint: {state_path}")
         write_log(log_path, [{"step": step, "loss": float(np.mean(m["loss"])), "grad_norm": float(np.mean(m["grad_norm"])),
-                              "wall_s": time.perf_counter() - t0}], header=not os.path.exists(log_path))
+                              "wall_s": wall_before + time.perf_counter() - t0}], header=not os.path.exists(log_path))
         bar.update(n)
         bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}")
         if step - last_ckpt >= ckpt_every or step >= total:
@@ -194,7 +216,8 @@ def main(argv=None) -> int:
     trainer.export_params(state_path, os.path.join(out, "params.npz"), optimizer)
     if not args.no_plot:
         plot_log(log_path, os.path.join(out, "loss.png"), f"{model_cfg.backbone} ({args.config})")
-    print(f"done: {step} steps in {time.perf_counter() - t0:.1f} s -> {out}/params.npz", file=sys.stderr)
+    print(f"done: {step - start} steps in {time.perf_counter() - t0:.1f} s (step {step} of {total}) -> "
+          f"{out}/params.npz", file=sys.stderr)
     return 0
 
 

@@ -128,8 +128,11 @@ def test_train_cli_runs_and_resumes(tmp_path):
     common = ["--data", data, "--batch-objects", "2", "--grasps-per-object", "4", "--points", "32",
               "--steps-per-call", "2", "--no-plot", "--out", str(tmp_path / "run")]
     assert train.main(common + ["--steps", "2"]) == 0
+    with pytest.raises(SystemExit, match="holds a run"):  # a second plain run may not erase the first
+        train.main(common + ["--steps", "4"])
     assert train.main(common + ["--steps", "4", "--resume"]) == 0
     log = np.genfromtxt(str(tmp_path / "run" / "log.csv"), delimiter=",", names=True)
     assert list(log["step"]) == [2, 4] and np.all(np.isfinite(log["loss"]))
+    assert log["wall_s"][1] > log["wall_s"][0]  # the resumed call's wall time goes on from the first's
     p, cfg, meta = checkpoint.load_params(str(tmp_path / "run" / "params.npz"))
     assert meta["step"] == 4
