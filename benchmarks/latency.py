@@ -2,6 +2,7 @@
 
     python -m benchmarks.latency                      # defaults for the device found
     python -m benchmarks.latency --model paper --out benchmarks/results/latency-h100.json
+    python -m benchmarks.latency --schedule paper,flow     # both samplers, same run, speed-up per case
 
 Cases: 1, 10, 100, 1000 grasps on one object and 32 objects x 100 grasps (vmap over
 objects).  For each: compile time, median / p10 / p90 / min of >= 20 timed runs after a
@@ -12,6 +13,13 @@ project's 2-core CPU machine by ours.  Both reference sets are for the paper-siz
 the paper's schedule and a 1024-point cloud, one object, guided; the ratios are printed
 and recorded only for rows of that configuration (``reference_ratios``), never for
 ``--model small``, ``--schedule small`` or other cloud sizes, which do different work.
+
+``--schedule`` takes a comma-separated list (``paper``: 70 x 2 + 50 Langevin steps;
+``small``: 20 x 2 + 10; ``flow``: the probability-flow sampler,
+:func:`hgd_jax.diffusion.probability_flow.default_config`, 15 network calls); every case
+runs once per schedule, and rows of a schedule other than the first carry
+``speedup_over_<first>``: the first schedule's median / this row's median, same case,
+same run.
 
 Reference numbers and their sources:
 - ``PAPER_GPU_S``: the HGDiffuser paper's headline table (RTX 3090, PyTorch): 0.191 s for
@@ -41,6 +49,20 @@ from hgd_jax.diffusion import guidance
 from hgd_jax.nn import score_network as model_lib
 from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.diffusion import grasp_sampler as sampling
+from hgd_jax.diffusion import probability_flow
+
+SCHEDULES = ("paper", "small", "flow")
+
+
+def schedule_config(name: str):
+    """The sampler config of a ``--schedule`` name (see the module docstring)."""
+    if name == "paper":
+        return sampler_lib.SamplerConfig()
+    if name == "small":
+        return sampler_lib.small_sampler_config()
+    if name == "flow":
+        return probability_flow.default_config()
+    raise ValueError(f"unknown schedule {name!r}; known: {', '.join(SCHEDULES)}")
 
 PAPER_GPU_S = {1: 0.191, 100: 0.716}  # HGDiffuser paper, RTX 3090, PyTorch: seconds for 1 / 100 samples
 # The authors' PyTorch sampler on this project's 2-core CPU machine (torch 2.14.1, median of 5), seconds
@@ -156,14 +178,21 @@ def main(argv=None):
     ap.add_argument("--objects", default="4x100" if on_cpu else "32x100", help="OxG case (vmap over objects); '' to skip")
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--schedule", choices=["paper", "small"], default="paper",
-                    help="paper: 70 levels x 2 steps + 50 refinement steps")
+    ap.add_argument("--schedule", default="paper",
+                    help="comma-separated schedules, each case timed with every one: paper (70 levels x 2 steps "
+                         "+ 50 refinement steps), small (20 x 2 + 10), flow (probability flow, 15 network calls)")
     ap.add_argument("--kernel", choices=["xla", "pallas", "both"], default="xla",
                     help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.nn.fused_dit)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/latency-<device>.json)")
     args = ap.parse_args(argv)
 
-    sc = sampler_lib.SamplerConfig() if args.schedule == "paper" else sampler_lib.small_sampler_config()
+    names = [n for n in args.schedule.split(",") if n]
+    if not names or len(set(names)) != len(names):
+        ap.error(f"--schedule: a comma-separated list of distinct names from {SCHEDULES}, got {args.schedule!r}")
+    try:
+        schedules = {n: schedule_config(n) for n in names}
+    except ValueError as e:
+        ap.error(str(e))
     backbones = ["dit", "mlp"] if args.backbone == "both" else [args.backbone]
     dev = device_name()
     rows = []
@@ -173,7 +202,8 @@ def main(argv=None):
 
     def write_json():  # after every case, so a run cut short by a timeout keeps what it measured
         atomic.atomic_write_text(out, json.dumps({"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,
-                                "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
+                                "schedules": {n: {"type": type(c).__name__, **dataclasses.asdict(c),
+                                                  "network_calls": sampling.num_calls(c)} for n, c in schedules.items()},
                                 "repeats": args.repeats, "rows": rows}, indent=1))
 
     kernels = ["xla", "pallas"] if args.kernel == "both" else [args.kernel]
@@ -186,7 +216,7 @@ def main(argv=None):
         if args.objects:
             o, g = (int(v) for v in args.objects.lower().split("x"))
             cases.append((o, g))
-        for n_obj, n_grasp in cases:
+        for (n_obj, n_grasp), (sname, sc) in ((c, s) for c in cases for s in schedules.items()):
             fn1 = sampling.make_grasp_sampler(cfg, sc, n_grasp, guided=True, init="prior")
             if n_obj == 1:
                 def make_args(i, n_grasp=n_grasp):
@@ -207,30 +237,37 @@ def main(argv=None):
             compiled, compile_s, times = time_case(fn, make_args, args.repeats)
             med = statistics.median(times)
             fl = per_step_flops(params, cfg, n_grasp, random_cloud(key, args.points))
-            flops = None if fl is None else n_obj * (fl[0] * sc.num_steps + fl[1])
+            calls = sampling.num_calls(sc)
+            flops = None if fl is None else n_obj * (fl[0] * calls + fl[1])
             row = {
-                "backbone": bb, "kernel": kern, "objects": n_obj, "grasps": n_grasp, "median_s": med,
+                "backbone": bb, "kernel": kern, "schedule": sname, "network_calls": calls,
+                "objects": n_obj, "grasps": n_grasp, "median_s": med,
                 "p10_s": float(np.percentile(times, 10)), "p90_s": float(np.percentile(times, 90)),
                 "min_s": min(times), "compile_s": compile_s, "flops": flops,
                 "xla_whole_call_flops": _flops(compiled),
                 "tflops_per_s": None if flops is None else flops / med / 1e12,
             }
-            row.update(reference_ratios(args.model, args.schedule, args.points, on_cpu, bb, n_obj, n_grasp,
-                                        med, sc.num_steps))
+            row.update(reference_ratios(args.model, sname, args.points, on_cpu, bb, n_obj, n_grasp, med, calls))
+            first = [r for r in rows if r["schedule"] == names[0] and (r["backbone"], r["kernel"], r["objects"],
+                                                                        r["grasps"]) == (bb, kern, n_obj, n_grasp)]
+            if sname != names[0] and first:
+                row[f"speedup_over_{names[0]}"] = first[0]["median_s"] / med
             rows.append(row)
             write_json()
-            print(f"{bb:4s} {kern:6s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
+            print(f"{bb:4s} {kern:6s} {sname:6s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
                   f"(p10 {row['p10_s']*1e3:.2f}, p90 {row['p90_s']*1e3:.2f}), compile {compile_s:.1f} s", flush=True)
 
-    print(f"\nDevice: {dev}; jax {jax.__version__}; model {args.model}; schedule {sc.num_levels}x{sc.steps_per_level}"
-          f"+{sc.refine_steps} steps; cloud {args.points} points; guided; {args.repeats} timed runs")
-    if not any(reference_ratios(args.model, args.schedule, args.points, on_cpu, bb, 1, g, 1.0, sc.num_steps)
-               for bb in backbones for g in (1, 10, 100)):
+    desc = ", ".join(f"{n} ({sampling.num_calls(c)} network calls)" for n, c in schedules.items())
+    print(f"\nDevice: {dev}; jax {jax.__version__}; model {args.model}; schedules {desc}; "
+          f"cloud {args.points} points; guided; {args.repeats} timed runs")
+    if not any(reference_ratios(args.model, n, args.points, on_cpu, bb, 1, g, 1.0, sampling.num_calls(c))
+               for bb in backbones for g in (1, 10, 100) for n, c in schedules.items()):
         print(f"(no reference ratios: the paper's and the authors' times are for --model paper --schedule paper "
               f"--points {REFERENCE_POINTS})")
-    hdr = f"| backbone | kernel | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | TFLOP/s | paper/ours |"
+    hdr = (f"| backbone | kernel | schedule | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | "
+           f"TFLOP/s | {names[0]} / this | paper/ours |")
     print(hdr)
-    print("|" + "---|" * 9)
+    print("|" + "---|" * 11)
     for r in rows:
         ratio = r.get("paper_1_grasp_over_ours") or r.get("paper_100_grasps_over_ours")
         extra = f"{ratio:.2f}x" if ratio else "-"
@@ -239,8 +276,11 @@ def main(argv=None):
                       f"{r['authors_pytorch_same_cpu_per_step_over_ours']:.1f}x per step)")
         gf = "-" if r["flops"] is None else f"{r['flops']/1e9:.2f}"
         tf = "-" if r["tflops_per_s"] is None else f"{r['tflops_per_s']:.2f}"
-        print(f"| {r['backbone']} | {r['kernel']} | {r['objects']} x {r['grasps']} | {r['median_s']*1e3:.2f} | "
-              f"{r['p10_s']*1e3:.2f}-{r['p90_s']*1e3:.2f} | {r['compile_s']:.1f} | {gf} | {tf} | {extra} |")
+        sp = r.get(f"speedup_over_{names[0]}")
+        sp = f"{sp:.2f}x" if sp else "-"
+        print(f"| {r['backbone']} | {r['kernel']} | {r['schedule']} | {r['objects']} x {r['grasps']} | "
+              f"{r['median_s']*1e3:.2f} | {r['p10_s']*1e3:.2f}-{r['p90_s']*1e3:.2f} | {r['compile_s']:.1f} | {gf} | {tf} | "
+              f"{sp} | {extra} |")
     write_json()
     print(f"wrote {out}")
 

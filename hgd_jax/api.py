@@ -59,12 +59,14 @@ from hgd_jax.diffusion import guidance
 from hgd_jax.nn import score_network as model_lib
 from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.diffusion import grasp_sampler as sampling
+from hgd_jax.diffusion import probability_flow
 from hgd_jax.hand.contacts import ContactParams, default_config as default_contact_params
 from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand import mano as mano_lib  # the module (hgd_jax.hand re-exports functions by other names)
 from hgd_jax.hand.targets import demo_to_target
 
 INIT_MODES = ("prior", "hand")
+SCHEDULES = ("paper", "flow")  # names of SampleConfig.schedule
 SELECT_MODES = ("none", "best")
 
 
@@ -73,7 +75,12 @@ class SampleConfig:
     """Static settings of :func:`sample` (hashable; each distinct value compiles once).
 
     model: the score network's :class:`ModelConfig` (must match ``params``).
-    sampler: the Langevin schedule (:class:`SamplerConfig`; default the paper's 70 x 2 + 50).
+    sampler: the Langevin schedule (:class:`SamplerConfig`; default the paper's 70 x 2 + 50),
+      used when ``schedule == "paper"``.
+    schedule: the sampler: ``"paper"`` (annealed Langevin with ``sampler``, 190 network calls
+      by default), ``"flow"`` (the few-step probability-flow sampler,
+      :func:`hgd_jax.diffusion.probability_flow.default_config`, 15 network calls) or a
+      :class:`FlowConfig` (that flow schedule).  Both read the same :class:`Knobs`.
     init: ``"prior"`` (the paper: uniform rotations, Gaussian translations around the cloud
       mean) or ``"hand"`` (every chain starts at the hand-derived pose: orientation D_direct,
       grasp centre -- 0.1034 m along the approach axis -- on P_region; the authors' code).
@@ -93,6 +100,7 @@ class SampleConfig:
 
     model: model_lib.ModelConfig = model_lib.ModelConfig()
     sampler: sampler_lib.SamplerConfig = sampler_lib.SamplerConfig()
+    schedule: str | probability_flow.FlowConfig = "paper"
     init: str = "prior"
     guided: bool = True
     collision: bool = False
@@ -107,6 +115,8 @@ class SampleConfig:
             raise ValueError(f"config.model must be a ModelConfig, got {type(self.model).__name__}")
         if not isinstance(self.sampler, sampler_lib.SamplerConfig):
             raise ValueError(f"config.sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
+        if not isinstance(self.schedule, probability_flow.FlowConfig) and self.schedule not in SCHEDULES:
+            raise ValueError(f"config.schedule must be one of {SCHEDULES} or a FlowConfig, got {self.schedule!r}")
         if self.init not in INIT_MODES:
             raise ValueError(f"config.init must be one of {INIT_MODES}, got {self.init!r}")
         if self.select not in SELECT_MODES:
@@ -115,6 +125,13 @@ class SampleConfig:
             raise ValueError(f"config.side must be 'right' or 'left', got {self.side!r}")
         if not self.prior_trans_std > 0:
             raise ValueError(f"config.prior_trans_std must be > 0, got {self.prior_trans_std}")
+
+    @property
+    def sampler_config(self) -> sampler_lib.SamplerConfig | probability_flow.FlowConfig:
+        """What ``schedule`` names: ``sampler`` for "paper", else the flow sampler's FlowConfig."""
+        if self.schedule == "paper":
+            return self.sampler
+        return probability_flow.default_config() if self.schedule == "flow" else self.schedule
 
 
 class Knobs(NamedTuple):
@@ -207,7 +224,7 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
         if not 1 <= num_keep <= num_grasps:
             raise ValueError(f"num_keep must be in [1, num_grasps={num_grasps}], got {num_keep}")
     init = "pose" if config.init == "hand" else "prior"
-    grasp_fn = sampling.make_grasp_sampler(config.model, config.sampler, num_grasps, guided=config.guided,
+    grasp_fn = sampling.make_grasp_sampler(config.model, config.sampler_config, num_grasps, guided=config.guided,
                                            init=init, prior_trans_std=config.prior_trans_std,
                                            collision=config.collision, pads=config.pads)
 

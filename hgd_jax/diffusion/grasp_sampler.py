@@ -1,4 +1,11 @@
-"""Grasp generation for one object: encode the cloud, run (guided) annealed Langevin.
+"""Grasp generation for one object: encode the cloud, run a (guided) sampler on SE(3).
+
+Two schedules, chosen by the type of the sampler config: a
+:class:`hgd_jax.diffusion.langevin.SamplerConfig` runs the paper's annealed Langevin
+dynamics (70 levels x 2 steps + 50 refine steps by default, 190 network calls); a
+:class:`hgd_jax.diffusion.probability_flow.FlowConfig` runs the few-step
+probability-flow sampler (Heun steps, 15 network calls by default).  Both take the same
+score function, guidance composition and :class:`SamplerKnobs`.
 
 :func:`make_grasp_sampler` returns a pure function (jit it once, vmap it over objects);
 :func:`sample_grasps` is a cached, jitted convenience around it.  Inputs and outputs
@@ -17,14 +24,38 @@ from hgd_jax.diffusion import score_matching as diffusion
 from hgd_jax.diffusion import guidance
 from hgd_jax.nn import score_network as model_lib
 from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import probability_flow
 
 
-def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_lib.SamplerConfig,
+def schedule_parts(sampler_cfg):
+    """(run, level times table, guidance_schedule) of a sampler config (NumPy / pure
+    functions only: no array work).  SamplerConfig: annealed Langevin; FlowConfig: the
+    probability-flow sampler."""
+    if isinstance(sampler_cfg, sampler_lib.SamplerConfig):
+        return (sampler_lib.make_langevin_sampler(sampler_cfg), sampler_lib.level_times(sampler_cfg),
+                sampler_lib.guidance_schedule)
+    if isinstance(sampler_cfg, probability_flow.FlowConfig):
+        return (probability_flow.make_flow_sampler(sampler_cfg), probability_flow.level_times(sampler_cfg),
+                probability_flow.guidance_schedule)
+    raise ValueError(f"sampler_cfg must be a SamplerConfig or FlowConfig, got {type(sampler_cfg).__name__}")
+
+
+def num_calls(sampler_cfg) -> int:
+    """Score-network calls per grasp of a sampler config."""
+    if isinstance(sampler_cfg, sampler_lib.SamplerConfig):
+        return sampler_cfg.num_steps
+    if isinstance(sampler_cfg, probability_flow.FlowConfig):
+        return sampler_cfg.num_calls
+    raise ValueError(f"sampler_cfg must be a SamplerConfig or FlowConfig, got {type(sampler_cfg).__name__}")
+
+
+def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg,
                        num_grasps: int, *, guided: bool = True, init: str = "prior",
                        prior_trans_std: float = 1.0, collision: bool = False, pads: bool = False):
     """Build ``fn(params, cloud, key, knobs, target, gknobs, init_pose) -> poses (num_grasps, 4, 4)``.
 
-    cloud (N, 3) metres; knobs: :class:`SamplerKnobs`; target: :class:`GraspTarget`
+    sampler_cfg: :class:`SamplerConfig` (annealed Langevin) or :class:`FlowConfig`
+    (probability flow).  cloud (N, 3) metres; knobs: :class:`SamplerKnobs`; target: :class:`GraspTarget`
     (ignored when not guided); gknobs: :class:`GuidanceKnobs` (``gamma`` acts only with
     ``collision=True``: the guidance then also descends ``gamma * penetration``, not in the
     paper and ~6x the CPU cost per step at 100 grasps; ``pad_weight`` likewise only with
@@ -34,25 +65,25 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_li
     """
     if init not in ("prior", "pose"):
         raise ValueError(f"init must be 'prior' or 'pose', got {init!r}")
-    langevin = sampler_lib.make_langevin_sampler(sampler_cfg)
+    run, times, schedule = schedule_parts(sampler_cfg)
 
     def fn(params, cloud, key, knobs, target, gknobs, init_pose):
         norm = diffusion.normalize_cloud(cloud, model_cfg.trans_scale)
         feat = model_lib.encode_object(params, norm.cloud, model_cfg)  # (D,)
-        score = diffusion.make_score_fn(params, feat, model_cfg, sampler_lib.level_times(sampler_cfg))
+        score = diffusion.make_score_fn(params, feat, model_cfg, times)
         if guided:
             def loss(rot, trans_n):
                 trans = diffusion.from_network(trans_n, norm)
                 return guidance.guidance_loss(rot, trans, target, cloud, gknobs, collision=collision, pads=pads)
-            score = sampler_lib.guided_score(score, loss, sampler_lib.guidance_schedule(sampler_cfg, knobs))
+            score = sampler_lib.guided_score(score, loss, schedule(sampler_cfg, knobs))
         key, k_init = jax.random.split(key)
         if init == "prior":
             rot0, trans0 = sampler_lib.prior_init(k_init, num_grasps, prior_trans_std)
         else:
             rot0 = jnp.broadcast_to(se3.pose_rot(init_pose), (num_grasps, 3, 3))
             trans0 = jnp.broadcast_to(diffusion.to_network(se3.pose_trans(init_pose), norm), (num_grasps, 3))
-        rot, trans_n = langevin(score, rot0, trans0, key, knobs)
-        # re-orthonormalise against float drift after hundreds of left-multiplications
+        rot, trans_n = run(score, rot0, trans0, key, knobs)
+        # re-orthonormalise against float drift after many left-multiplications
         rot = se3.quat_to_matrix(se3.matrix_to_quat(rot))
         return se3.make_pose(rot, diffusion.from_network(trans_n, norm))  # (B, 4, 4)
 
@@ -92,7 +123,7 @@ def sample_grasps(params, cloud, key, *, model_cfg, sampler_cfg=sampler_lib.Samp
               jnp.eye(4) if init_pose is None else jnp.asarray(init_pose, jnp.float32))
 
 
-def make_sharded_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampler_lib.SamplerConfig,
+def make_sharded_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg,
                          num_grasps: int, mesh, *, guided: bool = True, init: str = "prior"):
     """Many objects x ``num_grasps`` grasps, objects split over the devices of ``mesh``.
 

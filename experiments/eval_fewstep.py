@@ -1,0 +1,187 @@
+"""Few-step samplers against the paper's 190-step sampler: unguided simulated success.
+
+    python -m experiments.eval_fewstep --split val --grasps 8 --schedules paper flow \
+        "flow:num_steps=6,refine_steps=3" --out experiments/results/eval_fewstep_val.json   # tuning
+    python -m experiments.eval_fewstep --split test --grasps 32 \
+        --out experiments/results/eval_fewstep.json                                           # report
+
+Every schedule samples the same objects (``--objects-per-category`` procedural instances of
+every category of ``--split``) with the same keys (one per object, ``--seed``), the same
+checkpoint (default: the shipped DiT, ``hgd_jax.load_pretrained()``), unguided, prior
+initialisation; every grasp is checked by plain MuJoCo (``hgd_jax.sim.reference_check``,
+default SimConfig).  Reports per schedule: network calls per grasp, simulated success and
+outcome rates, per-category success, sampling time per object on this machine, and the
+paired difference to the first schedule (success per object, mean and its standard error
+over objects).
+
+A schedule is a name with optional ``key=value`` overrides after a colon:
+``paper`` (:class:`SamplerConfig`, 70 x 2 + 50), ``langevin:num_levels=7,refine_steps=1``
+(a shorter Langevin schedule), ``flow`` (:func:`hgd_jax.diffusion.probability_flow.default_config`),
+``flow:num_steps=6,rho=5,churn=0.3`` (a :class:`FlowConfig`).  Keys of
+:class:`SamplerKnobs` (``step_size``, ``noise_scale``, ``guidance_scale``,
+``refine_guidance``) set that schedule's knobs instead.  Tune on ``val``; report on ``test``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from experiments import cli
+from hgd_jax.atomic import atomic_write_text
+from hgd_jax.diffusion import grasp_sampler as sampling
+from hgd_jax.diffusion import guidance
+from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import probability_flow
+from hgd_jax.objects import make_object, object_split, sample_surface
+from hgd_jax.sim import cpu_deadlock
+
+DEFAULT_SCHEDULES = ("paper", "flow", "langevin:num_levels=7,steps_per_level=2,refine_steps=1")
+KNOB_FIELDS = sampler_lib.SamplerKnobs._fields
+
+
+def _number(text: str):
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
+def parse_schedule(spec: str):
+    """``"kind[:key=value,...]"`` -> (SamplerConfig | FlowConfig, SamplerKnobs)."""
+    kind, _, rest = spec.partition(":")
+    pairs = [p for p in rest.split(",") if p]
+    cfg_kw, knob_kw = {}, {}
+    for p in pairs:
+        k, eq, v = p.partition("=")
+        if not eq:
+            raise ValueError(f"schedule {spec!r}: expected key=value, got {p!r}")
+        (knob_kw if k in KNOB_FIELDS else cfg_kw)[k] = _number(v)
+    if kind in ("paper", "langevin"):
+        if kind == "paper" and cfg_kw:
+            raise ValueError(f"schedule {spec!r}: 'paper' is fixed; use 'langevin:...' for another Langevin schedule")
+        base, cls = sampler_lib.SamplerConfig(), sampler_lib.SamplerConfig
+    elif kind == "flow":
+        base, cls = probability_flow.default_config(), probability_flow.FlowConfig
+    else:
+        raise ValueError(f"schedule {spec!r}: kind must be paper, langevin or flow")
+    fields = {f.name for f in dataclasses.fields(cls)}
+    bad = sorted(set(cfg_kw) - fields)
+    if bad:
+        raise ValueError(f"schedule {spec!r}: unknown keys {bad}; known: {sorted(fields)} and knobs {list(KNOB_FIELDS)}")
+    return dataclasses.replace(base, **cfg_kw), sampler_lib.default_knobs(**knob_kw)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cli.add_params_arguments(p, "DiT parameter file (default: the shipped checkpoint)")
+    p.add_argument("--split", choices=["val", "test"], default="test")
+    p.add_argument("--objects-per-category", type=int, default=1)
+    p.add_argument("--categories", default="all")
+    p.add_argument("--grasps", type=int, default=32, help="grasps sampled per object")
+    p.add_argument("--points", type=int, default=1024)
+    p.add_argument("--objects-per-call", type=int, default=8, help="objects vmapped in one sampling call")
+    p.add_argument("--schedules", nargs="+", default=list(DEFAULT_SCHEDULES),
+                   help="schedules to compare (the first is the reference of the paired differences)")
+    p.add_argument("--seed", type=int, default=0)
+    cli.add_sim_set_argument(p)
+    p.add_argument("--out", default="experiments/results/eval_fewstep.json")
+    p.add_argument("--report", default=None, help="markdown table path (default: next to --out)")
+    return p.parse_args(argv)
+
+
+def sample_all(fn, params, clouds, keys, knobs, per_call):
+    """Unguided grasps of every object: (O, G, 4, 4) NumPy, and the sampling seconds (compile excluded)."""
+    batched = jax.jit(jax.vmap(fn, in_axes=(None, 0, 0, None, None, None, None)))
+    tgt, gk = sampling.identity_target(), guidance.default_knobs()
+    out, secs = [], 0.0
+    for s in tqdm(range(0, len(clouds), per_call), desc="sampling", leave=False):
+        args = (params, jnp.asarray(clouds[s:s + per_call]), keys[s:s + per_call], knobs, tgt, gk, jnp.eye(4))
+        if s == 0 or len(clouds[s:s + per_call]) != per_call:
+            jax.block_until_ready(batched(*args))  # compile (first and a short last chunk)
+        t = time.perf_counter()
+        out.append(np.asarray(jax.block_until_ready(batched(*args))))
+        secs += time.perf_counter() - t
+    return np.concatenate(out), secs
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from hgd_jax import sim
+    from hgd_jax.train import checkpoint, pretrained
+    schedules = [(s, *parse_schedule(s)) for s in args.schedules]
+    path = args.params or pretrained.pretrained_path("dit")
+    params, model_cfg, _ = checkpoint.load_params(path)
+    cats = None if args.categories == "all" else tuple(args.categories.split(","))
+    inst = object_split(args.split, args.objects_per_category, cats)
+    objs = [make_object(c, s) for c, s in inst]
+    clouds = np.stack([sample_surface(o, args.points, seed=[args.seed, i]).points for i, o in enumerate(objs)])
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), len(objs))  # one key per object, shared by all schedules
+    sim_cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(args.sim_set))
+    dev = jax.devices()[0].device_kind
+    print(f"{len(objs)} {args.split} objects x {args.grasps} grasps, {len(schedules)} schedules; {dev}", file=sys.stderr)
+    res = {"device": dev, "split": args.split, "checkpoint": os.path.relpath(path), "labeller": "mujoco",
+           "sim_config": dataclasses.asdict(sim_cfg), "grasps_per_object": args.grasps, "points": args.points,
+           "seed": args.seed, "objects": [f"{c}_{s}" for c, s in inst], "schedules": {}}
+    per_object_ref = None
+    for spec, cfg, knobs in schedules:
+        fn = sampling.make_grasp_sampler(model_cfg, cfg, args.grasps, guided=False)
+        poses, secs = sample_all(fn, params, clouds, keys, knobs, args.objects_per_call)
+        outcome = np.stack([np.asarray(sim.reference_check(o, p, sim_cfg).outcome)
+                            for o, p in tqdm(list(zip(objs, poses)), desc=f"checking {spec}", leave=False)])
+        ok = outcome == sim.SUCCESS  # (O, G)
+        per_object = ok.mean(1) * 100
+        if per_object_ref is None:
+            per_object_ref = per_object
+        diff = per_object - per_object_ref
+        per_cat = {c: float(ok[[ci == c for ci, _ in inst]].mean() * 100) for c in sorted({c for c, _ in inst})}
+        row = {"config": {"type": type(cfg).__name__, **dataclasses.asdict(cfg)},
+               "knobs": {k: float(v) for k, v in knobs._asdict().items()},
+               "network_calls": sampling.num_calls(cfg), "success_pct": float(ok.mean() * 100),
+               "outcome_pct": {n: float((outcome == k).mean() * 100) for k, n in enumerate(sim.OUTCOME_NAMES)},
+               "minus_first_pct": float(diff.mean()),
+               "minus_first_se_pct": float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan"),
+               "per_category_success_pct": per_cat, "sampling_s_per_object": secs / len(objs)}
+        res["schedules"][spec] = row
+        print(f"{spec}: {row['network_calls']} calls, success {row['success_pct']:.1f}% "
+              f"({row['minus_first_pct']:+.1f} +- {row['minus_first_se_pct']:.1f} vs first), "
+              f"collision {row['outcome_pct']['collision']:.1f}%, {secs / len(objs) * 1e3:.0f} ms/object", file=sys.stderr)
+        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        atomic_write_text(args.out, json.dumps(res, indent=1))  # after every schedule: a cut run keeps what it has
+    write_report(res, args.report or os.path.splitext(args.out)[0] + ".md")
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def write_report(res: dict, path: str) -> None:
+    names = list(res["schedules"])
+    lines = [f"{res['split']} split: {len(res['objects'])} objects x {res['grasps_per_object']} unguided grasps, "
+             f"same keys for every schedule, checkpoint `{res['checkpoint']}`, plain-MuJoCo check, {res['device']}.", "",
+             f"| schedule | network calls | simulated success % | minus `{names[0]}` (SE), points | collision % | "
+             "no contact % | slipped % | ms per object |",
+             "|---|---|---|---|---|---|---|---|"]
+    for n, r in res["schedules"].items():
+        o = r["outcome_pct"]
+        lines.append(f"| `{n}` | {r['network_calls']} | {r['success_pct']:.1f} | {r['minus_first_pct']:+.1f} "
+                     f"({r['minus_first_se_pct']:.1f}) | {o['collision']:.1f} | {o['no_contact']:.1f} | "
+                     f"{o['slipped']:.1f} | {r['sampling_s_per_object'] * 1e3:.0f} |")
+    cats = list(res["schedules"][names[0]]["per_category_success_pct"])
+    lines += ["", "| category | " + " | ".join(f"`{n}`" for n in names) + " |", "|---|" + "---|" * len(names)]
+    for c in cats:
+        lines.append(f"| {c} | " + " | ".join(f"{res['schedules'][n]['per_category_success_pct'][c]:.0f}"
+                                               for n in names) + " |")
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,236 @@
+"""A few-step probability-flow sampler on SE(3): Heun steps over a Karras noise schedule.
+
+The noise of :mod:`hgd_jax.diffusion.score_matching` is variance exploding in the Lie
+algebra (``R~ = Exp(sigma eps_rot) R``, ``t~' = t' + sigma eps_trans``), so the
+probability-flow ODE of the noisy family, written in the noise level sigma, is
+
+    dH/dsigma = -sigma * s(H, sigma)        (6-vectors, world-frame left tangent coordinates)
+
+with ``s`` the score (network output / sigma: the drift is minus the network's output).
+A step from sigma_i to sigma_{i+1} moves the pose in the tangent space at the current pose
+and maps back with the exponential (``t' <- t' + h d_trans``, ``R <- Exp(h d_rot) R``,
+h = sigma_{i+1} - sigma_i < 0).  Heun's (2nd-order) step: an Euler proposal, the drift
+again at the proposal, the average of both drifts applied at the start pose; both drifts
+are in the same world-frame coordinates, so averaging them is exact for translations and
+second-order accurate for rotations.  The last step goes to sigma = 0 with one Euler step
+when ``denoise`` (the Tweedie denoiser, H + sigma^2 s, a single network call).
+
+Noise levels (Karras et al. 2022): ``sigma_i = (smax^(1/rho) + i/(n-1) (smin^(1/rho) -
+smax^(1/rho)))^rho``, i = 0..n-1, then 0 when ``denoise``.  The network is conditioned on
+the diffusion time of each level, ``t(sigma) = ln(1 + 2 ln(0.5) sigma^2) / (2 ln 0.5)``,
+the inverse of :func:`hgd_jax.diffusion.score_matching.sigma`.
+
+Churn (EDM's stochastic step, optional): before the step from sigma_i, noise of std
+``noise_scale * sqrt(sigma_hat^2 - sigma_i^2)`` (Lie algebra, as in training) raises the
+level to ``sigma_hat = sigma_i (1 + churn)`` (at most sigma(t = 1)); the step then starts
+there.  ``noise_scale`` = 1 is EDM's exact raise; below 1 (the knob's default 0.5, as on
+the paper's Langevin noise) the step denoises more than the noise added: colder samples.
+
+Guidance keeps the paper's meaning: the drift uses the guided score of
+:func:`hgd_jax.diffusion.langevin.guided_score`, ``s - alpha grad L`` with
+L = beta L_region + L_direct from ``jax.grad`` at every network call, i.e. it adds
+``sigma * alpha * grad L`` to dH/dsigma.  A step of size |h| therefore moves a grasp
+``alpha * guidance_gain * sigma |h| * grad L`` (about ``alpha d(sigma^2)/2``): the guidance
+shrinks with the noise level exactly like the score term.  ``guidance_gain`` (static)
+multiplies alpha in the flow steps: the paper's 70 x 2 Langevin steps of size
+``c_k = sigma_k^2`` each add ``alpha c_k / 2 grad L``, about 85x the push of one ODE
+pass at equal alpha.
+
+Refinement (optional, the paper's last phase): ``refine_steps`` noise-free guided steps at
+sigma_min, ``v = c/2 (s - alpha * refine_guidance * grad L)`` with c = ``step_size``,
+exactly :mod:`hgd_jax.diffusion.langevin`'s refine step.  They sharpen samples towards a
+mode of the sigma_min density.
+
+Network calls per grasp: ``num_calls`` = 2 per Heun step, 1 for the final denoising step,
+1 per refine step.  Static sizes and levels live in :class:`FlowConfig`; the knobs are
+:class:`hgd_jax.diffusion.langevin.SamplerKnobs` (traced: changing them never
+recompiles): ``guidance_scale`` (alpha), ``noise_scale`` (churn noise), ``refine_guidance``
+and ``step_size`` (refine steps).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hgd_jax import se3
+from hgd_jax.diffusion import score_matching as diffusion
+from hgd_jax.diffusion.langevin import SamplerKnobs, ScoreFn
+
+SIGMA_T_MAX = diffusion.sigma_static(1.0)  # 0.736: the largest trained noise level (t = 1)
+SIGMA_T_MIN = diffusion.sigma_static(diffusion.T_MIN_TRAIN)  # 0.00316: the smallest trained level
+
+
+def time_of_sigma(sig) -> np.ndarray:
+    """Diffusion time t of noise level(s) ``sig`` in (0, SIGMA_T_MAX] (float64 NumPy):
+    the inverse of :func:`hgd_jax.diffusion.score_matching.sigma`."""
+    sig = np.asarray(sig, np.float64)
+    ln = math.log(0.5)
+    return np.log1p(2.0 * ln * np.square(sig)) / (2.0 * ln)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowConfig:
+    """Static settings of the probability-flow sampler (hashable; each value compiles once).
+
+    num_steps: noise-level intervals (Heun steps; the last is an Euler step when ``denoise``).
+    sigma_max / sigma_min: first / last positive noise level (dimensionless: rad and network
+      units), within the trained range [SIGMA_T_MIN, SIGMA_T_MAX].
+    rho: Karras exponent (1: levels evenly spaced in sigma; larger: denser at low noise).
+    denoise: end with one Euler step from sigma_min to 0 (the Tweedie denoiser).
+    churn: EDM's gamma, noise raising each level by the factor (1 + churn) before its step; 0: deterministic.
+    guidance_gain: multiplies the guidance scale alpha in the flow steps (not in refine steps).
+    refine_steps: noise-free guided Langevin steps at sigma_min after the flow (the paper's last phase).
+    unroll: lax.scan unroll of the step loop.
+    """
+
+    num_steps: int = 8
+    sigma_max: float = SIGMA_T_MAX
+    sigma_min: float = diffusion.sigma_static(diffusion.T_MIN_SAMPLE)
+    rho: float = 7.0
+    denoise: bool = True
+    churn: float = 0.0
+    guidance_gain: float = 1.0
+    refine_steps: int = 0
+    unroll: int = 1
+
+    def __post_init__(self):
+        if self.num_steps < 1 or self.refine_steps < 0 or self.unroll < 1:
+            raise ValueError(f"bad flow sampler sizes: {self}")
+        if not SIGMA_T_MIN * (1 - 1e-6) <= self.sigma_min < self.sigma_max <= SIGMA_T_MAX * (1 + 1e-6):
+            raise ValueError(f"need {SIGMA_T_MIN:.5f} <= sigma_min < sigma_max <= {SIGMA_T_MAX:.5f} "
+                             f"(the trained noise levels), got {self.sigma_min}, {self.sigma_max}")
+        if not self.rho > 0 or not self.churn >= 0 or not self.guidance_gain >= 0:
+            raise ValueError(f"need rho > 0, churn >= 0, guidance_gain >= 0; got {self.rho}, {self.churn}, "
+                             f"{self.guidance_gain}")
+        if self.num_steps == 1 and not self.denoise:
+            raise ValueError("one step without denoise has no second noise level; use num_steps >= 2")
+
+    @property
+    def num_calls(self) -> int:
+        """Score-network calls per grasp."""
+        heun = self.num_steps - 1 if self.denoise else self.num_steps
+        return 2 * heun + int(self.denoise) + self.refine_steps
+
+
+def default_config() -> FlowConfig:
+    """The tuned few-step schedule (15 network calls; tuned on the validation split:
+    docs/results.md, ``experiments/eval_fewstep.py``)."""
+    return FlowConfig()
+
+
+def noise_levels(cfg: FlowConfig) -> np.ndarray:
+    """sigma_0 = sigma_max > ... > sigma_min (> 0 when ``denoise``): (num_steps + 1,) float64 NumPy."""
+    n = cfg.num_steps if cfg.denoise else cfg.num_steps + 1
+    if n == 1:
+        sig = np.array([cfg.sigma_max])
+    else:
+        a, b = cfg.sigma_max ** (1.0 / cfg.rho), cfg.sigma_min ** (1.0 / cfg.rho)
+        sig = (a + np.arange(n) / (n - 1) * (b - a)) ** cfg.rho
+        sig[-1] = cfg.sigma_min  # exact end point
+    return np.concatenate([sig, [0.0]]) if cfg.denoise else sig
+
+
+def raised_levels(cfg: FlowConfig) -> np.ndarray:
+    """The level each step starts from after churn, sigma_i (1 + churn) capped at SIGMA_T_MAX: (num_steps,)."""
+    sig = noise_levels(cfg)[:-1]
+    return np.minimum(sig * (1.0 + cfg.churn), max(SIGMA_T_MAX, sig[0]))  # sig[0] <= SIGMA_T_MAX (+ rounding)
+
+
+def level_times(cfg: FlowConfig) -> np.ndarray:
+    """Diffusion times of every network call's level, as a table for
+    :func:`hgd_jax.diffusion.score_matching.make_score_fn`: (2 num_steps + 1,) float32.
+
+    Row 2i: step i's start (after churn); row 2i + 1: its end (the Heun correction; t_min
+    for a step to 0, never evaluated); row 2 num_steps: sigma_min (refine steps).  NumPy,
+    a function of the static config only."""
+    sig = noise_levels(cfg)
+    start, end = raised_levels(cfg), np.maximum(sig[1:], cfg.sigma_min)
+    rows = np.stack([start, end], -1).reshape(-1)
+    return time_of_sigma(np.concatenate([rows, [cfg.sigma_min]])).astype(np.float32)
+
+
+def guidance_schedule(cfg: FlowConfig, knobs: SamplerKnobs):
+    """``scale(level) -> ()`` for :func:`hgd_jax.diffusion.langevin.guided_score`:
+    ``alpha * guidance_gain`` at the flow's levels, ``alpha * refine_guidance`` in the
+    refine steps (row ``2 num_steps`` of :func:`level_times`)."""
+    refine_row = 2 * cfg.num_steps
+
+    def scale(level):
+        return knobs.guidance_scale * jnp.where(level.index >= refine_row, knobs.refine_guidance,
+                                                cfg.guidance_gain)
+    return scale
+
+
+class FlowState(NamedTuple):
+    rot: jax.Array  # (B, 3, 3)
+    trans: jax.Array  # (B, 3) network units
+    key: jax.Array
+
+
+def _move(rot, trans, v):
+    """(R, t') moved by the tangent 6-vectors v (B, 6): t' + v_trans, Exp(v_rot) R."""
+    return se3.so3_exp(v[:, 3:]) @ rot, trans + v[:, :3]
+
+
+def make_flow_sampler(cfg: FlowConfig):
+    """Factory: returns ``run(score_fn, rot0, trans0, key, knobs) -> (rot, trans)``.
+
+    ``score_fn(rot (B,3,3), trans (B,3), level: NoiseLevel) -> (B, 6)`` with levels from
+    :func:`level_times` (guidance already composed in, e.g. with :func:`guidance_schedule`);
+    knobs: :class:`SamplerKnobs` (``noise_scale``: churn; ``step_size``: refine steps).
+    The factory does no array work, so it may be called inside a trace and reused."""
+    sig = noise_levels(cfg)
+    start = raised_levels(cfg).astype(np.float32)  # (n,)
+    nxt = sig[1:].astype(np.float32)  # (n,)
+    extra = np.sqrt(np.maximum(np.square(raised_levels(cfg)) - np.square(sig[:-1]), 0.0)).astype(np.float32)
+    times = level_times(cfg)
+    n = cfg.num_steps
+    heun_steps = n - 1 if cfg.denoise else n
+
+    def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs):
+        def drift(state_rot, state_trans, s_level, row):
+            level = diffusion.NoiseLevel(jnp.asarray(times)[row], jnp.asarray(row, jnp.int32))
+            return -s_level * score_fn(state_rot, state_trans, level)  # (B, 6) dH/dsigma
+
+        def churned(state: FlowState, i):
+            if cfg.churn <= 0:
+                return state
+            key, sub = jax.random.split(state.key)
+            z = jax.random.normal(sub, state.trans.shape[:-1] + (6,), state.trans.dtype)
+            rot, trans = _move(state.rot, state.trans, knobs.noise_scale * jnp.asarray(extra)[i] * z)
+            return FlowState(rot, trans, key)
+
+        def heun(state: FlowState, i):
+            state = churned(state, i)
+            s0, s1 = jnp.asarray(start)[i], jnp.asarray(nxt)[i]
+            h = s1 - s0
+            d0 = drift(state.rot, state.trans, s0, 2 * i)
+            rot_p, trans_p = _move(state.rot, state.trans, h * d0)
+            d1 = drift(rot_p, trans_p, s1, 2 * i + 1)
+            rot, trans = _move(state.rot, state.trans, 0.5 * h * (d0 + d1))
+            return FlowState(rot, trans, state.key), None
+
+        state = FlowState(rot0, trans0, key)
+        if heun_steps:
+            state, _ = jax.lax.scan(heun, state, jnp.arange(heun_steps, dtype=jnp.int32), unroll=cfg.unroll)
+        if cfg.denoise:  # Euler to sigma = 0: H + sigma^2 s
+            i = n - 1
+            state = churned(state, i)
+            d0 = drift(state.rot, state.trans, float(start[i]), 2 * i)
+            rot, trans = _move(state.rot, state.trans, (0.0 - float(start[i])) * d0)
+            state = FlowState(rot, trans, state.key)
+        if cfg.refine_steps:
+            last = diffusion.NoiseLevel(times[-1], jnp.int32(2 * n))
+
+            def refine(s: FlowState, _):
+                v = 0.5 * knobs.step_size * score_fn(s.rot, s.trans, last)
+                return FlowState(*_move(s.rot, s.trans, v), s.key), None
+            state, _ = jax.lax.scan(refine, state, None, length=cfg.refine_steps, unroll=cfg.unroll)
+        return state.rot, state.trans
+
+    return run
