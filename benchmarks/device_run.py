@@ -422,6 +422,27 @@ def stage_attention(ctx: StageContext) -> None:
             "attention.log")
 
 
+LABEL_MARGIN_S = 25  # the labeller's start (imports, the world's first objects) before its budget counts
+
+
+def stage_label(ctx: StageContext) -> None:
+    """World shards labelled into labels/ until the stage's end (experiments.make_dataset --world);
+    shards listed in the carried manifest ``skip`` (if present) are left out; counts and label rate
+    in label.json."""
+    skip = ctx.opt("skip")
+    budget = ctx.remaining() - LABEL_MARGIN_S
+    if budget < 10 and not ctx.dry_run:
+        raise StageError(f"label: {ctx.remaining():.0f} s is too little (needs more than {LABEL_MARGIN_S + 10} s)")
+    args = ["--world", "--world-source", ctx.opt("world_source"), "--split", ctx.opt("split"),
+            "--shard-objects", ctx.opt("shard_objects"), "--candidates-per-object", ctx.opt("candidates"),
+            "--labeller", ctx.opt("labeller"), "--workers", ctx.opt("workers"), "--pad-layout", ctx.opt("pad_layout"),
+            "--budget-s", f"{budget:.0f}", *_given(sim_chunk_size=ctx.opt("chunk"), max_shards=ctx.opt("max_shards"))]
+    if skip and (Path(skip).is_file() or (REPO / skip).is_file()):
+        args += ["--skip-manifest", skip]
+    ctx.run(_py("experiments.make_dataset", *args, "--out", ctx.path("labels/"), "--stats-out", ctx.path("label.json")),
+            "label.log", env=_jax_cache_env())
+
+
 def stage_jax_cache(ctx: StageContext) -> None:
     """Pack /tmp/jax_cache into jax_cache.tgz (if under max_mb) for the next call to carry."""
     src = Path(JAX_CACHE_DIR)
@@ -472,6 +493,10 @@ STAGES: dict = {
                              {"cpus": "0,1", "batches": "64,1024", "child_timeout": "20"}),
     "attention": Stage(stage_attention, 90, "the DiT's attention vs jax.nn.dot_product_attention (xla, cudnn)",
                        {"grasps": "", "reps": "", "inner": "", "dtype": "", "variants": ""}),
+    "label": Stage(stage_label, 480, "world shards MJX-labelled into labels/ to the stage's end (skip: a carried manifest)",
+                   {"split": "train", "shard_objects": "16", "candidates": "1024", "labeller": "mjx",
+                    "world_source": "auto", "workers": "14", "chunk": "8192", "pad_layout": "5,1,12,16",
+                    "max_shards": "", "skip": "data/labels/manifest.json"}),
     "jax_cache": Stage(stage_jax_cache, 30, "save the persistent compilation cache to jax_cache.tgz (list it last)",
                        {"max_mb": "15"}),
 }

@@ -16,6 +16,25 @@ config, so the runs share one manifest).
 
 Resumable: re-running with the same settings skips objects already in the manifest.
 ``--acronym DIR --mesh-root DIR`` converts ACRONYM .h5 files into the same shard format.
+
+World mode (``--world``, docs/labels.md): the world's objects (``hgd_jax.objects.world``; the
+procedural objects behind the same interface while it is absent, or with ``--world-source
+procedural``) in shards of ``--shard-objects`` consecutive objects of ``object_specs(split)``
+(shard i: objects [i*K, (i+1)*K)), each with all its ``--candidates-per-object`` antipodal
+candidates and their outcome codes, failures included, 17 bytes per grasp
+(``hgd_jax.data.label_shards``)::
+
+    python -m experiments.make_dataset --world --out data/labels --split train --labeller mjx \
+        --shard-objects 16 --candidates-per-object 1024 --budget-s 480 --workers 14
+
+``--budget-s`` stops taking new shards when the next one (estimated from this run's mean shard
+time) would end after that many seconds; the shard under way is finished.  Re-running skips
+shards finished in --out (file hash checked) or listed in a ``--skip-manifest``.  Shard i
+belongs to process i mod P: ``--process-id I --num-processes P`` (e.g. one process per GPU) or
+``--distributed`` (``jax.distributed.initialize`` with ``--coordinator-address``; flags default
+to $JAX_COORDINATOR_ADDRESS, $JAX_NUM_PROCESSES, $JAX_PROCESS_ID); each process writes
+manifest-p<I>.json, and ``--merge [FOLDER ...]`` unions them (and other runs' folders, whose
+shards it copies) into manifest.json.
 """
 from __future__ import annotations
 
@@ -39,8 +58,12 @@ from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_n
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="data/grasps_cpu", help="dataset directory (created; resumed if it exists)")
-    p.add_argument("--split", default="train", choices=(*SPLITS, "all"))
+    p.add_argument("--out", default=None,
+                   help="dataset directory (created; resumed if it exists); default data/grasps_cpu, "
+                        "data/labels with --world")
+    p.add_argument("--split", default="train",
+                   help=f"procedural mode: one of {', '.join((*SPLITS, 'all'))}; --world: a split of the world "
+                        "(train, val, test, val_families, test_families, real_val)")
     p.add_argument("--objects-per-category", type=int, default=1)
     p.add_argument("--categories", default="all", help="comma-separated category names, or 'all'")
     p.add_argument("--grasps-per-object", type=int, default=32, help="antipodal candidates per object")
@@ -59,10 +82,55 @@ def parse_args(argv=None):
     p.add_argument("--verify", action="store_true", help="re-hash finished shards before skipping them")
     p.add_argument("--acronym", default=None, help="directory of ACRONYM .h5 files to convert instead")
     p.add_argument("--mesh-root", default=None, help="ACRONYM mesh root (with --acronym)")
-    return p.parse_args(argv)
+    w = p.add_argument_group("world mode (--world): compact labelled shards, docs/labels.md")
+    w.add_argument("--world", action="store_true",
+                   help="label the world's objects into shards of --shard-objects objects each")
+    w.add_argument("--world-source", default="auto", choices=("auto", "world", "procedural"),
+                   help="auto: hgd_jax.objects.world when it exists, else the procedural objects "
+                        "(320 per category in train, 32 in val and test)")
+    w.add_argument("--shard-objects", type=int, default=16,
+                   help="objects per shard K: shard i holds objects [i*K, (i+1)*K) of object_specs(split)")
+    w.add_argument("--candidates-per-object", type=int, default=1024,
+                   help="antipodal candidates drawn per object (all labelled and kept, failures included)")
+    w.add_argument("--budget-s", type=float, default=None,
+                   help="seconds for this run: no new shard starts when this run's mean shard time says it "
+                        "would end later (the shard under way is finished); default: no limit")
+    w.add_argument("--max-shards", type=int, default=None, help="label at most this many shards")
+    w.add_argument("--skip-manifest", action="append", default=[], metavar="MANIFEST",
+                   help="a label manifest (e.g. of earlier runs, carried without its shards) whose shards "
+                        "are skipped; repeatable; a path that does not exist is ignored")
+    w.add_argument("--pad-layout", default="5,1,12,16",
+                   help="mjx: geoms per kind (box,sphere,capsule,convex) every shard's checker is padded to, "
+                        "so one compile serves every shard; 'none': each shard's own union layout")
+    w.add_argument("--process-id", type=int, default=_env_int("JAX_PROCESS_ID", 0),
+                   help="this process's index I (takes shards i with i %% P == I) [$JAX_PROCESS_ID]")
+    w.add_argument("--num-processes", type=int, default=_env_int("JAX_NUM_PROCESSES", 1),
+                   help="process count P [$JAX_NUM_PROCESSES]")
+    w.add_argument("--distributed", action="store_true",
+                   help="jax.distributed.initialize(--coordinator-address, --num-processes, --process-id) and "
+                        "take index and count from jax.process_index() / jax.process_count()")
+    w.add_argument("--coordinator-address", default=os.environ.get("JAX_COORDINATOR_ADDRESS"),
+                   help="host:port of process 0 (with --distributed) [$JAX_COORDINATOR_ADDRESS]")
+    w.add_argument("--merge", nargs="*", default=None, metavar="FOLDER",
+                   help="merge the manifests of --out (and of these folders, copying their shards) into "
+                        "--out/manifest.json, then exit")
+    w.add_argument("--stats-out", default=None, help="write the run's counts and label rate (JSON) here")
+    args = p.parse_args(argv)
+    if args.out is None:
+        args.out = "data/labels" if (args.world or args.merge is not None) else "data/grasps_cpu"
+    if not args.world and args.merge is None and args.split not in (*SPLITS, "all"):
+        p.error(f"--split must be one of {', '.join((*SPLITS, 'all'))} without --world, got {args.split!r}")
+    return args
 
 
-def make_labeller(args):
+def _env_int(name: str, default: int) -> int:
+    v = os.environ.get(name, "")
+    return int(v) if v.strip() else default
+
+
+def make_labeller(args, padded: bool = False):
+    """The labeller of ``args.labeller``; ``padded``: for world shards, MJX padded to one compile
+    (``--pad-layout``)."""
     if args.labeller == "geometric":
         return GeometricLabeller()
     import jax
@@ -77,7 +145,13 @@ def make_labeller(args):
     if args.sim_chunk_size is not None:
         over["chunk_size"] = args.sim_chunk_size
     if kind == "mjx":
-        return SimLabeller(sim.default_config(**cpu_deadlock.with_safe_chunk(over)))  # 128 on an affected CPU
+        cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(over))  # 128 on an affected CPU
+        if padded and args.pad_layout != "none":
+            from hgd_jax.data.label_shards import PaddedSimLabeller
+
+            layout = tuple(int(c) for c in args.pad_layout.split(","))
+            return PaddedSimLabeller(cfg, objects_per_call=args.shard_objects, layout=layout)
+        return SimLabeller(cfg)
     return MujocoLabeller(sim.default_config(**over))
 
 
@@ -145,8 +219,73 @@ def run(args) -> dict:
     return w.manifest
 
 
+def process_identity(args) -> tuple[int, int]:
+    """(process index, process count) of this run; --distributed initialises jax.distributed."""
+    if args.distributed:
+        import jax
+
+        if not args.coordinator_address:
+            raise SystemExit("--distributed needs --coordinator-address (or $JAX_COORDINATOR_ADDRESS)")
+        jax.distributed.initialize(coordinator_address=args.coordinator_address, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+        return jax.process_index(), jax.process_count()
+    return args.process_id, args.num_processes
+
+
+def run_world(args) -> dict:
+    """Label (or resume) world shards of ``args.split`` into ``args.out``; returns the run's stats."""
+    import json
+
+    from hgd_jax.atomic import atomic_write_text
+    from hgd_jax.data import label_shards as ls
+
+    if args.merge is not None:
+        m = ls.merge(args.out, args.merge)
+        return {"merged": True, "num_shards": m["num_shards"], "num_grasps": m["num_grasps"],
+                "num_success": m["num_success"], "bytes": m["bytes"], "rejected": len(m["rejected"])}
+    index, count = process_identity(args)
+    config = ls.default_config(shard_objects=args.shard_objects, candidates_per_object=args.candidates_per_object,
+                               seed=args.seed, world=args.world_source)
+    labeller = make_labeller(args, padded=True)
+    skip = [p for p in args.skip_manifest if os.path.isfile(p)]
+    r = ls.label_split(args.out, args.split, labeller, config, process_index=index, process_count=count,
+                       budget_s=args.budget_s, skip=skip, max_shards=args.max_shards, workers=args.workers)
+    if count == 1:
+        ls.merge(args.out)
+    new = [e for e in r.manifest["shards"] if e["split"] == args.split and e["index"] in set(r.labelled)]
+    later = new[1:]  # the first shard of a run compiles
+    steady_s = sum(e["label_seconds"] for e in later)
+    stats = {"split": args.split, "world": r.manifest["world"], "world_version": r.manifest["world_version"],
+             "labeller": labeller.name, "settings_hash": r.manifest["settings_hash"], "process_index": index,
+             "process_count": count, "shards_labelled": r.labelled, "shards_skipped": len(r.skipped),
+             "shards_remaining": len(r.remaining), "stopped_by_budget": r.stopped_by_budget, "grasps": r.grasps,
+             "successes": int(sum(e["num_success"] for e in new)), "bytes": int(sum(e["bytes"] for e in new)),
+             "seconds": r.seconds, "label_seconds": r.label_seconds,
+             "first_shard_seconds": new[0]["seconds"] if new else None,
+             "trials_per_s": r.grasps / r.label_seconds if r.label_seconds > 0 else None,
+             "trials_per_s_after_first": (sum(e["num_grasps"] for e in later) / steady_s) if steady_s > 0 else None,
+             "grasps_per_s_wall": r.grasps / r.seconds if r.seconds > 0 else None,
+             "bytes_per_grasp": (sum(e["bytes"] for e in new) / r.grasps) if r.grasps else None,
+             "shard_objects": args.shard_objects, "candidates_per_object": args.candidates_per_object,
+             "workers": args.workers, "pad_layout": args.pad_layout, "budget_s": args.budget_s}
+    if args.stats_out:
+        atomic_write_text(args.stats_out, json.dumps(stats, indent=1))
+    return stats
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.world or args.merge is not None:
+        s = run_world(args)
+        if s.get("merged"):
+            print(f"{args.out}/manifest.json: {s['num_shards']} shards, {s['num_grasps']} grasps, "
+                  f"{s['rejected']} rejected", file=sys.stderr)
+        else:
+            rate = s["trials_per_s"]
+            print(f"{args.out}: {len(s['shards_labelled'])} shards labelled, {s['shards_skipped']} skipped, "
+                  f"{s['shards_remaining']} left; {s['grasps']} grasps, {s['successes']} successful"
+                  + (f", {rate:.1f} trials/s in the labeller" if rate else ""), file=sys.stderr)
+        return 0
     m = run(args)
     print(f"{args.out}: {m['num_objects']} objects, {m['num_grasps']} grasps, {m['num_success']} successful; "
           f"content hash {m['content_hash'][:16]}", file=sys.stderr)

@@ -105,18 +105,21 @@ def prepare_procedural(instance: tuple[str, int], grasps_per_object: int, cloud_
     return prepare_object(make_object(*instance), grasps_per_object, cloud_points, seed, antipodal)
 
 
+def run_labeller(labeller, objects, obj_index, poses, candidates: Sequence[GraspCandidates]) -> np.ndarray:
+    """Outcome codes (B,) of one labeller call; the candidates go to a labeller that needs their
+    contacts (:class:`GeometricLabeller`)."""
+    if isinstance(labeller, GeometricLabeller):
+        return np.asarray(labeller(objects, obj_index, poses, candidates=candidates))
+    return np.asarray(labeller(objects, obj_index, poses))
+
+
 def label_prepared(prepared, labeller, splits=None, seeds=None) -> list[ObjectRecord]:
     """Label prepared objects (see :func:`prepare_object`) in one labeller call -> ObjectRecords."""
     objects = [p[0] for p in prepared]
     cands = [p[1] for p in prepared]
     poses = np.concatenate([c.poses for c in cands]) if cands else np.zeros((0, 4, 4))
     index = np.concatenate([np.full(len(c), i) for i, c in enumerate(cands)]).astype(np.int64)
-    if len(poses) == 0:
-        outcome = np.zeros(0, np.int64)
-    elif isinstance(labeller, GeometricLabeller):
-        outcome = labeller(objects, index, poses, candidates=cands)
-    else:
-        outcome = np.asarray(labeller(objects, index, poses))
+    outcome = np.zeros(0, np.int64) if len(poses) == 0 else run_labeller(labeller, objects, index, poses, cands)
     recs = []
     for i, (o, c, pc) in enumerate(prepared):
         oc = outcome[index == i]

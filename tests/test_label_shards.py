@@ -1,0 +1,281 @@
+"""Labelled world shards: compact round trip, resume, corrupt files, budget, merge, processes."""
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from hgd_jax.data import label_shards as ls
+from hgd_jax.data.generate import GeometricLabeller, MujocoLabeller
+from hgd_jax.objects.antipodal import sample_antipodal
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# five quick-to-sample procedural objects as a tiny world: K=2 -> shards {0, 1}, {2, 3}, {4}
+TINY = [("can", 0), ("pen", 0), ("phone", 0), ("apple", 0), ("hammer", 0)]
+CONFIG = ls.default_config(shard_objects=2, candidates_per_object=12, seed=3, world="procedural")
+
+
+def tiny_world(objects=TINY) -> ls.WorldSource:
+    from hgd_jax.objects.procedural import object_name
+
+    specs = [ls.ProceduralSpec(object_name(c, s), c, "train", s) for c, s in objects]
+    proc = ls.resolve_world("procedural")
+    return ls.WorldSource("procedural", "tiny-1", lambda split: specs if split == "train" else [], proc.make)
+
+
+class Counting(GeometricLabeller):
+    """GeometricLabeller that records the objects of every call."""
+
+    def __init__(self):
+        object.__setattr__(self, "calls", [])
+
+    def __call__(self, objects, obj_index, poses, candidates=None):
+        self.calls.append([o.name for o in objects])
+        return super().__call__(objects, obj_index, poses, candidates=candidates)
+
+
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory):
+    root = tmp_path_factory.mktemp("labels")
+    lab = Counting()
+    run = ls.label_split(root, "train", lab, CONFIG, world=tiny_world(), progress=False)
+    return root, lab, run
+
+
+def test_pose_codec_keeps_a_quarter_millimetre_and_a_tenth_of_a_degree():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    p = np.tile(np.eye(4), (5000, 1, 1))
+    p[:, :3, :3] = Rotation.random(5000, random_state=1).as_matrix()
+    p[:, :3, 3] = rng.uniform(-0.3, 0.3, (5000, 3))  # gripper origins of grasps on 25 cm objects
+    pos, quat = ls.encode_poses(p)
+    assert pos.dtype == np.float16 and quat.dtype == np.float16 and np.all(quat[:, 0] >= 0)
+    back = ls.decode_poses(pos, quat)
+    assert np.abs(back[:, :3, 3] - p[:, :3, 3]).max() < 1.3e-4
+    rel = np.einsum("nji,njk->nik", p[:, :3, :3], back[:, :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert ang.max() < 0.1
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", back[:, :3, :3], back[:, :3, :3]),
+                               np.broadcast_to(np.eye(3), (5000, 3, 3)), atol=1e-12)  # rigid
+    with pytest.raises(ValueError, match="N, 4, 4"):
+        ls.encode_poses(np.eye(4))
+
+
+def test_shards_round_trip_the_candidates_and_codes(labelled):
+    root, lab, run = labelled
+    assert run.labelled == [0, 1, 2] and not run.skipped and not run.remaining
+    assert lab.calls == [["can_0000000", "pen_0000000"], ["phone_0000000", "apple_0000000"], ["hammer_0000000"]]
+    world = tiny_world()
+    for e in run.manifest["shards"]:
+        sh = ls.load_label_shard(root / e["file"])
+        specs = ls.shard_specs(world.object_specs("train"), sh.index, 2)
+        assert sh.object_ids == tuple(s.object_id for s in specs) and sh.split == "train"
+        assert sh.grasp_object.dtype == np.uint16 and sh.outcome.dtype == np.uint8
+        assert sh.settings_hash == run.manifest["settings_hash"] and sh.world_version == "tiny-1"
+        assert e["num_grasps"] == len(sh) and e["num_success"] == int(sh.success.sum())
+        # the candidates regenerate from code alone, and the stored poses are them, rounded
+        for j, s in enumerate(specs):
+            obj = world.make(s)
+            c = ls.object_candidates(obj, s.object_id, CONFIG)
+            mine = sh.grasp_object == j
+            assert mine.sum() == len(c) == CONFIG.candidates_per_object
+            got = sh.poses()[mine]
+            assert np.abs(got[:, :3, 3] - c.poses[:, :3, 3]).max() < 1.3e-4
+            assert np.abs(got[:, :3, :3] - c.poses[:, :3, :3]).max() < 2e-3
+            # codes exact: the labeller's outcome of those candidates
+            np.testing.assert_array_equal(sh.outcome[mine], GeometricLabeller()([obj], None, got, candidates=[c]))
+
+
+def test_shard_bytes_per_grasp_is_compact(labelled):
+    root, _, run = labelled
+    sh = ls.load_label_shard(root / run.manifest["shards"][0]["file"])
+    arrays = ls.shard_arrays(sh)
+    per = sum(arrays[k].nbytes for k in ("grasp_object", "position", "quat", "outcome")) / len(sh)
+    assert per == ls.BYTES_PER_GRASP == 17
+    assert ls.BYTES_PER_GRASP * 1_000_000 < 64 * 2 ** 20 / 3
+
+
+def test_resume_skips_finished_shards_and_redoes_corrupt_or_missing_ones(labelled, tmp_path):
+    root, _, first = labelled
+    work = tmp_path / "work"
+    import shutil
+
+    shutil.copytree(root, work)
+    lab = Counting()
+    again = ls.label_split(work, "train", lab, CONFIG, world=tiny_world(), progress=False)
+    assert lab.calls == [] and again.skipped == [0, 1, 2] and again.labelled == []
+    entries = {e["index"]: e for e in first.manifest["shards"]}
+    (work / entries[1]["file"]).write_bytes(b"not a zip file")  # corrupt
+    os.remove(work / entries[2]["file"])  # lost
+    redo = ls.label_split(work, "train", lab, CONFIG, world=tiny_world(), progress=False)
+    assert redo.labelled == [1, 2] and redo.skipped == [0] and len(lab.calls) == 2
+    new = {e["index"]: e for e in redo.manifest["shards"]}
+    for i in (1, 2):  # deterministic: the same arrays again
+        assert new[i]["content_sha256"] == entries[i]["content_sha256"]
+    with pytest.raises(ValueError, match="other settings"):
+        ls.label_split(work, "train", lab, ls.default_config(shard_objects=2, candidates_per_object=13, seed=3),
+                       world=tiny_world(), progress=False)
+    with pytest.raises(ValueError, match="not a readable npz"):
+        (work / "bad.npz").write_bytes(b"xx")
+        ls.load_label_shard(work / "bad.npz")
+
+
+def test_budget_stops_before_a_shard_that_would_not_fit_and_a_rerun_finishes(tmp_path):
+    t = [0.0]
+
+    class Slow(Counting):
+        def __call__(self, *a, **k):
+            t[0] += 10.0  # each labeller call takes 10 s of the fake clock
+            return super().__call__(*a, **k)
+
+    lab = Slow()
+    r = ls.label_split(tmp_path, "train", lab, CONFIG, world=tiny_world(), budget_s=25.0, progress=False,
+                       clock=lambda: t[0])
+    assert r.labelled == [0, 1] and r.remaining == [2] and r.stopped_by_budget
+    assert r.label_seconds == 20.0 and r.grasps == 4 * CONFIG.candidates_per_object
+    r2 = ls.label_split(tmp_path, "train", lab, CONFIG, world=tiny_world(), budget_s=25.0, progress=False,
+                        clock=lambda: t[0])
+    assert r2.labelled == [2] and r2.skipped == [0, 1] and not r2.stopped_by_budget
+    r3 = ls.label_split(tmp_path / "capped", "train", lab, CONFIG, world=tiny_world(), max_shards=1, progress=False)
+    assert r3.labelled == [0] and r3.remaining == [1, 2]
+
+
+def test_processes_take_disjoint_shards_and_merge_unions_them(labelled, tmp_path):
+    _, _, whole = labelled
+    a, b = tmp_path / "a", tmp_path / "b"
+    ra = ls.label_split(a, "train", Counting(), CONFIG, world=tiny_world(), process_index=0, process_count=2,
+                        progress=False)
+    rb = ls.label_split(b, "train", Counting(), CONFIG, world=tiny_world(), process_index=1, process_count=2,
+                        progress=False)
+    assert ra.labelled == [0, 2] and rb.labelled == [1]
+    assert (a / "manifest-p0.json").is_file() and (b / "manifest-p1.json").is_file()
+    m = ls.merge(a, [b])
+    assert [e["index"] for e in m["shards"]] == [0, 1, 2] and (a / ls.shard_file("train", 1)).is_file()
+    assert {e["index"]: e["content_sha256"] for e in m["shards"]} == {
+        e["index"]: e["content_sha256"] for e in whole.manifest["shards"]}  # same data as one process
+    assert [s.index for s in ls.iter_label_shards(a, "train", verify=True)] == [0, 1, 2]
+    # a carried manifest (shards elsewhere) is skipped without its files
+    lab = Counting()
+    r = ls.label_split(tmp_path / "c", "train", lab, CONFIG, world=tiny_world(), skip=[a / ls.MANIFEST],
+                       progress=False)
+    assert lab.calls == [] and r.skipped == [0, 1, 2]
+    # a source shard that does not match its entry is not merged
+    c = tmp_path / "d"
+    ls.label_split(c, "train", Counting(), CONFIG, world=tiny_world(), process_index=1, process_count=2,
+                   progress=False)
+    (c / ls.shard_file("train", 1)).write_bytes(b"stale")
+    os.remove(a / ls.shard_file("train", 1))
+    m2 = ls.merge(a, [c])
+    assert [e["index"] for e in m2["shards"]] == [0, 2] and [e["index"] for e in m2["rejected"]] == [1]
+    with pytest.raises(ValueError, match="process_index"):
+        ls.label_split(a, "train", Counting(), CONFIG, world=tiny_world(), process_index=2, process_count=2)
+
+
+def test_plain_mujoco_labels_a_tiny_shard_as_reference_check_does(tmp_path):
+    import hgd_jax.sim as sim
+
+    cfg = ls.default_config(shard_objects=1, candidates_per_object=6, seed=1, world="procedural")
+    world = tiny_world([("can", 0)])
+    lab = MujocoLabeller(sim.default_config())
+    r = ls.label_split(tmp_path, "train", lab, cfg, world=world, progress=False)
+    sh = ls.load_label_shard(tmp_path / r.manifest["shards"][0]["file"])
+    ref = sim.reference_check(world.make(world.object_specs("train")[0]), sh.poses(), sim.default_config())
+    np.testing.assert_array_equal(sh.outcome, np.asarray(ref.outcome))
+    assert sh.outcome_names == sim.OUTCOME_NAMES and r.manifest["settings"]["labeller"] == "mujoco"
+    assert "chunk_size" not in r.manifest["settings"]["sim"]
+
+
+def test_padding_objects_fix_the_layout_and_differ_everywhere():
+    import hgd_jax.sim as sim
+
+    a, b = ls.padding_objects((2, 1, 3, 4), hull_vertices=20)
+    assert sim.Layout.of(a) == sim.Layout.of(b) == sim.Layout((2, 1, 3, 4))
+    assert a.density != b.density and a.friction != b.friction
+    assert all(pa.pos != pb.pos for pa, pb in zip(a.primitives, b.primitives))
+    lab = ls.PaddedSimLabeller(sim.default_config(chunk_size=8), objects_per_call=4, layout=(2, 1, 3, 4))
+    objs = lab.checker_objects([tiny_world().make(s) for s in tiny_world().object_specs("train")[:1]])
+    assert len(objs) == 6 and sim.Layout.union(objs) == sim.Layout((2, 1, 3, 4))
+    with pytest.raises(ValueError, match="layout"):
+        ls.padding_objects((1, 2, 3))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_jax_distributed_processes_label_disjoint_shards_whose_union_is_all(tmp_path):
+    script = textwrap.dedent("""
+        import sys
+        sys.path.insert(0, %r)
+        import jax
+        jax.distributed.initialize(coordinator_address="localhost:%d", num_processes=2, process_id=int(sys.argv[1]))
+        from tests.test_label_shards import CONFIG, Counting, tiny_world
+        from hgd_jax.data import label_shards as ls
+        r = ls.label_split(%r, "train", Counting(), CONFIG, world=tiny_world(), process_index=jax.process_index(),
+                           process_count=jax.process_count(), progress=False)
+        print("LABELLED", jax.process_index(), jax.process_count(), r.labelled)
+    """) % (ROOT, _free_port(), str(tmp_path))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=env, cwd=ROOT) for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, o + e
+    lines = sorted(line for o, _ in outs for line in o.splitlines() if line.startswith("LABELLED"))
+    assert lines == ["LABELLED 0 2 [0, 2]", "LABELLED 1 2 [1]"]
+    m = ls.merge(tmp_path)
+    assert [e["index"] for e in m["shards"]] == [0, 1, 2]
+    assert sorted(e["process_index"] for e in m["shards"]) == [0, 0, 1]
+
+
+def test_make_dataset_world_mode_writes_shards_stats_and_documents_its_flags(tmp_path, capsys):
+    from experiments import make_dataset
+
+    out, stats = tmp_path / "labels", tmp_path / "stats.json"
+    argv = ["--world", "--world-source", "procedural", "--split", "val", "--shard-objects", "2",
+            "--candidates-per-object", "8", "--labeller", "geometric", "--max-shards", "1", "--out", str(out),
+            "--stats-out", str(stats)]
+    assert make_dataset.main(argv) == 0
+    s = json.loads(stats.read_text())
+    assert s["shards_labelled"] == [0] and s["grasps"] == 16 and s["shards_remaining"] == 511
+    assert s["world"] == "procedural" and s["trials_per_s"] > 0
+    m = ls.read_label_manifest(out / ls.MANIFEST)
+    assert m["num_shards"] == 1 and m["shards"][0]["first_object"] == "apple_1000000"
+    assert make_dataset.main(argv) == 0
+    assert json.loads(stats.read_text())["shards_labelled"] == [1]  # resumed
+    with pytest.raises(SystemExit):
+        make_dataset.parse_args(["--help"])
+    text = capsys.readouterr().out
+    for words in ("--world", "--shard-objects", "--budget-s", "objects [i*K, (i+1)*K)", "hgd_jax.objects.world",
+                  "--distributed", "--merge"):
+        assert words in text, words
+    with pytest.raises(SystemExit):
+        make_dataset.parse_args(["--split", "val_families"])  # a world split needs --world
+
+
+def test_device_label_stage_runs_make_dataset_and_records_the_rate(tmp_path):
+    from benchmarks import device_run
+
+    carried = tmp_path / "carried"
+    ls.label_split(carried, "val", GeometricLabeller(), ls.default_config(shard_objects=2, candidates_per_object=8,
+                                                                          world="procedural"),
+                   max_shards=1, progress=False)
+    ls.merge(carried)
+    opts = {**device_run.STAGES["label"].options, "split": "val", "shard_objects": "2", "candidates": "8",
+            "labeller": "geometric", "world_source": "procedural", "max_shards": "2", "workers": "1",
+            "skip": str(carried / ls.MANIFEST), "timeout": "150"}
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    summary = device_run.run_stages(["label"], {"label": device_run.STAGES["label"]}, 200.0, tmp_path / "out",
+                                    device_run.DeviceInfo("cpu", "-", [], "cpu", None), env, {"label": opts})
+    (rec,) = summary["stages"]
+    assert rec["status"] == "ok", rec
+    s = json.loads((tmp_path / "out" / "label.json").read_text())
+    assert s["shards_labelled"] == [1, 2] and s["shards_skipped"] == 1 and s["trials_per_s"] > 0
+    assert ls.read_label_manifest(tmp_path / "out" / "labels" / ls.MANIFEST)["num_shards"] == 2
