@@ -11,7 +11,6 @@ import pytest
 
 from hgd_jax.data import label_shards as ls
 from hgd_jax.data.generate import GeometricLabeller, MujocoLabeller
-from hgd_jax.objects.antipodal import sample_antipodal
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # five quick-to-sample procedural objects as a tiny world: K=2 -> shards {0, 1}, {2, 3}, {4}
@@ -36,6 +35,22 @@ class Counting(GeometricLabeller):
     def __call__(self, objects, obj_index, poses, candidates=None):
         self.calls.append([o.name for o in objects])
         return super().__call__(objects, obj_index, poses, candidates=candidates)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def memo_candidates():
+    """The candidates of an object are a pure function of (object, id, config): drawn once per module."""
+    real, memo = ls.object_candidates, {}
+
+    def cached(obj, object_id, config):
+        key = (object_id, config)
+        if key not in memo:
+            memo[key] = real(obj, object_id, config)
+        return memo[key]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ls, "object_candidates", cached)
+        yield real
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +81,7 @@ def test_pose_codec_keeps_a_quarter_millimetre_and_a_tenth_of_a_degree():
         ls.encode_poses(np.eye(4))
 
 
-def test_shards_round_trip_the_candidates_and_codes(labelled):
+def test_shards_round_trip_the_candidates_and_codes(labelled, memo_candidates):
     root, lab, run = labelled
     assert run.labelled == [0, 1, 2] and not run.skipped and not run.remaining
     assert lab.calls == [["can_0000000", "pen_0000000"], ["phone_0000000", "apple_0000000"], ["hammer_0000000"]]
@@ -81,7 +96,7 @@ def test_shards_round_trip_the_candidates_and_codes(labelled):
         # the candidates regenerate from code alone, and the stored poses are them, rounded
         for j, s in enumerate(specs):
             obj = world.make(s)
-            c = ls.object_candidates(obj, s.object_id, CONFIG)
+            c = memo_candidates(obj, s.object_id, CONFIG)
             mine = sh.grasp_object == j
             assert mine.sum() == len(c) == CONFIG.candidates_per_object
             got = sh.poses()[mine]
