@@ -182,10 +182,10 @@ def test_from_trimesh_hulls():
     assert len(box.primitives) == 1 and box.primitives[0].kind == "convex"
     np.testing.assert_allclose(np.abs(box.primitives[0].vertices).max(0), [0.02, 0.02, 0.04], atol=1e-9)
     sphere = sim.from_trimesh(trimesh.creation.icosphere(3, radius=0.03), max_vertices=24)
-    v = sphere.primitives[0].vertices
-    assert len(v) <= 24 and np.allclose(np.linalg.norm(v, axis=1), 0.03, atol=1e-6)
+    v = sphere.primitives[0].vertices  # a convex mesh is one hull; CoACD's vertices lie on the surface to 0.1 mm
+    assert len(sphere.primitives) == 1 and len(v) <= 24 and np.allclose(np.linalg.norm(v, axis=1), 0.03, atol=1e-4)
     ell = sim.from_trimesh(_l_shape(), max_hulls=6, max_vertices=16, density=300.0)
-    assert 3 <= len(ell.primitives) <= 6 and ell.density == 300.0
+    assert 2 <= len(ell.primitives) <= 6 and ell.density == 300.0  # the two bars, the corner left empty
     assert all(len(p.vertices) <= 16 for p in ell.primitives)
     mp = objects.mass_properties(ell, sim.default_config())
     assert mp["mass"] == pytest.approx(300.0 * (0.12 * 0.03 * 0.03 + 0.03 * 0.03 * 0.09), rel=0.05)

@@ -77,9 +77,10 @@ def prepare_mesh(mesh: trimesh.Trimesh, scale: float | None = None, units: str |
 
 
 def mesh_to_object(mesh: trimesh.Trimesh, name: str = "mesh", category: str = "mesh", **kwargs) -> CompoundObject:
-    """A CompoundObject of a few small convex hulls approximating `mesh` (object frame,
-    metres), for the simulator; kwargs go to :func:`hgd_jax.sim.from_trimesh` (max_hulls,
-    max_vertices, concavity, density, friction, part)."""
+    """A CompoundObject of <= 16 small convex hulls approximating `mesh` (object frame,
+    metres; CoACD, holes kept open), for the simulator; kwargs go to
+    :func:`hgd_jax.sim.from_trimesh` (max_hulls, max_vertices, concavity, density, friction,
+    part, cache_dir)."""
     from hgd_jax.sim import from_trimesh  # the simulator owns the decomposition
 
     return from_trimesh(mesh, name=name, category=category, **kwargs)

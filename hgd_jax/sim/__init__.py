@@ -22,7 +22,8 @@ centre at 0.1034 m along z - see :mod:`hgd_jax.gripper`):
   layout, config and chunk size; later objects of that layout reuse it).
 - ``reference_check(obj, poses, config=None) -> GraspResult`` - the same protocol in
   plain MuJoCo (CPU, float64, one grasp at a time): the reference for MJX.
-- ``from_trimesh(mesh, ...) -> CompoundObject`` - any mesh as a few small convex hulls.
+- ``from_trimesh(mesh, ...) -> CompoundObject`` - any mesh as <= 16 small convex hulls (CoACD,
+  ``decomposition.decompose``; holes stay open); ``fidelity`` measures how well they stand in.
 - ``GraspResult`` fields: ``outcome`` (int codes ``SUCCESS, COLLISION, NO_CONTACT,
   SLIPPED, UNSTABLE``; names in ``OUTCOME_NAMES``), ``displacement_closing`` /
   ``rotation_closing`` (m / rad, object motion while the fingers close),
@@ -47,10 +48,11 @@ Protocol and design notes: ``docs/sim.md``.
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, OUTCOME_NAMES, SLIPPED, SUCCESS, UNSTABLE, GraspResult,
                                 SimConfig, default_config, parse_override, parse_overrides)
 from hgd_jax.sim.mjx_adapter import UnsupportedMJXError
+from hgd_jax.sim.decomposition import DecompositionConfig, decompose
 from hgd_jax.sim.objects import Layout, from_trimesh
 from hgd_jax.sim.protocol import GraspChecker, check_grasps, make_check_fn, make_checker
 from hgd_jax.sim.reference import reference_check
 
 __all__ = ["COLLISION", "NO_CONTACT", "OUTCOME_NAMES", "SLIPPED", "SUCCESS", "UNSTABLE", "GraspResult", "SimConfig",
-           "default_config", "Layout", "from_trimesh", "GraspChecker", "check_grasps", "make_check_fn",
+           "default_config", "Layout", "from_trimesh", "DecompositionConfig", "decompose", "GraspChecker", "check_grasps", "make_check_fn",
            "make_checker", "reference_check", "UnsupportedMJXError", "parse_override", "parse_overrides"]

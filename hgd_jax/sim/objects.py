@@ -1,4 +1,4 @@
-"""CompoundObject -> MJCF free body; trimesh -> CompoundObject (convex parts).
+"""CompoundObject -> MJCF free body; trimesh -> CompoundObject (convex hulls from CoACD).
 
 An object is one free body in the object frame (metres).  Its mass, centre of mass
 and inertia come from MuJoCo's own computation over the primitives with the object's
@@ -127,108 +127,62 @@ def object_xml(obj: CompoundObject, cfg: SimConfig, layout: Layout | None = None
 # --- trimesh -> CompoundObject ---------------------------------------------------------
 
 def simplify_hull(points: np.ndarray, max_vertices: int) -> np.ndarray:
-    """Convex-hull vertices of ``points`` (V, 3), reduced to <= max_vertices by farthest-point sampling."""
-    import trimesh
+    """Convex-hull vertices of ``points`` (V, 3), reduced to <= max_vertices.
 
-    hull = trimesh.convex.convex_hull(np.asarray(points, float))
-    v = np.asarray(hull.vertices)
-    if len(v) > max_vertices:
-        c = v.mean(0)
-        chosen = [int(np.argmax(np.linalg.norm(v - c, axis=1)))]
-        d = np.linalg.norm(v - v[chosen[0]], axis=1)
-        while len(chosen) < max_vertices:
-            j = int(np.argmax(d))
-            chosen.append(j)
-            d = np.minimum(d, np.linalg.norm(v - v[j], axis=1))
-        v = np.asarray(trimesh.convex.convex_hull(v[chosen]).vertices)
-    return v
-
-
-def _fill_ratio(idx: np.ndarray) -> float:
-    """Occupied voxels / lattice points inside the convex hull of ``idx`` (N, 3) int voxel indices."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    if len(idx) < 8:
-        return 1.0
-    try:
-        hull = ConvexHull(idx.astype(float))
-    except QhullError:  # flat part: it is its own hull
-        return 1.0
-    lo, hi = idx.min(0), idx.max(0)
-    grid = np.stack(np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
-    inside = np.all(grid @ hull.equations[:, :3].T + hull.equations[:, 3] <= 1e-6, axis=1)
-    return len(idx) / max(int(inside.sum()), 1)
-
-
-def _decompose(mesh, max_parts: int, concavity: float, resolution: int = 24) -> list[np.ndarray]:
-    """Split ``mesh`` into <= max_parts near-convex parts; returns each part's surface points.
-
-    Voxelise (``resolution`` voxels along the longest side, filled inside), then halve
-    the worst cell - the one whose voxels fill the least of their hull - along its
-    longest axis until every cell fills >= 1 - concavity of its hull.  A part's hull is
-    the hull of the (densely subdivided) mesh surface points inside its cell, so it
-    follows the true surface to within one voxel.
+    The reduction is greedy in the distance to the shape: start from four far-apart hull
+    vertices (a tetrahedron), then repeatedly add the vertex that lies farthest outside the
+    hull of those chosen so far.  The result is a subset of the hull's vertices, so the
+    reduced hull lies inside the full one (holes between hulls never close), and its
+    largest deviation from the full hull shrinks with every vertex added.
     """
-    import trimesh
+    from scipy.spatial import ConvexHull
 
-    ext = float(np.max(mesh.bounds[1] - mesh.bounds[0]))
-    pitch = ext / resolution
-    vox = mesh.voxelized(pitch).fill()
-    centres, vidx = np.asarray(vox.points), np.asarray(vox.sparse_indices)
-    surf, _ = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=pitch)
-    cells = [(np.full(3, -np.inf), np.full(3, np.inf))]
-
-    def members(cell, pts):
-        lo, hi = cell
-        return np.all((pts >= lo) & (pts < hi), axis=1)
-
-    while len(cells) < max_parts:
-        ratios = [_fill_ratio(vidx[members(c, centres)]) for c in cells]
-        worst = int(np.argmin(ratios))
-        if ratios[worst] >= 1.0 - concavity:
+    v = np.asarray(ConvexHull(np.asarray(points, float)).points, float)
+    v = v[ConvexHull(v).vertices]
+    if len(v) <= max_vertices:
+        return v
+    c = v.mean(0)
+    chosen = [int(np.argmax(np.linalg.norm(v - c, axis=1)))]
+    chosen.append(int(np.argmax(np.linalg.norm(v - v[chosen[0]], axis=1))))
+    a, b = v[chosen[0]], v[chosen[1]]
+    u = (b - a) / np.linalg.norm(b - a)
+    off = (v - a) - np.outer((v - a) @ u, u)
+    chosen.append(int(np.argmax(np.linalg.norm(off, axis=1))))
+    n = np.cross(b - a, v[chosen[2]] - a)
+    chosen.append(int(np.argmax(np.abs((v - a) @ n))))
+    while len(chosen) < max_vertices:
+        eq = ConvexHull(v[chosen]).equations  # (K, 4): n . x + d <= 0 inside
+        out = np.max(v @ eq[:, :3].T + eq[:, 3], axis=1)
+        out[chosen] = -np.inf
+        j = int(np.argmax(out))
+        if out[j] <= 0:
             break
-        lo, hi = cells[worst]
-        pts = centres[members(cells[worst], centres)]
-        ax = int(np.argmax(pts.max(0) - pts.min(0)))
-        cut = 0.5 * (pts[:, ax].min() + pts[:, ax].max())
-        a_hi, b_lo = hi.copy(), lo.copy()
-        a_hi[ax], b_lo[ax] = cut, cut
-        cells[worst:worst + 1] = [(lo, a_hi), (b_lo, hi)]
-    parts = []
-    for c in cells:
-        p = surf[members(c, surf)]
-        if len(p) >= 4:
-            parts.append(p)
-    return parts
+        chosen.append(j)
+    w = v[chosen]
+    return w[ConvexHull(w).vertices]
 
 
-def from_trimesh(mesh, name: str = "mesh", category: str = "mesh", max_hulls: int = 8, max_vertices: int = 32,
-                 concavity: float = 0.1, density: float = 150.0, friction: float = 1.0,
-                 part: str = "body") -> CompoundObject:
+def from_trimesh(mesh, name: str = "mesh", category: str = "mesh", max_hulls: int = 16, max_vertices: int = 32,
+                 concavity: float = 0.05, density: float = 150.0, friction: float = 1.0,
+                 part: str = "body", cache_dir=None) -> CompoundObject:
     """Any trimesh.Trimesh (metres, object frame) -> CompoundObject of convex hulls.
 
-    A simple decomposition (:func:`_decompose`): voxel cells are halved until each part
-    fills >= (1 - concavity) of its hull or ``max_hulls`` parts exist; each part becomes
-    one 'convex' primitive whose hull keeps <= ``max_vertices`` vertices (farthest-point
-    sampled, so hulls stay small enough for MJX).  Meshes that are not watertight are
-    voxelised as shells, so they tend to use all ``max_hulls`` parts.
+    The hulls come from :func:`hgd_jax.sim.decomposition.decompose` (CoACD with concavity
+    threshold ``concavity``, seed 0): at most ``max_hulls`` hulls (1: the mesh's convex
+    hull), each with at most ``max_vertices`` vertices (farthest-point sampled, so hulls
+    stay small enough for MJX); each hull becomes one 'convex' primitive of part ``part``.
+    Holes and concavities (a torus's hole, a cup's inside) stay open.  Meshes that are not
+    watertight are remeshed by CoACD's preprocessing first.  ``cache_dir``: a folder where
+    the hulls are cached by mesh content and settings.  Raises ValueError for a mesh with
+    < 4 finite vertices, bad faces or zero volume.
     """
     import trimesh
+
+    from hgd_jax.sim import decomposition
 
     if not isinstance(mesh, trimesh.Trimesh):
         raise ValueError(f"from_trimesh expects a trimesh.Trimesh, got {type(mesh).__name__}")
-    v = np.asarray(mesh.vertices, float)
-    if v.ndim != 2 or v.shape[0] < 4 or not np.all(np.isfinite(v)):
-        raise ValueError("from_trimesh: mesh needs >= 4 finite vertices")
-    if max_hulls < 1 or max_vertices < 4:
-        raise ValueError("from_trimesh: max_hulls >= 1 and max_vertices >= 4 required")
-    parts = _decompose(mesh, max_hulls, concavity) if max_hulls > 1 else [v]
-    prims = []
-    for p in parts:
-        hv = simplify_hull(p, max_vertices)
-        if len(hv) < 4 or trimesh.convex.convex_hull(hv).volume < 1e-12:
-            continue
-        prims.append(Primitive("convex", (), (0.0, 0.0, 0.0), vertices=hv, part=part))
-    if not prims:
-        raise ValueError("from_trimesh: no non-degenerate convex part found")
-    return CompoundObject(name=name, category=category, primitives=tuple(prims), density=density, friction=friction)
+    cfg = decomposition.default_config(max_hulls=max_hulls, max_vertices=max_vertices, threshold=concavity)
+    hulls = decomposition.decompose(mesh, cfg, cache_dir=cache_dir)
+    prims = tuple(Primitive("convex", (), (0.0, 0.0, 0.0), vertices=hv, part=part) for hv in hulls)
+    return CompoundObject(name=name, category=category, primitives=prims, density=density, friction=friction)
