@@ -2,7 +2,7 @@
 
     python -m experiments.eval_fewstep --split val --grasps 8 --schedules paper flow \
         "flow:num_steps=6,refine_steps=3" --out experiments/results/eval_fewstep_val.json   # tuning
-    python -m experiments.eval_fewstep --split test --grasps 32 \
+    python -m experiments.eval_fewstep --split test --grasps 32 --demos data_cache/demos_test_1 \
         --out experiments/results/eval_fewstep.json                                           # report
 
 Every schedule samples the same objects (``--objects-per-category`` procedural instances of
@@ -13,6 +13,13 @@ default SimConfig).  Reports per schedule: network calls per grasp, simulated su
 outcome rates, per-category success, sampling time per object on this machine, and the
 paired difference to the first schedule (success per object, mean and its standard error
 over objects).
+
+With ``--demos DIR`` (a demo set of ``--split``, written there if missing: docs/tog.md)
+it also scores the task metric of ``experiments.benchmark_tog``'s ``hgd_1`` row for every
+schedule: one guided grasp per demonstration (``hgd_jax.sample``'s pipeline, prior init,
+paper guidance), success = simulated success (plain MuJoCo) AND both pads on the
+demonstrated part AND approach within 45 deg; the same key per demonstration for every
+schedule.
 
 A schedule is a name with optional ``key=value`` overrides after a colon:
 ``paper`` (:class:`SamplerConfig`, 70 x 2 + 50), ``langevin:num_levels=7,refine_steps=1``
@@ -94,6 +101,9 @@ def parse_args(argv=None):
     p.add_argument("--schedules", nargs="+", default=list(DEFAULT_SCHEDULES),
                    help="schedules to compare (the first is the reference of the paired differences)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demos", default=None, help="demo set directory: also score the task metric (guided, 1 grasp)")
+    p.add_argument("--demo-seed", type=int, default=0)
+    p.add_argument("--no-unguided", action="store_true", help="task metric only (with --demos)")
     cli.add_sim_set_argument(p)
     p.add_argument("--out", default="experiments/results/eval_fewstep.json")
     p.add_argument("--report", default=None, help="markdown table path (default: next to --out)")
@@ -134,7 +144,7 @@ def main(argv=None) -> int:
            "sim_config": dataclasses.asdict(sim_cfg), "grasps_per_object": args.grasps, "points": args.points,
            "seed": args.seed, "objects": [f"{c}_{s}" for c, s in inst], "schedules": {}}
     per_object_ref = None
-    for spec, cfg, knobs in schedules:
+    for spec, cfg, knobs in ([] if args.no_unguided else schedules):
         fn = sampling.make_grasp_sampler(model_cfg, cfg, args.grasps, guided=False)
         poses, secs = sample_all(fn, params, clouds, keys, knobs, args.objects_per_call)
         outcome = np.stack([np.asarray(sim.reference_check(o, p, sim_cfg).outcome)
@@ -158,14 +168,64 @@ def main(argv=None) -> int:
               f"collision {row['outcome_pct']['collision']:.1f}%, {secs / len(objs) * 1e3:.0f} ms/object", file=sys.stderr)
         os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
         atomic_write_text(args.out, json.dumps(res, indent=1))  # after every schedule: a cut run keeps what it has
+    if args.demos:
+        res["task"] = task_metric(args, schedules, params, model_cfg, sim_cfg,
+                                  sink=lambda t: atomic_write_text(args.out, json.dumps({**res, "task": t}, indent=1)))
+        atomic_write_text(args.out, json.dumps(res, indent=1))
     write_report(res, args.report or os.path.splitext(args.out)[0] + ".md")
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
 
+def task_metric(args, schedules, params, model_cfg, sim_cfg, sink=lambda t: None) -> dict:
+    """benchmark_tog's hgd_1 success for every schedule on the demo set at ``args.demos``."""
+    from hgd_jax import api, sim
+    from hgd_jax.demos import cases as cases_lib
+    from hgd_jax.demos import scoring
+    from hgd_jax.hand.builtin import builtin_hand
+    hand = builtin_hand()
+    cases, _ = cases_lib.load_cases(args.demos, args.split, 1, args.demo_seed, None, None, hand, args.points, args.seed)
+    out = {"demo_set": cases_lib.demo_set_meta(args.demos), "num_demos": len(cases), "schedules": {}}
+    keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), len(cases))  # one key per demonstration
+    ref = None
+    for spec, cfg, knobs in schedules:
+        sc = api.SampleConfig(model=model_cfg, select="best",
+                              **({"sampler": cfg} if isinstance(cfg, sampler_lib.SamplerConfig) else {"schedule": cfg}))
+        fn = jax.jit(api.make_sample_fn(sc, 1, 1))
+        kn = api.default_knobs(**{k: float(v) for k, v in knobs._asdict().items()})
+        poses = np.stack([np.asarray(fn(params, jnp.asarray(c.cloud, jnp.float32), c.hand, k, kn, hand).grasps[0])
+                          for c, k in tqdm(list(zip(cases, keys)), desc=f"task {spec}", leave=False)])
+        ev = scoring.evaluate(cases, poses[None], "reference", sim_cfg=sim_cfg)
+        held = ev.outcome[0] == sim.SUCCESS
+        ok = held & ev.compliant[0]
+        ref = ok if ref is None else ref
+        out["schedules"][spec] = {"network_calls": sampling.num_calls(cfg), "success_pct": float(ok.mean() * 100),
+                                  "sim_pct": float(held.mean() * 100), "compliant_pct": float(ev.compliant[0].mean() * 100),
+                                  "only_this": int((ok & ~ref).sum()), "only_first": int((ref & ~ok).sum())}
+        print(f"task {spec}: success {ok.mean() * 100:.1f}% (sim {held.mean() * 100:.1f}%, compliant "
+              f"{ev.compliant[0].mean() * 100:.1f}%)", file=sys.stderr)
+        sink(out)
+    return out
+
+
 def write_report(res: dict, path: str) -> None:
+    lines = []
+    if "task" in res:
+        t = res["task"]
+        first = next(iter(t["schedules"]))
+        lines += [f"Task metric: {t['num_demos']} {res['split']} demonstrations (demo set `{t['demo_set'].get('digest')}`), "
+                  "one guided grasp each, same key per demonstration.", "",
+                  f"| schedule | network calls | task success % | sim % | compliant % | only this / only `{first}` |",
+                  "|---|---|---|---|---|---|"]
+        for n, r in t["schedules"].items():
+            lines.append(f"| `{n}` | {r['network_calls']} | {r['success_pct']:.1f} | {r['sim_pct']:.1f} | "
+                         f"{r['compliant_pct']:.1f} | {r['only_this']} / {r['only_first']} |")
+        lines.append("")
+    if not res["schedules"]:
+        atomic_write_text(path, "\n".join(lines) + "\n")
+        return
     names = list(res["schedules"])
-    lines = [f"{res['split']} split: {len(res['objects'])} objects x {res['grasps_per_object']} unguided grasps, "
+    lines += [f"{res['split']} split: {len(res['objects'])} objects x {res['grasps_per_object']} unguided grasps, "
              f"same keys for every schedule, checkpoint `{res['checkpoint']}`, plain-MuJoCo check, {res['device']}.", "",
              f"| schedule | network calls | simulated success % | minus `{names[0]}` (SE), points | collision % | "
              "no contact % | slipped % | ms per object |",

@@ -21,10 +21,11 @@ the diffusion time of each level, ``t(sigma) = ln(1 + 2 ln(0.5) sigma^2) / (2 ln
 the inverse of :func:`hgd_jax.diffusion.score_matching.sigma`.
 
 Churn (EDM's stochastic step, optional): before the step from sigma_i, noise of std
-``noise_scale * sqrt(sigma_hat^2 - sigma_i^2)`` (Lie algebra, as in training) raises the
-level to ``sigma_hat = sigma_i (1 + churn)`` (at most sigma(t = 1)); the step then starts
-there.  ``noise_scale`` = 1 is EDM's exact raise; below 1 (the knob's default 0.5, as on
-the paper's Langevin noise) the step denoises more than the noise added: colder samples.
+``churn_noise * noise_scale * sqrt(sigma_hat^2 - sigma_i^2)`` (Lie algebra, as in
+training) raises the level to ``sigma_hat = sigma_i (1 + churn)`` (at most sigma(t = 1));
+the step then starts there.  A factor ``churn_noise * noise_scale`` = 1 is EDM's exact
+raise; below 1 the step denoises more than the noise added: colder samples, as the
+paper's Langevin noise at ``noise_scale`` = 0.5.
 
 Guidance keeps the paper's meaning: the drift uses the guided score of
 :func:`hgd_jax.diffusion.langevin.guided_score`, ``s - alpha grad L`` with
@@ -83,6 +84,7 @@ class FlowConfig:
     rho: Karras exponent (1: levels evenly spaced in sigma; larger: denser at low noise).
     denoise: end with one Euler step from sigma_min to 0 (the Tweedie denoiser).
     churn: EDM's gamma, noise raising each level by the factor (1 + churn) before its step; 0: deterministic.
+    churn_noise: multiplies the traced knob ``noise_scale`` in the churn noise's std.
     guidance_gain: multiplies the guidance scale alpha in the flow steps (not in refine steps).
     refine_steps: noise-free guided Langevin steps at sigma_min after the flow (the paper's last phase).
     unroll: lax.scan unroll of the step loop.
@@ -94,6 +96,7 @@ class FlowConfig:
     rho: float = 7.0
     denoise: bool = True
     churn: float = 0.0
+    churn_noise: float = 1.0
     guidance_gain: float = 1.0
     refine_steps: int = 0
     unroll: int = 1
@@ -104,9 +107,9 @@ class FlowConfig:
         if not SIGMA_T_MIN * (1 - 1e-6) <= self.sigma_min < self.sigma_max <= SIGMA_T_MAX * (1 + 1e-6):
             raise ValueError(f"need {SIGMA_T_MIN:.5f} <= sigma_min < sigma_max <= {SIGMA_T_MAX:.5f} "
                              f"(the trained noise levels), got {self.sigma_min}, {self.sigma_max}")
-        if not self.rho > 0 or not self.churn >= 0 or not self.guidance_gain >= 0:
-            raise ValueError(f"need rho > 0, churn >= 0, guidance_gain >= 0; got {self.rho}, {self.churn}, "
-                             f"{self.guidance_gain}")
+        if not self.rho > 0 or not self.churn >= 0 or not self.churn_noise >= 0 or not self.guidance_gain >= 0:
+            raise ValueError(f"need rho > 0 and churn, churn_noise, guidance_gain >= 0; got {self.rho}, {self.churn}, "
+                             f"{self.churn_noise}, {self.guidance_gain}")
         if self.num_steps == 1 and not self.denoise:
             raise ValueError("one step without denoise has no second noise level; use num_steps >= 2")
 
@@ -118,9 +121,11 @@ class FlowConfig:
 
 
 def default_config() -> FlowConfig:
-    """The tuned few-step schedule (15 network calls; tuned on the validation split:
-    docs/results.md, ``experiments/eval_fewstep.py``)."""
-    return FlowConfig()
+    """The tuned few-step schedule: 6 levels (5 Heun steps + the denoising step), churn 1
+    with churn noise 0.2 x noise_scale (0.1 at the default knobs), 4 refine steps: 15
+    network calls.  Tuned on the validation split (docs/results.md,
+    ``experiments/eval_fewstep.py``)."""
+    return FlowConfig(num_steps=6, churn=1.0, churn_noise=0.2, refine_steps=4)
 
 
 def noise_levels(cfg: FlowConfig) -> np.ndarray:
@@ -202,7 +207,7 @@ def make_flow_sampler(cfg: FlowConfig):
                 return state
             key, sub = jax.random.split(state.key)
             z = jax.random.normal(sub, state.trans.shape[:-1] + (6,), state.trans.dtype)
-            rot, trans = _move(state.rot, state.trans, knobs.noise_scale * jnp.asarray(extra)[i] * z)
+            rot, trans = _move(state.rot, state.trans, cfg.churn_noise * knobs.noise_scale * jnp.asarray(extra)[i] * z)
             return FlowState(rot, trans, key)
 
         def heun(state: FlowState, i):

@@ -1,0 +1,211 @@
+"""Probability-flow sampler: modes of a known distribution in few steps, guidance alone,
+determinism, no retrace, network-call count, and the paper schedule left as it is."""
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hgd_jax import api, se3
+from hgd_jax.diffusion import grasp_sampler as sampling
+from hgd_jax.diffusion import guidance
+from hgd_jax.diffusion import langevin as sampler
+from hgd_jax.diffusion import probability_flow as pf
+from hgd_jax.diffusion import score_matching as diffusion
+from hgd_jax.nn import score_network as model
+
+CFG = model.small_config()
+FLOW = pf.default_config()
+
+# three known grasps (network units), the toy data distribution
+MODE_ROT = se3.so3_exp(jnp.array([[0.0, 0.0, 0.0], [1.2, -0.4, 0.3], [-0.5, 2.0, -1.0]]))
+MODE_TRANS = jnp.array([[0.3, 0.0, -0.2], [-0.4, 0.5, 0.1], [0.1, -0.6, 0.4]])
+
+
+def mixture_score(rot, trans, level):
+    """Exact score of the three poses noised as in training (N(0, sigma^2) in the Lie
+    algebra, exponential coordinates): responsibilities x (-delta / sigma^2)."""
+    sig = diffusion.sigma(level.t)
+    omega = se3.so3_log(rot[:, None] @ jnp.swapaxes(MODE_ROT, -1, -2)[None])  # (B, K, 3) Log(R R_k^T)
+    dt = trans[:, None] - MODE_TRANS[None]  # (B, K, 3)
+    delta = jnp.concatenate([dt, omega], -1)  # (B, K, 6)
+    w = jax.nn.softmax(-jnp.sum(jnp.square(delta), -1) / (2 * sig ** 2), -1)  # (B, K)
+    return -jnp.einsum("bk,bki->bi", w, delta) / sig ** 2
+
+
+def _nearest_mode(rot, trans):
+    ang = se3.geodesic_distance(rot[:, None], MODE_ROT[None])  # (B, K)
+    dist = jnp.linalg.norm(trans[:, None] - MODE_TRANS[None], axis=-1)
+    k = jnp.argmin(ang + dist, -1)
+    return k, jnp.take_along_axis(ang, k[:, None], 1)[:, 0], jnp.take_along_axis(dist, k[:, None], 1)[:, 0]
+
+
+@pytest.fixture(scope="module")
+def toy_samples():
+    run = jax.jit(lambda key, knobs: pf.make_flow_sampler(FLOW)(
+        mixture_score, *sampler.prior_init(key, 96, 0.5), key, knobs))
+    return run(jax.random.PRNGKey(0), sampler.default_knobs())
+
+
+def test_noise_levels_are_a_decreasing_karras_schedule_in_the_trained_range():
+    sig = pf.noise_levels(FLOW)
+    assert sig.shape == (FLOW.num_steps + 1,) and sig[-1] == 0.0
+    np.testing.assert_allclose([sig[0], sig[-2]], [FLOW.sigma_max, FLOW.sigma_min], rtol=1e-12)
+    assert np.all(np.diff(sig) < 0)
+    # t(sigma) inverts sigma(t): the network is conditioned on the level it is evaluated at
+    t = pf.level_times(FLOW)
+    np.testing.assert_allclose(np.asarray(diffusion.sigma(t)), np.concatenate(
+        [np.stack([pf.raised_levels(FLOW), np.maximum(sig[1:], FLOW.sigma_min)], -1).reshape(-1), [FLOW.sigma_min]]),
+        rtol=2e-4)
+    assert FLOW.num_calls <= 16
+    assert pf.FlowConfig(num_steps=6, denoise=False, refine_steps=2).num_calls == 14
+
+
+def test_few_steps_land_on_the_known_poses(toy_samples):
+    rot, trans = toy_samples
+    k, ang, dist = _nearest_mode(rot, trans)
+    # from uniform rotations / wide translations to within 0.02 rad and 0.01 units of a mode
+    assert float(ang.max()) < 0.02 and float(dist.max()) < 0.01, (float(ang.max()), float(dist.max()))
+    assert set(np.asarray(k).tolist()) == {0, 1, 2}  # every mode is reached, not one collapse
+    assert np.allclose(np.asarray(rot @ jnp.swapaxes(rot, -1, -2)), np.eye(3), atol=1e-4)
+
+
+def test_counted_network_calls_match_num_calls():
+    calls = []
+    for cfg in (FLOW, pf.FlowConfig(num_steps=4, denoise=False, refine_steps=3), pf.FlowConfig(num_steps=1)):
+        n = [0]
+
+        def counting(rot, trans, level):
+            jax.debug.callback(lambda: n.__setitem__(0, n[0] + 1))
+            return mixture_score(rot, trans, level)
+        out = pf.make_flow_sampler(cfg)(counting, *sampler.prior_init(jax.random.PRNGKey(1), 4), jax.random.PRNGKey(2),
+                                        sampler.default_knobs())
+        jax.block_until_ready(out)
+        calls.append((n[0], cfg.num_calls))
+    assert all(a == b for a, b in calls), calls
+
+
+def _guided_zero_score(cfg, num):
+    run_flow = pf.make_flow_sampler(cfg)
+
+    def fn(cloud, key, knobs, target, gknobs):
+        norm = diffusion.normalize_cloud(cloud, 8.0)
+        loss = lambda r, t: guidance.constraint_loss(r, diffusion.from_network(t, norm), target, gknobs)
+        score = sampler.guided_score(sampler.zero_score, loss, pf.guidance_schedule(cfg, knobs))
+        key, k0 = jax.random.split(key)
+        rot, tr = run_flow(score, *sampler.prior_init(k0, num), key, knobs)
+        return se3.make_pose(rot, diffusion.from_network(tr, norm))
+    return jax.jit(fn)
+
+
+def _cloud(seed=0, n=64):
+    x = jax.random.exponential(jax.random.PRNGKey(seed), (n, 3)) * 0.03
+    return x - x.mean(0) + jnp.array([0.1, -0.05, 0.02])
+
+
+def _target(seed):
+    k1, k2 = jax.random.split(jax.random.PRNGKey(100 + seed))
+    return guidance.GraspTarget(_cloud()[0] + 0.01 * jax.random.normal(k1, (3,)), se3.random_rotation(k2))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_guidance_alone_pulls_grasps_towards_region_and_orientation(seed):
+    """Half the grasps or more end inside the region band and near the orientation band
+    (in 15 calls the rotation of the rest is not yet there: a few-step limit); without
+    guidance the same chains stay spread out."""
+    target, gk = _target(seed), guidance.default_knobs()
+    run = _guided_zero_score(FLOW, 32)
+    poses = run(_cloud(), jax.random.PRNGKey(seed), sampler.default_knobs(refine_guidance=10.0), target, gk)
+    chex.assert_tree_all_finite(poses)
+    v = guidance.constraint_values(poses, target)
+    assert float(jnp.median(v["region_distance"])) < float(gk.tau_region)
+    assert float(jnp.median(v["angle"])) < float(gk.tau_direct) + 0.15
+    free = run(_cloud(), jax.random.PRNGKey(seed), sampler.default_knobs(guidance_scale=0.0), target, gk)
+    vf = guidance.constraint_values(free, target)
+    assert float(jnp.median(vf["region_distance"])) > 0.05 and float(jnp.median(vf["angle"])) > 1.0
+
+
+def test_same_key_same_result_keys_matter_and_knobs_do_not_recompile():
+    p = model.init(jax.random.PRNGKey(0), CFG)
+    cfg = dataclasses.replace(FLOW, num_steps=3, churn=0.5, refine_steps=1)  # churn: the key matters
+    kw = dict(model_cfg=CFG, sampler_cfg=cfg, num_grasps=4, target=_target(0))
+    a = sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(5), **kw)
+    b = sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(5), **kw)
+    c = sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(6), **kw)
+    assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert float(jnp.max(jnp.abs(a - c))) > 1e-3
+    fn = sampling._jitted(CFG, cfg, 4, True, "prior")
+    n0 = fn._cache_size()
+    for i, (step, noise, alpha, beta) in enumerate([(2e-3, 1.0, 5.0, 3.0), (5e-4, 0.2, 50.0, 20.0)]):
+        out = sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(5), knobs=sampler.default_knobs(step, noise, alpha),
+                                     guidance_knobs=guidance.default_knobs(beta, 0.02, 0.5), **kw)
+        assert float(jnp.max(jnp.abs(out - a))) > 1e-4  # the knobs act
+    assert fn._cache_size() == n0 == 1
+
+
+def test_vmap_over_objects_matches_loop():
+    p = model.init(jax.random.PRNGKey(0), CFG)
+    fn = sampling.make_grasp_sampler(CFG, dataclasses.replace(FLOW, num_steps=3), 3)
+    clouds = jnp.stack([_cloud(i) for i in range(2)])
+    targets = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[_target(i) for i in range(2)])
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    kn, gk = sampler.default_knobs(), guidance.default_knobs()
+    batched = jax.jit(jax.vmap(fn, in_axes=(None, 0, 0, None, 0, None, None)))(p, clouds, keys, kn, targets, gk, jnp.eye(4))
+    for i in range(2):
+        one = jax.jit(fn)(p, clouds[i], keys[i], kn, jax.tree_util.tree_map(lambda x: x[i], targets), gk, jnp.eye(4))
+        np.testing.assert_allclose(batched[i], one, atol=2e-4)
+
+
+def _langevin_grasp_sampler(model_cfg, sampler_cfg, num_grasps):
+    """The guided prior-init Langevin grasp sampler composed from hgd_jax.diffusion.langevin
+    directly, as grasp_sampler.make_grasp_sampler composes it for a SamplerConfig."""
+    langevin = sampler.make_langevin_sampler(sampler_cfg)
+
+    def fn(params, cloud, key, knobs, target, gknobs, init_pose):
+        norm = diffusion.normalize_cloud(cloud, model_cfg.trans_scale)
+        feat = model.encode_object(params, norm.cloud, model_cfg)
+        score = diffusion.make_score_fn(params, feat, model_cfg, sampler.level_times(sampler_cfg))
+
+        def loss(rot, trans_n):
+            trans = diffusion.from_network(trans_n, norm)
+            return guidance.guidance_loss(rot, trans, target, cloud, gknobs, collision=False, pads=False)
+        score = sampler.guided_score(score, loss, sampler.guidance_schedule(sampler_cfg, knobs))
+        key, k_init = jax.random.split(key)
+        rot0, trans0 = sampler.prior_init(k_init, num_grasps, 1.0)
+        rot, trans_n = langevin(score, rot0, trans0, key, knobs)
+        rot = se3.quat_to_matrix(se3.matrix_to_quat(rot))
+        return se3.make_pose(rot, diffusion.from_network(trans_n, norm))
+    return fn
+
+
+def test_paper_schedule_is_the_langevin_sampler_unchanged():
+    """A SamplerConfig gives the same program (jaxpr) and the same grasps, bit for bit, as
+    annealed Langevin composed by hand; a FlowConfig gives another sampler."""
+    p = model.init(jax.random.PRNGKey(0), CFG)
+    sc = sampler.SamplerConfig(num_levels=4, steps_per_level=2, refine_steps=3)
+    args = (p, _cloud(), jax.random.PRNGKey(7), sampler.default_knobs(), _target(1), guidance.default_knobs(), jnp.eye(4))
+    want_fn, got_fn = _langevin_grasp_sampler(CFG, sc, 4), sampling.make_grasp_sampler(CFG, sc, 4)
+    assert str(jax.make_jaxpr(want_fn)(*args)) == str(jax.make_jaxpr(got_fn)(*args))
+    got = jax.jit(got_fn)(*args)
+    assert np.array_equal(np.asarray(jax.jit(want_fn)(*args)), np.asarray(got))
+    flow = jax.jit(sampling.make_grasp_sampler(CFG, dataclasses.replace(FLOW, num_steps=2), 4))(*args)
+    assert float(jnp.max(jnp.abs(flow - got))) > 1e-3
+
+
+def test_sample_config_schedule_names():
+    assert api.SampleConfig().schedule == "paper"
+    assert api.SampleConfig().sampler_config == sampler.SamplerConfig()
+    assert api.SampleConfig(schedule="flow").sampler_config == pf.default_config()
+    custom = pf.FlowConfig(num_steps=5)
+    assert api.SampleConfig(schedule=custom).sampler_config == custom
+    with pytest.raises(ValueError, match="schedule"):
+        api.SampleConfig(schedule="fast")
+
+
+@pytest.mark.parametrize("kw", [dict(num_steps=0), dict(sigma_min=1e-4), dict(sigma_max=0.9), dict(rho=0.0),
+                                dict(churn=-0.1), dict(sigma_min=0.5, sigma_max=0.4), dict(num_steps=1, denoise=False)])
+def test_bad_flow_configs_raise(kw):
+    with pytest.raises(ValueError):
+        pf.FlowConfig(**kw)
