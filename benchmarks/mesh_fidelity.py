@@ -13,6 +13,12 @@ the voxel IoU (48^3 grid) of each, and how many of ``--grasps`` antipodal candid
 (sampled on the reference decomposition) have the same success / failure on both in plain
 MuJoCo (``reference_check``, CPU).  The pooled agreement is sum(agree) / sum(grasps).
 
+``--floor``: the agreement the simulator protocol itself allows.  For every finished mesh
+the same candidates are checked once more on the reference decomposition with each pose
+moved by 0.5 mm and turned by 0.5 degrees (:func:`hgd_jax.sim.fidelity.outcome_floor`);
+the share that keeps its success / failure is the floor's agreement (rows in
+``runs/mesh-fidelity/floor.jsonl``, aggregates under ``floor`` in the result).
+
 Resumable: each finished mesh is appended as one JSON line to ``--rows``; a rerun skips the
 meshes already there (same grasps and settings) and the decompositions are cached in
 ``--cache``.  The summary (per-mesh rows, per-family and overall aggregates) goes atomically
@@ -35,6 +41,8 @@ from hgd_jax.atomic import atomic_write_text
 
 OUT = "benchmarks/results/mesh-fidelity-cpu.json"
 ROWS = "runs/mesh-fidelity/rows.jsonl"
+FLOOR_ROWS = "runs/mesh-fidelity/floor.jsonl"
+FLOOR_SHIFT, FLOOR_ANGLE_DEG = 5e-4, 0.5  # m, degrees
 CACHE = "runs/decomposition-cache"
 
 
@@ -145,6 +153,34 @@ def mesh_row(name: str, family: str, mesh, grasps: int, cache: str | None) -> di
     return row
 
 
+def floor_row(row: dict, mesh, cache: str | None) -> dict:
+    """The protocol's own agreement for the candidates of a finished mesh ``row``: the same
+    grasps on the reference decomposition, unperturbed (the row's outcomes) vs perturbed."""
+    from hgd_jax.objects.antipodal import sample_antipodal
+    from hgd_jax.sim import decomposition, fidelity
+
+    t0 = time.perf_counter()
+    ref = fidelity.hulls_object(decomposition.decompose(mesh, decomposition.reference_config(), cache_dir=cache))
+    poses = sample_antipodal(ref, row["grasps_asked"], seed=row["seed"]).poses
+    if len(poses) != row["grasps"]:
+        raise ValueError(f"{row['name']}: {len(poses)} candidates regenerated, the row has {row['grasps']}")
+    keep = fidelity.outcome_floor(ref, poses, row["reference_outcomes"], FLOOR_SHIFT, np.deg2rad(FLOOR_ANGLE_DEG),
+                                  seed=row["seed"]) if len(poses) else np.zeros(0, bool)
+    return dict(name=row["name"], family=row["family"], grasps=int(len(poses)), floor_agree=int(keep.sum()),
+                agree=row["agree"], version=row["version"], grasps_asked=row["grasps_asked"],
+                shift_m=FLOOR_SHIFT, angle_deg=FLOOR_ANGLE_DEG, seconds=round(time.perf_counter() - t0, 1))
+
+
+def floor_aggregate(rows: list[dict]) -> dict:
+    """Pooled floor agreement and, on the same meshes, the decomposition's agreement."""
+    n = sum(r["grasps"] for r in rows)
+    if not n:
+        return {}
+    fa, a = sum(r["floor_agree"] for r in rows), sum(r["agree"] for r in rows)
+    return dict(meshes=len(rows), grasps=int(n), shift_m=FLOOR_SHIFT, angle_deg=FLOOR_ANGLE_DEG,
+                floor_agree=int(fa), floor_agreement=round(fa / n, 4), agree=int(a), agreement=round(a / n, 4))
+
+
 def aggregate(rows: list[dict]) -> dict:
     """Mean / min of the volume ratio and IoU, hull counts and pooled agreement of ``rows``."""
     if not rows:
@@ -184,6 +220,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--rows", default=ROWS, help="JSONL of finished meshes (resume file)")
     ap.add_argument("--cache", default=CACHE, help="decomposition cache folder ('' for none)")
     ap.add_argument("--out", default=OUT)
+    ap.add_argument("--floor", action="store_true", help="also measure the protocol's own agreement (see above)")
+    ap.add_argument("--floor-rows", default=FLOOR_ROWS, help="JSONL of the floor's finished meshes")
     args = ap.parse_args(argv)
     if args.grasps < 1 or args.procedural < 0:
         raise SystemExit("--grasps must be >= 1 and --procedural >= 0")
@@ -205,15 +243,38 @@ def main(argv=None) -> dict:
                 log.write(json.dumps(done[name]) + "\n")
                 log.flush()
             rows.append(done[name])
-            out = summary(rows, command, args.grasps, complete=len(rows) == len(meshes))
+            out = summary(rows, command, args.grasps, complete=len(rows) == len(meshes),
+                          floor=_floor_rows(args, rows))
             atomic_write_text(args.out, json.dumps(out, indent=1))  # after every mesh: a partial run is readable
+    if args.floor:
+        by_name = {name: mesh for name, _, mesh in meshes}
+        fdone = {r["name"]: r for r in _floor_rows(args, rows)}
+        with open(args.floor_rows, "a") as log:
+            for r in tqdm(rows, desc="protocol floor", unit="mesh"):
+                if r["name"] not in fdone:
+                    fdone[r["name"]] = floor_row(r, by_name[r["name"]], args.cache or None)
+                    log.write(json.dumps(fdone[r["name"]]) + "\n")
+                    log.flush()
+                out = summary(rows, command, args.grasps, complete=len(rows) == len(meshes),
+                              floor=_floor_rows(args, rows))
+                atomic_write_text(args.out, json.dumps(out, indent=1))
     o = out["overall"]
     print(f"{o.get('meshes', 0)} meshes: IoU mean {o.get('iou_mean')} min {o.get('iou_min')}, volume ratio mean "
           f"{o.get('volume_ratio_mean')}, agreement {o.get('agree')}/{o.get('grasps')} = {o.get('agreement')}")
     return out
 
 
-def summary(rows: list[dict], command: str, grasps: int, complete: bool) -> dict:
+def _floor_rows(args, rows: list[dict]) -> list[dict]:
+    """The floor rows that belong to ``rows`` (same mesh, grasps and decomposition version)."""
+    have = {(r["name"], r["grasps_asked"], r["version"]) for r in rows}
+    out = {}
+    for f in read_rows(args.floor_rows):
+        if (f["name"], f["grasps_asked"], f["version"]) in have:
+            out[f["name"]] = f
+    return list(out.values())
+
+
+def summary(rows: list[dict], command: str, grasps: int, complete: bool, floor: list[dict] | None = None) -> dict:
     """The result file's content: settings, aggregates (overall, real, procedural, per family),
     the meshes with disagreements, and every row."""
     families = sorted({r["family"] for r in rows})
@@ -225,6 +286,7 @@ def summary(rows: list[dict], command: str, grasps: int, complete: bool) -> dict
                 families={f: aggregate([r for r in rows if r["family"] == f]) for f in families},
                 disagreements=[dict(name=r["name"], family=r["family"], grasps=r["grasps"], agree=r["agree"])
                                for r in rows if r["agree"] < r["grasps"]],
+                floor=floor_aggregate(floor or []), floor_rows=floor or [],
                 rows=rows)
 
 

@@ -52,3 +52,22 @@ def test_benchmark_rows_resume_and_aggregate(tmp_path):
     agg = mesh_fidelity.aggregate(rows)
     assert agg["agreement"] == pytest.approx(19 / 20) and agg["iou_min"] == pytest.approx(0.8)
     assert agg["meshes"] == 2 and agg["volume_ratio_max"] == pytest.approx(2.0)
+
+
+def test_perturb_poses_moves_the_grasp_centre_by_shift_and_turns_by_angle():
+    from scipy.spatial.transform import Rotation
+
+    from hgd_jax import gripper
+    from hgd_jax.sim import fidelity
+
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (16, 1, 1))
+    poses[:, :3, :3] = Rotation.random(16, random_state=1).as_matrix()
+    poses[:, :3, 3] = rng.normal(0, 0.1, (16, 3))
+    moved = fidelity.perturb_poses(poses, 5e-4, np.deg2rad(0.5), seed=3)
+    centre = lambda p: np.einsum("bij,j->bi", p[:, :3, :3], gripper.GRASP_CENTER) + p[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(centre(moved) - centre(poses), axis=1), 5e-4, rtol=1e-6)
+    rel = np.einsum("bji,bjk->bik", poses[:, :3, :3], moved[:, :3, :3])
+    np.testing.assert_allclose(np.linalg.norm(Rotation.from_matrix(rel).as_rotvec(), axis=1), np.deg2rad(0.5), rtol=1e-6)
+    np.testing.assert_array_equal(fidelity.perturb_poses(poses, 5e-4, 0.01, seed=3),
+                                  fidelity.perturb_poses(poses, 5e-4, 0.01, seed=3))

@@ -192,3 +192,37 @@ def measure(mesh, config=None, reference=None, grasps: int = 24, seed: int = 0, 
                         reference_volume_ratio=volume_ratio(mesh, ref_hulls),
                         reference_iou=voxel_iou(mesh, ref_hulls, resolution), grasps=int(len(poses)),
                         agree=int(agree.sum()), outcomes=out, reference_outcomes=ref_out)
+
+
+def perturb_poses(poses, shift: float, angle: float, seed: int = 0) -> np.ndarray:
+    """``poses`` (B, 4, 4) each moved by ``shift`` metres along a random direction and turned by
+    ``angle`` radians about a random axis through the grasp centre (gripper frame (0, 0, 0.1034))."""
+    from scipy.spatial.transform import Rotation
+
+    from hgd_jax import gripper
+
+    poses = np.asarray(poses, float)
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(len(poses), 3))
+    d *= shift / np.linalg.norm(d, axis=1, keepdims=True)
+    axis = rng.normal(size=(len(poses), 3))
+    axis *= angle / np.linalg.norm(axis, axis=1, keepdims=True)
+    turn = Rotation.from_rotvec(axis).as_matrix()  # (B, 3, 3), in the object frame
+    centre = poses[:, :3, :3] @ np.asarray(gripper.GRASP_CENTER, float) + poses[:, :3, 3]  # (B, 3)
+    out = poses.copy()
+    out[:, :3, :3] = turn @ poses[:, :3, :3]
+    out[:, :3, 3] = np.einsum("bij,bj->bi", turn, poses[:, :3, 3] - centre) + centre + d
+    return out
+
+
+def outcome_floor(obj: CompoundObject, poses, outcomes, shift: float = 5e-4, angle: float = np.deg2rad(0.5),
+                  seed: int = 0, sim_config=None) -> np.ndarray:
+    """(B,) bool: does each grasp keep its success / failure (``outcomes``, on ``obj``) when its
+    pose is perturbed by ``shift`` metres and ``angle`` radians (:func:`perturb_poses`)?
+
+    The agreement that the simulator protocol itself allows: two decompositions that differ by
+    less than this perturbation cannot be expected to agree more often."""
+    from hgd_jax.sim import SUCCESS, reference_check
+
+    moved = np.asarray(reference_check(obj, perturb_poses(poses, shift, angle, seed), sim_config).outcome)
+    return (moved == SUCCESS) == (np.asarray(outcomes) == SUCCESS)
