@@ -220,11 +220,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--rows", default=ROWS, help="JSONL of finished meshes (resume file)")
     ap.add_argument("--cache", default=CACHE, help="decomposition cache folder ('' for none)")
     ap.add_argument("--out", default=OUT)
+    ap.add_argument("--part", default=None, help="I/N: compute only meshes i with i %% N == I (N processes "
+                    "share the rows file; a run without --part then writes the result)")
     ap.add_argument("--floor", action="store_true", help="also measure the protocol's own agreement (see above)")
     ap.add_argument("--floor-rows", default=FLOOR_ROWS, help="JSONL of the floor's finished meshes")
     args = ap.parse_args(argv)
     if args.grasps < 1 or args.procedural < 0:
         raise SystemExit("--grasps must be >= 1 and --procedural >= 0")
+    part = None
+    if args.part is not None:
+        try:
+            part = tuple(int(x) for x in args.part.split("/"))
+            assert len(part) == 2 and 0 <= part[0] < part[1]
+        except (ValueError, AssertionError):
+            raise SystemExit(f"--part must be I/N with 0 <= I < N, got {args.part!r}") from None
     from tqdm import tqdm
 
     meshes = ([] if args.no_real else real_meshes_list()) + procedural_meshes(args.procedural)
@@ -237,7 +246,13 @@ def main(argv=None) -> dict:
     command = "python -m benchmarks.mesh_fidelity " + " ".join(argv if argv is not None else sys.argv[1:])
     rows, out = [], {}
     with open(args.rows, "a") as log:
-        for name, family, mesh in tqdm(meshes, desc="mesh fidelity", unit="mesh"):
+        for i, (name, family, mesh) in enumerate(tqdm(meshes, desc="mesh fidelity", unit="mesh")):
+            if part is not None:
+                if i % part[1] == part[0] and name not in done:
+                    r = mesh_row(name, family, mesh, args.grasps, args.cache or None)
+                    log.write(json.dumps(r) + "\n")
+                    log.flush()
+                continue
             if name not in done:
                 done[name] = mesh_row(name, family, mesh, args.grasps, args.cache or None)
                 log.write(json.dumps(done[name]) + "\n")
@@ -258,6 +273,9 @@ def main(argv=None) -> dict:
                 out = summary(rows, command, args.grasps, complete=len(rows) == len(meshes),
                               floor=_floor_rows(args, rows))
                 atomic_write_text(args.out, json.dumps(out, indent=1))
+    if part is not None:
+        print(f"part {args.part} done; run without --part to write {args.out}")
+        return {}
     o = out["overall"]
     print(f"{o.get('meshes', 0)} meshes: IoU mean {o.get('iou_mean')} min {o.get('iou_min')}, volume ratio mean "
           f"{o.get('volume_ratio_mean')}, agreement {o.get('agree')}/{o.get('grasps')} = {o.get('agreement')}")

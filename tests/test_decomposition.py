@@ -117,3 +117,16 @@ def test_bad_input():
             decomposition.default_config(**kw)
     ref = decomposition.reference_config()
     assert ref.max_hulls > decomposition.default_config().max_hulls and ref.threshold < 0.05
+
+
+def test_a_mesh_of_overlapping_bodies_is_cut_body_by_body():
+    """A handle and a post that overlap but share no vertex: each body keeps its own hull."""
+    bar = trimesh.creation.box((0.12, 0.02, 0.02))
+    post = trimesh.creation.cylinder(radius=0.012, height=0.06, sections=16)
+    post.apply_translation((0.04, 0.0, -0.02))  # overlaps the bar
+    mesh = trimesh.util.concatenate([bar, post])
+    assert len(mesh.split(only_watertight=False)) == 2
+    hulls = decomposition.decompose(mesh, decomposition.default_config())
+    assert len(hulls) == 2
+    vols = sorted(trimesh.convex.convex_hull(h).volume for h in hulls)
+    np.testing.assert_allclose(vols, sorted([bar.volume, trimesh.convex.convex_hull(post.vertices).volume]), rtol=0.05)

@@ -15,7 +15,11 @@ before cutting, ``preprocess_resolution`` voxels along the longest side), so an 
 becomes a thin-walled solid about one voxel thick (an open cylinder, radius 2 cm: 16 hulls,
 about 2 minutes on the 2-core CPU); a watertight mesh (trimesh's ``is_watertight``) is cut as
 it is, since the remesh inflates the surface by about half a voxel (0.6 mm on a 12 cm part).
-A watertight mesh with inward normals (negative volume) is flipped first.
+A watertight mesh with inward normals (negative volume) is flipped first.  A mesh of several
+bodies (connected components, e.g. a handle and its mounting posts that overlap) is cut
+body by body and the parts of all bodies are then capped together: CoACD on the whole of
+such a mesh can cut for hours (metaworld's door handle: over 40 minutes, against 0.1 s
+body by body).
 
 Determinism: CoACD is seeded with ``config.seed`` and the result depends only on the
 mesh and the config.  With ``cache_dir`` the hulls are stored as ``<sha256>.npz`` (written
@@ -36,7 +40,7 @@ import os
 
 import numpy as np
 
-DECOMPOSITION_VERSION = "3"
+DECOMPOSITION_VERSION = "4"
 PREPROCESS_MODES = ("auto", "on", "off")
 
 
@@ -241,10 +245,13 @@ def decompose(mesh, config: DecompositionConfig | None = None, cache_dir=None) -
     if cfg.max_hulls == 1:
         parts = [v]
     else:
-        m = _oriented(mesh)
-        parts = [p for p in _coacd_parts(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), cfg,
-                                             bool(m.is_watertight))
-                 if len(p) >= 4 and np.all(np.isfinite(p)) and _hull_volume(p) > 0.0]
+        bodies = mesh.split(only_watertight=False)
+        parts = []
+        for body in (bodies if len(bodies) > 1 else [mesh]):
+            b = _oriented(body)
+            parts += [p for p in _coacd_parts(np.asarray(b.vertices, np.float64), np.asarray(b.faces, np.int64), cfg,
+                                              bool(b.is_watertight))
+                      if len(p) >= 4 and np.all(np.isfinite(p)) and _hull_volume(p) > 0.0]
         parts = merge_hulls(parts, cfg.max_hulls)
     min_volume = max(1e-12, cfg.min_volume_fraction * _hull_volume(v))
     hulls = []
