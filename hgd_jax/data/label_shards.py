@@ -62,6 +62,7 @@ from hgd_jax.atomic import atomic_write
 from hgd_jax.data.dataset import arrays_sha256, config_hash, file_sha256
 from hgd_jax.data.generate import SimLabeller, run_labeller
 from hgd_jax.objects.antipodal import AntipodalConfig, GraspCandidates, sample_antipodal
+from hgd_jax.objects.world import ObjectSpec
 from hgd_jax.shapes import CompoundObject, Primitive
 
 SHARD_FORMAT = "hgd-jax-label-shard"
@@ -112,13 +113,8 @@ def default_config(**overrides) -> LabelConfig:
 # --------------------------------------------------------------------------- the world
 
 
-class ProceduralSpec(NamedTuple):
-    """An ObjectSpec of the procedural stand-in world (same fields as hgd_jax.objects.world's)."""
-
-    object_id: str
-    family: str
-    split: str
-    seed: int
+# The procedural stand-in world's objects carry the world's own spec type
+ProceduralSpec = ObjectSpec
 
 
 class WorldSource(NamedTuple):
