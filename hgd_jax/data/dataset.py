@@ -45,6 +45,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from hgd_jax import files
 from hgd_jax.atomic import atomic_write
 
 SHARD_FORMAT = "hgd-jax-grasp-shard"
@@ -186,12 +187,9 @@ def content_hash(entries: Sequence[dict]) -> str:
 
 def read_manifest(root) -> dict:
     path = os.path.join(os.fspath(root), MANIFEST)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no dataset manifest: {path}")
-    with open(path) as f:
-        m = json.load(f)
-    if m.get("format") != MANIFEST_FORMAT:
-        raise ValueError(f"{path} is not a {MANIFEST_FORMAT} manifest")
+    m = files.read_json(path, "dataset manifest")
+    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
+        raise files.FileFormatError(path, "dataset manifest", f"no 'format' = {MANIFEST_FORMAT!r}")
     return m
 
 

@@ -58,6 +58,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from hgd_jax import files
 from hgd_jax.atomic import atomic_write
 from hgd_jax.data.dataset import arrays_sha256, config_hash, file_sha256
 from hgd_jax.data.generate import SimLabeller, run_labeller
@@ -326,12 +327,9 @@ def write_label_manifest(path, settings: dict, entries: Sequence[dict], **extra)
 
 def read_label_manifest(path) -> dict:
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no label manifest: {path}")
-    with open(path) as f:
-        m = json.load(f)
-    if m.get("format") != MANIFEST_FORMAT:
-        raise ValueError(f"{path} is not a {MANIFEST_FORMAT} manifest")
+    m = files.read_json(path, "label manifest")
+    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
+        raise files.FileFormatError(path, "label manifest", f"no 'format' = {MANIFEST_FORMAT!r}")
     return m
 
 
