@@ -15,10 +15,11 @@ process never holds GPU memory, printed and written to ``device.json``.
 
 Each stage is a function in :data:`STAGES` (name -> function, default timeout in seconds,
 one-line description, options).  It runs its benchmark commands as subprocesses in their own
-process group, each killed at the stage's deadline; its JSON lands in the output folder
-(``--out``, default ``$OUT`` if set, else ``runs/device``) as soon as the command ends, then
-``summary.json`` is rewritten and ``results.tgz`` (the folder without ``*.npz`` / ``*.tgz``)
-is refreshed, so a call cut short loses nothing that finished.  A stage whose timeout does
+process group, each killed at the stage's deadline; its JSON lands in the work folder
+(``--out``, default ``runs/device``) as soon as the command ends, then ``summary.json`` is
+rewritten, ``results.tgz`` (the folder without ``*.npz`` / ``*.tgz``) is refreshed, and these
+two with the top-level ``*.tgz`` archives are copied to ``--deliver`` (default ``$OUT``), so a
+call cut short loses nothing that finished and at most 8 files come back.  A stage whose timeout does
 not fit the budget left is skipped and recorded so.  ``summary.json`` per stage: status
 (ok / failed / timeout / skipped; "running" while it runs), seconds, output files, return
 code, commands with their logs, the card, the JAX version and the date.  Options:
@@ -257,6 +258,12 @@ def stage_latency(ctx: StageContext) -> None:
                 "--objects", "", "--out", ctx.path("latency-mlp.json")), "latency-mlp.log")
 
 
+def stage_latency_fewstep(ctx: StageContext) -> None:
+    ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit", "--schedule", ctx.opt("schedules"),
+                "--grasps", ctx.opt("grasps"), "--objects", "", "--out", ctx.path("latency-fewstep.json")),
+            "latency-fewstep.log")
+
+
 def stage_latency_pallas(ctx: StageContext) -> None:
     ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit", "--kernel", ctx.opt("kernel"),
                 "--grasps", ctx.opt("grasps"), "--objects", "", "--out", ctx.path("latency-pallas.json")),
@@ -441,6 +448,9 @@ def stage_label(ctx: StageContext) -> None:
         args += ["--skip-manifest", skip]
     ctx.run(_py("experiments.make_dataset", *args, "--out", ctx.path("labels/"), "--stats-out", ctx.path("label.json")),
             "label.log", env=_jax_cache_env())
+    if not ctx.dry_run:
+        parts = pack_parts(Path(ctx.path("labels/")), ctx.out_dir, "labels")
+        _log(f"  label: {len(parts)} part(s) {[p.name for p in parts]}")
 
 
 def stage_jax_cache(ctx: StageContext) -> None:
@@ -465,6 +475,9 @@ def stage_jax_cache(ctx: StageContext) -> None:
 STAGES: dict = {
     "latency": Stage(stage_latency, 150, "end-to-end guided sampling, paper DiT (1-1000 grasps, 32x100) and MLP (1, 100)",
                      {"grasps": "1,10,100,1000", "objects": "32x100", "mlp_grasps": "1,100"}),
+    "latency_fewstep": Stage(stage_latency_fewstep, 120, "the DiT with the paper's Langevin schedule and the few-step "
+                             "probability-flow sampler, same run, speed-up per case",
+                             {"schedules": "paper,flow", "grasps": "1,10,100"}),
     "latency_pallas": Stage(stage_latency_pallas, 100, "the DiT with the fused Pallas kernel (kernel=both: and XLA's, same run)",
                             {"kernel": "pallas", "grasps": "1,10,100"}),
     "latency_objects": Stage(stage_latency_objects, 60, "the DiT at 32 objects x 100 grasps in one call",
@@ -624,6 +637,60 @@ def pack(out_dir: Path, max_mb: float = 16.0) -> list:
     return names
 
 
+PART_MAX_MB = 15.0  # one returned file is at most 16 MiB
+
+
+def pack_parts(folder: Path, out_dir: Path, stem: str, max_mb: float = PART_MAX_MB) -> list:
+    """Tar ``folder`` (paths relative to its parent) into ``out_dir/<stem>-NN.tgz`` parts of at
+    most ``max_mb`` MiB of file data each, files in sorted order, ``manifest*.json`` files in
+    part 00; earlier parts of that stem are replaced. A single file over ``max_mb`` raises.
+    Extracting every part into one folder restores ``folder``. -> the parts' paths."""
+    for old in out_dir.glob(f"{stem}-*.tgz"):
+        old.unlink()
+    files = sorted((f for f in folder.rglob("*") if f.is_file() and not f.name.endswith(".tmp")),
+                   key=lambda f: (not f.name.startswith("manifest"), f.as_posix()))
+    groups, size = [[]], 0
+    limit = max_mb * 2 ** 20
+    for f in files:
+        n = f.stat().st_size
+        if n > limit:
+            raise StageError(f"{f} is {n / 2 ** 20:.1f} MiB, over the {max_mb:g} MiB of one part")
+        if groups[-1] and size + n > limit:
+            groups.append([])
+            size = 0
+        groups[-1].append(f)
+        size += n
+    parts = []
+    for i, group in enumerate(g for g in groups if g):
+        dst = out_dir / f"{stem}-{i:02d}.tgz"
+        tmp = dst.with_name(dst.name + ".tmp")
+        with tarfile.open(tmp, "w:gz", compresslevel=1) as tar:
+            for f in group:
+                tar.add(f, arcname=f.relative_to(folder.parent).as_posix())
+        os.replace(tmp, dst)
+        parts.append(dst)
+    return parts
+
+
+def deliver(out_dir: Path, deliver_dir: Path | None) -> list:
+    """Copy what comes back from a lent machine (summary.json, results.tgz and the top-level
+    ``*.tgz`` archives: a compilation cache, label parts) from the work folder into
+    ``deliver_dir`` (its files beyond these are removed: at most 8 files come back). -> names."""
+    if deliver_dir is None or deliver_dir.resolve() == out_dir.resolve():
+        return []
+    deliver_dir.mkdir(parents=True, exist_ok=True)
+    keep = [f for f in sorted(out_dir.iterdir()) if f.is_file() and (f.name in (SUMMARY, PACK) or f.name.endswith(".tgz"))]
+    names = {f.name for f in keep}
+    for f in deliver_dir.iterdir():
+        if f.is_file() and f.name not in names:
+            f.unlink()
+    for f in keep:
+        tmp = deliver_dir / (f.name + ".tmp")
+        shutil.copy2(f, tmp)
+        os.replace(tmp, deliver_dir / f.name)
+    return sorted(names)
+
+
 def _snapshot(out_dir: Path) -> dict:
     return {f.relative_to(out_dir).as_posix(): (f.stat().st_mtime_ns, f.stat().st_size)
             for f in out_dir.rglob("*") if f.is_file()}
@@ -645,7 +712,7 @@ def stage_status(commands: list, error: str | None) -> tuple:
 
 def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device: DeviceInfo, env: Mapping,
                options: Mapping | None = None, setup_record: Mapping | None = None, reserve_s: float = 5.0,
-               t0: float | None = None, argv=None, dry_run: bool = False) -> dict:
+               t0: float | None = None, argv=None, dry_run: bool = False, deliver_dir: Path | None = None) -> dict:
     """Run ``names`` in order under ``budget_s`` seconds counted from ``t0`` (default now);
     ``reserve_s`` kept for the last pack. Writes summary.json and results.tgz after each stage.
     ``dry_run``: the stages build and record their commands, none runs."""
@@ -697,14 +764,17 @@ def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device:
             rec["error"] = error
         write()
         pack(out_dir)
+        deliver(out_dir, deliver_dir)
         _log(f"[{time.monotonic() - t0:4.0f} s] {name}: {status} in {rec['seconds']:.0f} s; files {files}")
     write()
     pack(out_dir)
+    deliver(out_dir, deliver_dir)
     return summary
 
 
 def default_out_dir() -> Path:
-    return Path(os.environ["OUT"]) if os.environ.get("OUT") else REPO / "runs" / "device"
+    """The work folder: ``runs/device`` (with ``$OUT`` set, only the archives go there: :func:`deliver`)."""
+    return REPO / "runs" / "device"
 
 
 def main(argv=None, registry: Mapping | None = None) -> int:
@@ -713,7 +783,10 @@ def main(argv=None, registry: Mapping | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("stages", nargs="*", help="stage names, run in this order (--list shows them)")
     ap.add_argument("--budget-s", type=float, default=540.0, help="seconds for setup and every stage together")
-    ap.add_argument("--out", default=None, help="output folder (default $OUT if set, else runs/device)")
+    ap.add_argument("--out", default=None, help="work folder, every file of every stage (default runs/device)")
+    ap.add_argument("--deliver", default=None,
+                    help="folder that gets summary.json, results.tgz and the *.tgz archives after each stage "
+                         "(default $OUT if set): what comes back from a lent machine, at most 8 files")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.KEY=VALUE",
                     help="a stage option (repeatable); STAGE.timeout=S for any stage")
     ap.add_argument("--list", action="store_true", help="print the stage table and exit")
@@ -746,8 +819,9 @@ def main(argv=None, registry: Mapping | None = None) -> int:
     else:
         env, dev, rec = setup(out_dir)
         _write_atomic(out_dir / "device.json", json.dumps({**dev._asdict(), "setup": rec, "date": _now()}, indent=1))
+    deliver_dir = Path(args.deliver) if args.deliver else (Path(os.environ["OUT"]) if os.environ.get("OUT") else None)
     summary = run_stages(args.stages, registry, args.budget_s, out_dir, dev, env, options, rec, t0=t0,
-                         argv=sys.argv[1:] if argv is None else argv, dry_run=args.dry_run)
+                         argv=sys.argv[1:] if argv is None else argv, dry_run=args.dry_run, deliver_dir=deliver_dir)
     counts = {s: sum(r["status"] == s for r in summary["stages"]) for s in STATUSES}
     print(f"done in {time.monotonic() - t0:.0f} s: {counts}; {out_dir / SUMMARY}, {out_dir / PACK}", flush=True)
     return 1 if counts["failed"] or counts["timeout"] else 0

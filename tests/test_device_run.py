@@ -300,3 +300,42 @@ def test_latency_reference_ratios_only_for_the_configuration_they_were_measured_
     gpu = latency.reference_ratios("paper", "paper", 1024, n_grasp=1, **{**args, "on_cpu": False})
     assert set(gpu) == {"paper_1_grasp_over_ours"}
     assert latency.reference_ratios("paper", "paper", 1024, n_grasp=1000, **args) == {}
+
+
+def test_pack_parts_split_under_the_size_limit_and_restore_the_folder(tmp_path):
+    folder = tmp_path / "work" / "labels"
+    (folder / "shards").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    blobs = {f"shards/s-{i}.npz": rng.bytes(400_000) for i in range(5)}
+    blobs["manifest.json"] = b'{"shards": 5}'
+    for rel, data in blobs.items():
+        (folder / rel).write_bytes(data)
+    out = tmp_path / "work"
+    (out / "labels-07.tgz").write_bytes(b"stale")
+    parts = device_run.pack_parts(folder, out, "labels", max_mb=1.0)
+    assert [p.name for p in parts] == ["labels-00.tgz", "labels-01.tgz", "labels-02.tgz"]
+    assert not (out / "labels-07.tgz").exists()
+    with tarfile.open(parts[0]) as tar:
+        assert tar.getnames()[0] == "labels/manifest.json"
+    restored = tmp_path / "back"
+    for p in parts:
+        with tarfile.open(p) as tar:
+            tar.extractall(restored, filter="data")
+    assert {rel: (restored / "labels" / rel).read_bytes() for rel in blobs} == blobs
+    (folder / "big.npz").write_bytes(rng.bytes(1_200_000))
+    with pytest.raises(StageError, match="big.npz"):
+        device_run.pack_parts(folder, out, "labels", max_mb=1.0)
+
+
+def test_deliver_copies_only_the_summary_and_the_archives(tmp_path):
+    work, dst = tmp_path / "work", tmp_path / "out"
+    work.mkdir()
+    dst.mkdir()
+    for name in (device_run.SUMMARY, device_run.PACK, "labels-00.tgz", "jax_cache.tgz", "a.json", "a.log"):
+        (work / name).write_text(name)
+    (dst / "old.json").write_text("x")
+    names = device_run.deliver(work, dst)
+    assert names == sorted([device_run.SUMMARY, device_run.PACK, "labels-00.tgz", "jax_cache.tgz"])
+    assert sorted(f.name for f in dst.iterdir()) == names
+    assert (dst / "labels-00.tgz").read_text() == "labels-00.tgz"
+    assert device_run.deliver(work, work) == [] and device_run.deliver(work, None) == []
