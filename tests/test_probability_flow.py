@@ -95,7 +95,8 @@ def _guided_zero_score(cfg, num):
         loss = lambda r, t: guidance.constraint_loss(r, diffusion.from_network(t, norm), target, gknobs)
         score = sampler.guided_score(sampler.zero_score, loss, pf.guidance_schedule(cfg, knobs))
         key, k0 = jax.random.split(key)
-        rot, tr = run_flow(score, *sampler.prior_init(k0, num), key, knobs)
+        guide = {"guide": sampler.tangent_grad(loss)} if cfg.guidance_substeps else {}
+        rot, tr = run_flow(score, *sampler.prior_init(k0, num), key, knobs, **guide)
         return se3.make_pose(rot, diffusion.from_network(tr, norm))
     return jax.jit(fn)
 
@@ -123,6 +124,48 @@ def test_guidance_alone_pulls_grasps_towards_region_and_orientation(seed):
     assert float(jnp.median(v["region_distance"])) < float(gk.tau_region)
     assert float(jnp.median(v["angle"])) < float(gk.tau_direct) + 0.15
     free = run(_cloud(), jax.random.PRNGKey(seed), sampler.default_knobs(guidance_scale=0.0), target, gk)
+    vf = guidance.constraint_values(free, target)
+    assert float(jnp.median(vf["region_distance"])) > 0.05 and float(jnp.median(vf["angle"])) > 1.0
+
+
+def test_guidance_pushes_split_the_paper_guidance_over_the_flow_bands():
+    """Every paper annealed step lands in exactly one band and group: the table sums to the
+    paper's total push; more sub-steps only split the same bands finer; the pushes of a
+    band fall with the noise level (the paper anneals its step c_k with sigma_k^2)."""
+    paper = sampler.SamplerConfig()
+    sig = np.array([float(diffusion.sigma_static(float(t))) for t in sampler.level_times(paper)[:-1]])
+    annealed = paper.steps_per_level * 0.5 * np.sum(np.square(sig / diffusion.sigma_static(paper.t_min)))
+    refine = 0.5 * paper.refine_steps
+    n, r = FLOW.num_steps, FLOW.refine_steps
+    tables = {m: pf.guidance_pushes(dataclasses.replace(FLOW, guidance_substeps=m)) for m in (1, 3, 8)}
+    for m, t in tables.items():
+        assert t.shape == (n + r, m) and np.all(t >= 0)
+        np.testing.assert_allclose([t[:n].sum(), t[n:].sum()], [annealed, refine], rtol=1e-9)
+        np.testing.assert_allclose(t.sum(1), tables[1][:, 0], rtol=1e-9)  # same bands
+    band = tables[1][:n, 0]
+    assert np.all(np.diff(band[band > 0]) < 0)  # later (lower-noise) bands push less
+    no_refine = pf.guidance_pushes(dataclasses.replace(FLOW, guidance_substeps=2, refine_steps=0))
+    np.testing.assert_allclose(no_refine.sum(), annealed + refine, rtol=1e-9)
+    with pytest.raises(ValueError, match="guidance_substeps"):
+        pf.guidance_pushes(FLOW)
+    with pytest.raises(ValueError):
+        pf.FlowConfig(guidance_substeps=-1)
+
+
+def test_guidance_substeps_alone_pull_grasps_into_the_region_with_no_extra_network_calls():
+    cfg = dataclasses.replace(FLOW, guidance_substeps=4)
+    assert cfg.num_calls == FLOW.num_calls
+    target, gk = _target(0), guidance.default_knobs()
+    run = _guided_zero_score(cfg, 32)
+    poses = run(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(), target, gk)
+    chex.assert_tree_all_finite(poses)
+    v = guidance.constraint_values(poses, target)
+    assert float(jnp.median(v["region_distance"])) < float(gk.tau_region)
+    # with no score to hold them, the rotations come only part of the way in the paper's
+    # guidance push (0.6 rad median here), but far closer than unguided chains
+    assert float(jnp.median(v["angle"])) < 0.8
+    # the sub-steps are what pulls: alpha = 0 leaves the chains spread out
+    free = run(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(guidance_scale=0.0), target, gk)
     vf = guidance.constraint_values(free, target)
     assert float(jnp.median(vf["region_distance"])) > 0.05 and float(jnp.median(vf["angle"])) > 1.0
 

@@ -71,18 +71,21 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg,
         norm = diffusion.normalize_cloud(cloud, model_cfg.trans_scale)
         feat = model_lib.encode_object(params, norm.cloud, model_cfg)  # (D,)
         score = diffusion.make_score_fn(params, feat, model_cfg, times)
+        extra = {}
         if guided:
             def loss(rot, trans_n):
                 trans = diffusion.from_network(trans_n, norm)
                 return guidance.guidance_loss(rot, trans, target, cloud, gknobs, collision=collision, pads=pads)
             score = sampler_lib.guided_score(score, loss, schedule(sampler_cfg, knobs))
+            if isinstance(sampler_cfg, probability_flow.FlowConfig) and sampler_cfg.guidance_substeps:
+                extra["guide"] = sampler_lib.tangent_grad(loss)  # the flow's guidance sub-steps
         key, k_init = jax.random.split(key)
         if init == "prior":
             rot0, trans0 = sampler_lib.prior_init(k_init, num_grasps, prior_trans_std)
         else:
             rot0 = jnp.broadcast_to(se3.pose_rot(init_pose), (num_grasps, 3, 3))
             trans0 = jnp.broadcast_to(diffusion.to_network(se3.pose_trans(init_pose), norm), (num_grasps, 3))
-        rot, trans_n = run(score, rot0, trans0, key, knobs)
+        rot, trans_n = run(score, rot0, trans0, key, knobs, **extra)
         # re-orthonormalise against float drift after many left-multiplications
         rot = se3.quat_to_matrix(se3.matrix_to_quat(rot))
         return se3.make_pose(rot, diffusion.from_network(trans_n, norm))  # (B, 4, 4)

@@ -37,6 +37,24 @@ multiplies alpha in the flow steps: the paper's 70 x 2 Langevin steps of size
 ``c_k = sigma_k^2`` each add ``alpha c_k / 2 grad L``, about 85x the push of one ODE
 pass at equal alpha.
 
+Guidance sub-steps (``guidance_substeps`` = M > 0): the guidance leaves the drift of the
+flow steps and acts as the paper's Langevin guidance does, in the paper's step sizes.  Each
+paper annealed step k (2 per level, 70 levels, step ``c_k = step_size (sigma_k /
+sigma_min)^2``) moves a grasp ``alpha c_k / 2 grad L``; the paper's steps whose level falls
+in flow step i's band (sigma_{i+1}, sigma_i] are split into M consecutive groups, and after
+flow step i's network move M gradient steps on L follow, group j's moving
+``alpha * guidance_gain * step_size * P[i, j] * grad L`` with ``P[i, j]`` = the sum of
+``(sigma_k / sigma_min)^2 / 2`` over group j (:func:`guidance_pushes`).  grad L is evaluated
+afresh at every sub-step (``jax.grad`` of the pose-only loss, no network call), so the
+guidance's total push and its annealing over noise levels are the paper's, with M
+sub-steps per flow step instead of up to ~40 (M at least the largest band's step count
+reproduces the paper's guidance steps exactly).  Operator splitting: the score moves a
+band's length of noise level, then the guidance its band's push.  The paper's 50 noise-free
+refine steps (each ``alpha refine_guidance step_size / 2 grad L``) are shared out likewise
+over the flow's refine steps (rows ``num_steps ..`` of the table, scaled by
+``refine_guidance`` instead of ``guidance_gain``; with no refine steps they join the last
+flow step).  In this mode the refine steps' score carries no guidance of its own.
+
 Refinement (optional, the paper's last phase): ``refine_steps`` noise-free guided steps at
 sigma_min, ``v = c/2 (s - alpha * refine_guidance * grad L)`` with c = ``step_size``,
 exactly :mod:`hgd_jax.diffusion.langevin`'s refine step.  They sharpen samples towards a
@@ -86,6 +104,9 @@ class FlowConfig:
     churn: EDM's gamma, noise raising each level by the factor (1 + churn) before its step; 0: deterministic.
     churn_noise: multiplies the traced knob ``noise_scale`` in the churn noise's std.
     guidance_gain: multiplies the guidance scale alpha in the flow steps (not in refine steps).
+    guidance_substeps: 0: guidance in the drift of the flow steps; M > 0: M guidance-only
+      gradient steps after each flow step, pushing as the paper's Langevin steps of that
+      band (:func:`guidance_pushes`; no extra network calls).
     refine_steps: noise-free guided Langevin steps at sigma_min after the flow (the paper's last phase).
     unroll: lax.scan unroll of the step loop.
     """
@@ -98,11 +119,12 @@ class FlowConfig:
     churn: float = 0.0
     churn_noise: float = 1.0
     guidance_gain: float = 1.0
+    guidance_substeps: int = 0
     refine_steps: int = 0
     unroll: int = 1
 
     def __post_init__(self):
-        if self.num_steps < 1 or self.refine_steps < 0 or self.unroll < 1:
+        if self.num_steps < 1 or self.refine_steps < 0 or self.unroll < 1 or self.guidance_substeps < 0:
             raise ValueError(f"bad flow sampler sizes: {self}")
         if not SIGMA_T_MIN * (1 - 1e-6) <= self.sigma_min < self.sigma_max <= SIGMA_T_MAX * (1 + 1e-6):
             raise ValueError(f"need {SIGMA_T_MIN:.5f} <= sigma_min < sigma_max <= {SIGMA_T_MAX:.5f} "
@@ -161,14 +183,52 @@ def level_times(cfg: FlowConfig) -> np.ndarray:
 
 def guidance_schedule(cfg: FlowConfig, knobs: SamplerKnobs):
     """``scale(level) -> ()`` for :func:`hgd_jax.diffusion.langevin.guided_score`:
-    ``alpha * guidance_gain`` at the flow's levels, ``alpha * refine_guidance`` in the
-    refine steps (row ``2 num_steps`` of :func:`level_times`)."""
+    ``alpha * guidance_gain`` at the flow's levels (0 with ``guidance_substeps``: the
+    guidance then acts in the sub-steps), ``alpha * refine_guidance`` in the refine steps
+    (row ``2 num_steps`` of :func:`level_times`)."""
     refine_row = 2 * cfg.num_steps
 
     def scale(level):
+        if cfg.guidance_substeps:
+            return jnp.zeros((), jnp.float32)
         return knobs.guidance_scale * jnp.where(level.index >= refine_row, knobs.refine_guidance,
                                                 cfg.guidance_gain)
     return scale
+
+
+def guidance_pushes(cfg: FlowConfig, paper=None) -> np.ndarray:
+    """``P`` (num_steps + refine_steps, guidance_substeps) float64 NumPy: the paper's Langevin
+    guidance push per unit ``alpha * step_size`` in flow step i's band of noise levels, split
+    into ``guidance_substeps`` consecutive groups (module docstring), then one row per refine
+    step holding an equal share of the paper's refine push.  ``paper``: the Langevin
+    :class:`hgd_jax.diffusion.langevin.SamplerConfig` whose steps are matched (default: the
+    paper's 70 x 2 + 50).  Bands: (sigma_{i+1}, sigma_i] of :func:`noise_levels`, the first
+    also taking levels above sigma_max, the last down to 0."""
+    from hgd_jax.diffusion import langevin
+    paper = langevin.SamplerConfig() if paper is None else paper
+    m = cfg.guidance_substeps
+    if m < 1:
+        raise ValueError(f"guidance_pushes needs guidance_substeps >= 1, got {m}")
+    sig_k = np.array([diffusion.sigma_static(float(t)) for t in langevin.level_times(paper)[:-1]])
+    per_step = 0.5 * np.square(sig_k / diffusion.sigma_static(paper.t_min))  # (K,) per unit step_size
+    per_step = np.repeat(per_step, paper.steps_per_level)  # each level's steps, decreasing sigma
+    sig_k = np.repeat(sig_k, paper.steps_per_level)
+    edges = noise_levels(cfg)  # (n + 1,) decreasing (last 0 with denoise)
+    n = cfg.num_steps
+    out = np.zeros((n, m))
+    for i in range(n):
+        hi = np.inf if i == 0 else edges[i]
+        lo = edges[i + 1] if i + 1 < len(edges) else 0.0
+        if i == n - 1:
+            lo = -np.inf
+        band = per_step[(sig_k <= hi) & (sig_k > lo)]
+        for j, group in enumerate(np.array_split(band, m)):
+            out[i, j] = group.sum()
+    refine = 0.5 * paper.refine_steps  # the paper's refine steps: c = step_size, alpha refine_guidance
+    if cfg.refine_steps == 0:
+        out[-1] += refine / m
+        return out
+    return np.concatenate([out, np.full((cfg.refine_steps, m), refine / (cfg.refine_steps * m))])
 
 
 class FlowState(NamedTuple):
@@ -183,13 +243,17 @@ def _move(rot, trans, v):
 
 
 def make_flow_sampler(cfg: FlowConfig):
-    """Factory: returns ``run(score_fn, rot0, trans0, key, knobs) -> (rot, trans)``.
+    """Factory: returns ``run(score_fn, rot0, trans0, key, knobs, guide=None) -> (rot, trans)``.
 
     ``score_fn(rot (B,3,3), trans (B,3), level: NoiseLevel) -> (B, 6)`` with levels from
     :func:`level_times` (guidance already composed in, e.g. with :func:`guidance_schedule`);
-    knobs: :class:`SamplerKnobs` (``noise_scale``: churn; ``step_size``: refine steps).
+    knobs: :class:`SamplerKnobs` (``noise_scale``: churn; ``step_size``: refine steps and
+    guidance sub-steps).  ``guide(rot, trans) -> (B, 6)``: the tangent gradient of the
+    guidance loss (:func:`hgd_jax.diffusion.langevin.tangent_grad`), used by the guidance
+    sub-steps when ``cfg.guidance_substeps > 0`` (None: no sub-steps).
     The factory does no array work, so it may be called inside a trace and reused."""
     sig = noise_levels(cfg)
+    pushes = guidance_pushes(cfg).astype(np.float32) if cfg.guidance_substeps else None  # (n, M)
     start = raised_levels(cfg).astype(np.float32)  # (n,)
     nxt = sig[1:].astype(np.float32)  # (n,)
     extra = np.sqrt(np.maximum(np.square(raised_levels(cfg)) - np.square(sig[:-1]), 0.0)).astype(np.float32)
@@ -197,7 +261,17 @@ def make_flow_sampler(cfg: FlowConfig):
     n = cfg.num_steps
     heun_steps = n - 1 if cfg.denoise else n
 
-    def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs):
+    def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs, guide=None):
+        def guided(state: FlowState, i, gain=cfg.guidance_gain):
+            if pushes is None or guide is None:
+                return state
+            size = knobs.guidance_scale * knobs.step_size * gain
+
+            def sub(s, push):
+                return FlowState(*_move(s.rot, s.trans, -size * push * guide(s.rot, s.trans)), s.key), None
+            state, _ = jax.lax.scan(sub, state, jnp.asarray(pushes)[i])
+            return state
+
         def drift(state_rot, state_trans, s_level, row):
             level = diffusion.NoiseLevel(jnp.asarray(times)[row], jnp.asarray(row, jnp.int32))
             return -s_level * score_fn(state_rot, state_trans, level)  # (B, 6) dH/dsigma
@@ -218,7 +292,7 @@ def make_flow_sampler(cfg: FlowConfig):
             rot_p, trans_p = _move(state.rot, state.trans, h * d0)
             d1 = drift(rot_p, trans_p, s1, 2 * i + 1)
             rot, trans = _move(state.rot, state.trans, 0.5 * h * (d0 + d1))
-            return FlowState(rot, trans, state.key), None
+            return guided(FlowState(rot, trans, state.key), i), None
 
         state = FlowState(rot0, trans0, key)
         if heun_steps:
@@ -228,14 +302,15 @@ def make_flow_sampler(cfg: FlowConfig):
             state = churned(state, i)
             d0 = drift(state.rot, state.trans, float(start[i]), 2 * i)
             rot, trans = _move(state.rot, state.trans, (0.0 - float(start[i])) * d0)
-            state = FlowState(rot, trans, state.key)
+            state = guided(FlowState(rot, trans, state.key), i)
         if cfg.refine_steps:
             last = diffusion.NoiseLevel(times[-1], jnp.int32(2 * n))
 
-            def refine(s: FlowState, _):
+            def refine(s: FlowState, k):
                 v = 0.5 * knobs.step_size * score_fn(s.rot, s.trans, last)
-                return FlowState(*_move(s.rot, s.trans, v), s.key), None
-            state, _ = jax.lax.scan(refine, state, None, length=cfg.refine_steps, unroll=cfg.unroll)
+                return guided(FlowState(*_move(s.rot, s.trans, v), s.key), n + k, knobs.refine_guidance), None
+            state, _ = jax.lax.scan(refine, state, jnp.arange(cfg.refine_steps, dtype=jnp.int32),
+                                    unroll=cfg.unroll)
         return state.rot, state.trans
 
     return run
