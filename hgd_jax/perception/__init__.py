@@ -1,0 +1,1 @@
+"""From a camera to the robot: frames, depth views, object registration, grasp files."""
