@@ -68,6 +68,7 @@ from hgd_jax.hand.targets import demo_to_target
 INIT_MODES = ("prior", "hand")
 SCHEDULES = ("paper", "flow")  # names of SampleConfig.schedule
 SELECT_MODES = ("none", "best")
+DEFAULT_GRASPS_PER_CHUNK = 1024  # SampleConfig.grasps_per_chunk: the most grasps sampled at once
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +97,10 @@ class SampleConfig:
     select: ``"none"`` (sampling order) or ``"best"`` (sorted by constraint loss, lowest
       first; with ``num_keep`` the lowest-loss ones only).
     prior_trans_std: std of the prior's translations, network units (1 unit = 1/8 m).
+    grasps_per_chunk: the most grasps sampled at once.  A request of more runs inside the one
+      jitted call as ``ceil(num_grasps / grasps_per_chunk)`` equal chunks, one after another
+      (``lax.map``), so memory is that of one chunk whatever ``num_grasps`` is (see
+      :func:`make_sample_fn` for the chunks' keys and docs/reliability.md for the bytes).
     """
 
     model: model_lib.ModelConfig = model_lib.ModelConfig()
@@ -109,6 +114,7 @@ class SampleConfig:
     side: str = "right"
     select: str = "none"
     prior_trans_std: float = 1.0
+    grasps_per_chunk: int = DEFAULT_GRASPS_PER_CHUNK
 
     def __post_init__(self):
         if not isinstance(self.model, model_lib.ModelConfig):
@@ -125,6 +131,9 @@ class SampleConfig:
             raise ValueError(f"config.side must be 'right' or 'left', got {self.side!r}")
         if not self.prior_trans_std > 0:
             raise ValueError(f"config.prior_trans_std must be > 0, got {self.prior_trans_std}")
+        if isinstance(self.grasps_per_chunk, bool) or not isinstance(self.grasps_per_chunk, (int, np.integer)) \
+                or self.grasps_per_chunk < 1:
+            raise ValueError(f"config.grasps_per_chunk must be an int >= 1, got {self.grasps_per_chunk!r}")
 
     @property
     def sampler_config(self) -> sampler_lib.SamplerConfig | probability_flow.FlowConfig:
@@ -209,12 +218,42 @@ def hand_pose(target: guidance.GraspTarget) -> jax.Array:
     return se3.make_pose(rot, target.point - gripper.GRASP_CENTER[2] * rot[:, 2])
 
 
+def chunking(num_grasps: int, grasps_per_chunk: int) -> tuple[int, int]:
+    """(number of chunks, grasps per chunk) that sample ``num_grasps`` grasps: the fewest
+    equal chunks of at most ``grasps_per_chunk`` (the last is padded, its extra grasps dropped)."""
+    chunks = -(-int(num_grasps) // int(grasps_per_chunk))
+    return chunks, -(-int(num_grasps) // chunks)
+
+
+def _order_none(loss: jax.Array) -> jax.Array:
+    """Sampling order."""
+    return jnp.arange(loss.shape[0], dtype=jnp.int32)
+
+
+def _order_best(loss: jax.Array) -> jax.Array:
+    """Lowest constraint loss first (stable: ties keep sampling order)."""
+    return jnp.argsort(loss, stable=True).astype(jnp.int32)
+
+
+# SampleConfig.select -> fn(loss (B,)) -> order (B,) int32 of the num_grasps grasps; num_keep keeps the first
+_ORDERS = {"none": _order_none, "best": _order_best}
+
+
 def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None = None):
     """Pure ``fn(params, cloud, mano, key, knobs, hand) -> SampleResult`` (jit / vmap it).
 
     cloud (N, 3) m; mano :class:`ManoParams` (1-d leaves); key a PRNG key; knobs
     :class:`Knobs`; hand the :class:`HandModel` (see :func:`resolve_hand`).  No input
     value checks here -- :func:`sample` does them.
+
+    Chunks: with ``num_grasps <= config.grasps_per_chunk`` all grasps are one batch drawn
+    from ``key``.  A larger request runs as C = ``ceil(num_grasps / grasps_per_chunk)``
+    chunks of ``ceil(num_grasps / C)`` grasps each, one after another inside the jitted
+    call (``lax.map``; memory of one chunk); chunk ``i`` is the unchunked sample of that many
+    grasps with key ``jax.random.split(key, C)[i]``, and the grasps are concatenated in
+    chunk order (the padding grasps of the last chunk dropped) before ``select`` /
+    ``num_keep``.  So the same request is deterministic, and a chunked request draws other
+    random numbers than one batch of all the grasps would.
     """
     num_grasps = int(num_grasps)
     if num_grasps < 1:
@@ -224,30 +263,42 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
         if not 1 <= num_keep <= num_grasps:
             raise ValueError(f"num_keep must be in [1, num_grasps={num_grasps}], got {num_keep}")
     init = "pose" if config.init == "hand" else "prior"
-    grasp_fn = sampling.make_grasp_sampler(config.model, config.sampler_config, num_grasps, guided=config.guided,
+    chunks, per_chunk = chunking(num_grasps, config.grasps_per_chunk)
+    grasp_fn = sampling.make_grasp_sampler(config.model, config.sampler_config, per_chunk, guided=config.guided,
                                            init=init, prior_trans_std=config.prior_trans_std,
                                            collision=config.collision, pads=config.pads)
+    order = _ORDERS[config.select] if num_keep is None else _order_best
+
+    def one_chunk(params, cloud, key, knobs: Knobs, target, init_pose):
+        """Grasps (c, 4, 4) and their per-grasp values for one chunk of ``per_chunk`` chains."""
+        poses = grasp_fn(params, cloud, key, knobs.sampler, target, knobs.guidance, init_pose)
+        rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)
+        pen = guidance.penetration(rot, trans, cloud, knobs.guidance.collision_margin)  # (c,) m
+        loss = guidance.guidance_loss(rot, trans, target, cloud, knobs.guidance,
+                                      collision=False, pads=config.pads)  # (c,)
+        if config.collision:  # the same term as guidance_loss's, from the penetration already at hand
+            loss = loss + knobs.guidance.gamma * pen
+        vals = guidance.constraint_values(poses, target)
+        return poses, vals["region_distance"], vals["angle"], loss, pen
 
     def fn(params, cloud, mano, key, knobs: Knobs, hand):
         out = mano_lib.forward(hand, mano)
         demo = demo_to_target(out, cloud, knobs.contact)
         touched = demo.contact_mask.astype(cloud.dtype) if config.pads else None  # (N,)
         target = guidance.GraspTarget(demo.point, demo.rot, touched)
-        poses = grasp_fn(params, cloud, key, knobs.sampler, target, knobs.guidance, hand_pose(target))
-        rot, trans = se3.pose_rot(poses), se3.pose_trans(poses)
-        pen = guidance.penetration(rot, trans, cloud, knobs.guidance.collision_margin)  # (B,) m
-        loss = guidance.guidance_loss(rot, trans, target, cloud, knobs.guidance,
-                                      collision=False, pads=config.pads)  # (B,)
-        if config.collision:  # the same term as guidance_loss's, from the penetration already at hand
-            loss = loss + knobs.guidance.gamma * pen
-        vals = guidance.constraint_values(poses, target)
-        index = jnp.arange(num_grasps, dtype=jnp.int32)
-        if config.select == "best" or num_keep is not None:
-            index = jnp.argsort(loss, stable=True).astype(jnp.int32)
+        init_pose = hand_pose(target)
+        if chunks == 1:
+            per_grasp = one_chunk(params, cloud, key, knobs, target, init_pose)
+        else:
+            stacked = jax.lax.map(lambda k: one_chunk(params, cloud, k, knobs, target, init_pose),
+                                  jax.random.split(key, chunks))  # leaves (C, c, ...)
+            per_grasp = jax.tree_util.tree_map(lambda x: x.reshape(-1, *x.shape[2:])[:num_grasps], stacked)
+        poses, dist, angle, loss, pen = per_grasp
+        index = order(loss)
         if num_keep is not None:
             index = index[:num_keep]
-        return SampleResult(poses[index], vals["region_distance"][index], vals["angle"][index], loss[index],
-                            index, target, demo.source, demo.num_contacts, pen[index])
+        return SampleResult(poses[index], dist[index], angle[index], loss[index], index, target, demo.source,
+                            demo.num_contacts, pen[index])
 
     return fn
 
@@ -330,7 +381,9 @@ def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int 
       key: PRNG key (``jax.random.PRNGKey`` or ``jax.random.key``); None means the fixed
         key ``jax.random.PRNGKey(DEFAULT_SEED)`` (DEFAULT_SEED = 0), so the three-argument
         call ``sample(params, cloud, mano)`` is deterministic.  May be passed positionally.
-      num_grasps: number of Langevin chains (static).
+      num_grasps: number of Langevin chains (static).  More than ``config.grasps_per_chunk``
+        (1024 by default) run as equal chunks one after another inside the call, so memory
+        stays that of one chunk (:func:`make_sample_fn` says which keys the chunks use).
       num_keep: keep only the ``num_keep`` lowest-loss grasps (implies sorting; static).
       config: :class:`SampleConfig` (static; default: paper schedule, guided, prior init,
         default ModelConfig).

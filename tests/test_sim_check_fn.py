@@ -84,3 +84,30 @@ def test_bad_input_raises_at_trace_time(checker):
         sim.make_check_fn([np.zeros(3)])
     with pytest.raises(ValueError, match="SimConfig"):
         sim.make_check_fn([BOX], {"chunk_size": 8})
+
+
+
+def _array_bytes(v) -> int:
+    aval = v.aval
+    return int(np.prod(aval.shape, dtype=np.int64)) * aval.dtype.itemsize if hasattr(aval, "dtype") else 0
+
+
+def _largest(jaxpr) -> int:
+    """Bytes of the largest array any equation of ``jaxpr`` makes, nested jaxprs included."""
+    import jax.extend
+    return max([_array_bytes(v) for e in jaxpr.eqns for v in e.outvars]
+               + [_largest(sub) for e in jaxpr.eqns for sub in jax.extend.core.jaxprs_in_params(e.params)] + [0])
+
+
+def test_large_batches_run_in_chunks_of_the_config_size(checker):
+    # 32 grasps with chunk_size 8: inside the pure check a lax.map over 4 chunks of 8 runs the
+    # protocol, and outside it no array is larger than the poses (traced only, not compiled)
+    many = jax.make_jaxpr(checker.check_fn)(jnp.zeros(32, jnp.int32), jnp.tile(jnp.eye(4), (32, 1, 1)))
+    scans = [e for e in many.jaxpr.eqns if e.primitive.name == "scan"]
+    assert [e.params["length"] for e in scans] == [4]
+    body = scans[0].params["jaxpr"].jaxpr
+    assert body.outvars[0].aval.shape == (8,)  # one chunk's outcomes per step
+    outside = max(_array_bytes(v) for e in many.jaxpr.eqns if e is not scans[0] for v in e.outvars)
+    assert outside <= 32 * 4 * 4 * 4  # the float32 poses
+    assert _largest(body) > 10 * outside  # the simulation state lives in the body
+    assert many.out_avals[0].shape == (32,)

@@ -305,6 +305,21 @@ def _penetration_core(static: _ChunkStatic, model, d0, obj_index, poses):
         return jax.vmap(one)(obj_index, pos, quat)
 
 
+def _chunked_core(static: _ChunkStatic, model, d0, masks, obj_index, poses) -> GraspResult:
+    """:func:`_check_core` over B grasps in chunks of at most ``static.cfg.chunk_size``, one after
+    another (``lax.map``), so memory is that of one chunk: B > chunk_size runs as
+    ``ceil(B / chunk_size)`` chunks of ``chunk_size`` (the last padded with its last grasp, the
+    padding dropped).  Each grasp is its own simulation, so the chunks change no result beyond
+    float32 rounding."""
+    n, chunk = poses.shape[0], int(static.cfg.chunk_size)
+    if n <= chunk:
+        return _check_core(static, model, d0, masks, obj_index, poses)
+    k = -(-n // chunk)
+    pad = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], k * chunk - n, 0)]).reshape(k, chunk, *x.shape[1:])
+    out = jax.lax.map(lambda a: _check_core(static, model, d0, masks, *a), (pad(obj_index), pad(poses)))
+    return jax.tree_util.tree_map(lambda x: x.reshape(k * chunk, *x.shape[2:])[:n], out)
+
+
 _chunk = jax.jit(_check_core, static_argnums=0)
 _start_penetration = jax.jit(_penetration_core, static_argnums=0)
 
@@ -362,8 +377,8 @@ class _Scene:
             except ValueError:
                 raise ValueError(f"obj_index of shape {obj_index.shape} does not broadcast to the poses' "
                                  f"batch shape {batch}") from None
-            flat = _check_core(static, model, d0, masks, obj_index.reshape(-1).astype(jnp.int32),
-                               poses.reshape(-1, 4, 4).astype(jnp.float32))
+            flat = _chunked_core(static, model, d0, masks, obj_index.reshape(-1).astype(jnp.int32),
+                                 poses.reshape(-1, 4, 4).astype(jnp.float32))
             return jax.tree_util.tree_map(lambda x: x.reshape(batch), flat)
 
         check.n_objects = n
@@ -379,7 +394,9 @@ def make_check_fn(objs: Sequence[CompoundObject], config: SimConfig | None = Non
     parameters before jitting its apply) and returns ``check(obj_index, poses) -> GraspResult``:
     ``poses`` (..., 4, 4) float (gripper -> object frame, ``p_obj = R p_grip + t``, metres),
     ``obj_index`` int broadcastable to ``...`` (which of ``objs`` each grasp is on); every
-    GraspResult field has shape ``...`` (``warnings`` is always 0: MJX raises none).  ``check``
+    GraspResult field has shape ``...`` (``warnings`` is always 0: MJX raises none).  More
+    grasps than ``config.chunk_size`` run in chunks of that size one after another inside the
+    call (``lax.map``), so memory is that of one chunk whatever the batch.  ``check``
     does no host work, so it can be called inside ``jax.jit``, ``jax.vmap`` and ``lax`` control
     flow of other JAX code; it runs every grasp through the whole protocol (there is no
     collision prescreen under tracing) and does not check values: validate poses (finite, rigid)
