@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from collections.abc import Mapping
 from typing import NamedTuple
 
@@ -63,7 +64,7 @@ from hgd_jax.diffusion import probability_flow
 from hgd_jax.hand.contacts import ContactParams, default_config as default_contact_params
 from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand import mano as mano_lib  # the module (hgd_jax.hand re-exports functions by other names)
-from hgd_jax.hand.targets import demo_to_target
+from hgd_jax.hand.targets import SOURCE_FALLBACK, demo_to_target
 
 INIT_MODES = ("prior", "hand")
 SCHEDULES = ("paper", "flow")  # names of SampleConfig.schedule
@@ -199,6 +200,15 @@ class SampleResult(NamedTuple):
       centre); num_contacts int32.
     penetration (K,): depth [m] of the deepest cloud point inside the open hand's boxes
       (:func:`hgd_jax.diffusion.guidance.penetration`); 0 = the open hand touches no cloud point.
+    finite (K,) bool: the grasp pose and its loss are finite (no NaN / inf).  False marks
+      garbage (e.g. NaN parameters); :func:`sample` raises on it outside ``jit`` unless
+      ``on_nonfinite`` says otherwise.
+    fallback bool: the hand touches no cloud point (``source == 1``), so P_region is only the
+      cloud point nearest the palm centre and the guidance follows the hand's orientation
+      alone -- usually cloud and hand in different frames or units; :func:`sample` warns
+      outside ``jit`` (``on_fallback``).
+    hand_distance float32: the hand's palm centre to the nearest cloud point [m]; a
+      demonstration touches the object at ~0.01 m, a hand in another frame is metres away.
     """
 
     grasps: jax.Array
@@ -210,6 +220,14 @@ class SampleResult(NamedTuple):
     source: jax.Array
     num_contacts: jax.Array
     penetration: jax.Array
+    finite: jax.Array
+    fallback: jax.Array
+    hand_distance: jax.Array
+
+    @property
+    def ok(self) -> jax.Array:
+        """(K,) bool: finite grasps guided by real contacts (``finite & ~fallback``)."""
+        return self.finite & ~self.fallback[..., None]
 
 
 def hand_pose(target: guidance.GraspTarget) -> jax.Array:
@@ -297,8 +315,11 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
         index = order(loss)
         if num_keep is not None:
             index = index[:num_keep]
+        finite = jnp.all(jnp.isfinite(poses), axis=(-2, -1)) & jnp.isfinite(loss)
+        hand_distance = jnp.min(jnp.linalg.norm(cloud - out.palm_centre, axis=-1))
         return SampleResult(poses[index], dist[index], angle[index], loss[index], index, target, demo.source,
-                            demo.num_contacts, pen[index])
+                            demo.num_contacts, pen[index], finite[index], demo.source == SOURCE_FALLBACK,
+                            hand_distance)
 
     return fn
 
@@ -362,7 +383,8 @@ DEFAULT_SEED = 0  # key=None in sample() means jax.random.PRNGKey(DEFAULT_SEED)
 
 def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int | None = None,
            config: SampleConfig | None = None, knobs: Knobs | None = None,
-           hand: mano_lib.HandModel | None = None) -> SampleResult:
+           hand: mano_lib.HandModel | None = None, on_nonfinite: str = "error",
+           on_fallback: str = "warn") -> SampleResult:
     """Sample grasps for one object from one human demonstration (jitted, cached).
 
     Composes with JAX: callable eagerly or inside ``jax.jit`` / ``jax.vmap`` / ``jax.grad``
@@ -390,6 +412,14 @@ def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int 
       knobs: :class:`Knobs` (traced; default :func:`default_knobs`).
       hand: a :class:`HandModel` overriding ``config.mano_path`` (default: the model of
         :func:`resolve_hand`, built once, eagerly).
+      on_nonfinite: what an eager call does when a returned grasp is not finite
+        (``result.finite`` False): ``"error"`` (default) raises :class:`SampleError`,
+        ``"warn"`` warns (:class:`NonFiniteGraspsWarning`), ``"ignore"`` returns it flagged.
+      on_fallback: what an eager call does when the hand touches no cloud point
+        (``result.fallback``, ``source == 1``): ``"warn"`` (default,
+        :class:`FallbackTargetWarning`), ``"error"`` (:class:`SampleError`) or ``"ignore"``.
+        Both messages say what to check.  Inside ``jit`` / ``vmap`` / ``grad`` nothing can
+        raise on values: read ``result.finite``, ``result.fallback`` (or ``result.ok``).
 
     Returns:
       :class:`SampleResult`: grasps (K, 4, 4) gripper -> object frame [m] with K =
@@ -421,6 +451,8 @@ def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int 
 
     Raises:
       ValueError on bad inputs (value checks are skipped for tracers; shape checks always run).
+      :class:`SampleError` (a ValueError) from an eager call whose grasps are not finite, or
+      whose target is a fallback with ``on_fallback="error"``.
     """
     config = SampleConfig() if config is None else config
     if not isinstance(config, SampleConfig):
@@ -434,8 +466,84 @@ def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int 
         hand = resolve_hand(config)
     elif not isinstance(hand, mano_lib.HandModel):
         raise ValueError(f"hand must be a HandModel, got {type(hand).__name__}")
+    _check_policy(on_nonfinite, "on_nonfinite")
+    _check_policy(on_fallback, "on_fallback")
     fn = _jitted(config, int(num_grasps), None if num_keep is None else int(num_keep))
-    return fn(params, jnp.asarray(cloud, jnp.float32), mano, key, knobs, hand)
+    result = fn(params, jnp.asarray(cloud, jnp.float32), mano, key, knobs, hand)
+    if validation.concrete(result.grasps):  # eager: the values exist, so they can be checked here
+        _report(result, params, cloud, mano, knobs, on_nonfinite, on_fallback)
+    return result
+
+
+POLICIES = ("error", "warn", "ignore")  # values of sample's on_nonfinite / on_fallback
+
+
+class SampleError(ValueError):
+    """:func:`sample` returned no usable grasps (non-finite, or a fallback target with
+    ``on_fallback="error"``); ``.result`` holds the :class:`SampleResult` for inspection."""
+
+    def __init__(self, message: str, result: SampleResult):
+        super().__init__(message)
+        self.result = result
+
+
+class NonFiniteGraspsWarning(UserWarning):
+    """Some grasps :func:`sample` returned are NaN / inf (``on_nonfinite="warn"``)."""
+
+
+class FallbackTargetWarning(UserWarning):
+    """The demonstrated hand touches no cloud point: the target is a fallback (``source == 1``)."""
+
+
+def _check_policy(value, name: str) -> None:
+    if value not in POLICIES:
+        raise ValueError(f"{name} must be one of {POLICIES}, got {value!r}")
+
+
+def _nonfinite_leaves(tree) -> list[str]:
+    """Paths of the leaves of ``tree`` that hold NaN or inf."""
+    return [jax.tree_util.keystr(path) for path, x in jax.tree_util.tree_leaves_with_path(tree)
+            if not np.all(np.isfinite(np.asarray(x, np.float64)))]
+
+
+def _nonfinite_message(result: SampleResult, params) -> str:
+    finite = np.asarray(result.finite)
+    bad = np.flatnonzero(~finite)
+    msg = (f"{len(bad)} of {len(finite)} sampled grasps are not finite (NaN or inf; grasps "
+           f"{bad[:10].tolist()}{' ...' if len(bad) > 10 else ''})")
+    leaves = _nonfinite_leaves(params)
+    if leaves:
+        return (f"{msg}: params hold NaN or inf in {len(leaves)} leaves (e.g. {leaves[0]}); load a parameter "
+                f"file that hgd_jax.train.checkpoint.load_params accepts")
+    return (f"{msg}; params and inputs are finite, so check the knobs (step_size, noise_scale, guidance_scale "
+            f"too large?) and the cloud's scale (metres)")
+
+
+def _fallback_message(result: SampleResult, cloud, mano: mano_lib.ManoParams, knobs: Knobs) -> str:
+    c = np.asarray(cloud, np.float64)
+    centre, extent = (c.min(0) + c.max(0)) / 2, float(np.ptp(c, axis=0).max())
+    tsl = np.asarray(mano.trans, np.float64)
+    fmt = lambda v: "[" + ", ".join(f"{x:.3g}" for x in v) + "]"  # noqa: E731
+    return (f"the demonstrated hand touches none of the {len(c)} cloud points (no point within contact_dist = "
+            f"{float(knobs.contact.contact_dist):.3g} m of its palm side; its palm centre is "
+            f"{float(result.hand_distance):.3g} m from the nearest one), so P_region fell back to the cloud point "
+            f"nearest the palm (result.source == 1, result.fallback): the grasps follow the hand's orientation "
+            f"only.  Check that cloud and hand are in the same frame (the object frame) and in metres: the cloud's "
+            f"centre is {fmt(centre)} m, its extent {extent:.3g} m; the hand's translation (tsl) is {fmt(tsl)} m")
+
+
+def _report(result: SampleResult, params, cloud, mano, knobs: Knobs, on_nonfinite: str, on_fallback: str) -> None:
+    """Raise or warn (outside jit) on non-finite grasps and on a fallback target, as the policies say."""
+    if on_nonfinite != "ignore" and not bool(np.all(np.asarray(result.finite))):
+        msg = _nonfinite_message(result, params)
+        if on_nonfinite == "error":
+            raise SampleError(msg, result)
+        warnings.warn(msg, NonFiniteGraspsWarning, stacklevel=3)
+    if on_fallback != "ignore" and bool(np.any(np.asarray(result.fallback))):
+        msg = _fallback_message(result, cloud, mano, knobs)
+        if on_fallback == "error":
+            raise SampleError(msg, result)
+        warnings.warn(msg, FallbackTargetWarning, stacklevel=3)
 
 
 def load(path: str, **overrides) -> tuple[dict, SampleConfig]:

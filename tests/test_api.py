@@ -148,8 +148,10 @@ def test_result_shapes_rigid_and_constraint_values_consistent(params):
 def test_fallback_source_when_the_hand_is_far(params):
     cloud, p = demo(2)
     far = p._replace(trans=p.trans + 0.5)
-    r = api.sample(params, cloud, far, key=jax.random.PRNGKey(0), num_grasps=NG, config=CFG)
+    with pytest.warns(api.FallbackTargetWarning):
+        r = api.sample(params, cloud, far, key=jax.random.PRNGKey(0), num_grasps=NG, config=CFG)
     assert int(r.source) == SOURCE_FALLBACK and int(r.num_contacts) == 0
+    assert bool(r.fallback) and not np.any(np.asarray(r.ok))
     palm = mano_lib.forward(builtin.builtin_hand(), far).palm_centre
     nearest = cloud[np.argmin(np.linalg.norm(cloud - np.asarray(palm), axis=-1))]
     np.testing.assert_allclose(r.target.point, nearest, atol=1e-6)
@@ -273,3 +275,64 @@ def test_knob_changes_do_not_recompile(params):
     for o in outs[:3]:
         assert not np.allclose(o.grasps, base.grasps) or not np.allclose(o.loss, base.loss)
     assert int(outs[3].num_contacts) < int(base.num_contacts)  # contact thresholds are live
+
+
+# --- no garbage returned: non-finite grasps and fallback targets (docs/reliability.md) ---------------
+
+
+def test_nan_parameters_raise_naming_the_params(params):
+    cloud, p = demo(5)
+    nan = jax.tree_util.tree_map(lambda x: jnp.full_like(x, jnp.nan), params)
+    k = jax.random.PRNGKey(5)
+    with pytest.raises(api.SampleError, match=r"not finite.*params hold NaN or inf") as e:
+        api.sample(nan, cloud, p, key=k, num_grasps=NG, config=CFG)
+    assert isinstance(e.value, ValueError) and not np.any(np.asarray(e.value.result.finite))
+    r = api.sample(nan, cloud, p, key=k, num_grasps=NG, config=CFG, on_nonfinite="ignore")
+    assert r.finite.shape == (NG,) and not np.any(np.asarray(r.finite)) and not np.any(np.asarray(r.ok))
+    with pytest.warns(api.NonFiniteGraspsWarning, match=f"{NG} of {NG} sampled grasps"):
+        api.sample(nan, cloud, p, key=k, num_grasps=NG, config=CFG, on_nonfinite="warn")
+    good = api.sample(params, cloud, p, key=k, num_grasps=NG, config=CFG)
+    assert np.all(np.asarray(good.finite)) and np.all(np.asarray(good.ok)) and not bool(good.fallback)
+
+
+@pytest.mark.parametrize("offset", [1.0, 5.0])
+def test_a_cloud_offset_by_metres_warns_what_to_check(params, offset):
+    # the hand in the object frame, the cloud moved by `offset` m (another frame): the target is a fallback
+    cloud, p = demo(6)
+    moved = cloud + np.float32(offset)
+    with pytest.warns(api.FallbackTargetWarning) as rec:
+        r = api.sample(params, moved, p, key=jax.random.PRNGKey(6), num_grasps=NG, config=CFG)
+    msg = str(rec[0].message)
+    assert "same frame" in msg and "metres" in msg and "source == 1" in msg, msg
+    assert rec[0].filename == __file__  # points at the caller's line
+    assert bool(r.fallback) and float(r.hand_distance) > 0.5 * offset
+    assert f"{float(r.hand_distance):.3g} m from the nearest" in msg
+    with pytest.raises(api.SampleError, match="same frame"):
+        api.sample(params, moved, p, key=jax.random.PRNGKey(6), num_grasps=NG, config=CFG, on_fallback="error")
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        api.sample(params, moved, p, key=jax.random.PRNGKey(6), num_grasps=NG, config=CFG, on_fallback="ignore")
+    touching = api.sample(params, cloud, p, key=jax.random.PRNGKey(6), num_grasps=NG, config=CFG)
+    assert not bool(touching.fallback) and float(touching.hand_distance) < 0.05
+
+
+def test_policies_are_checked(params):
+    cloud, p = demo(0)
+    for name in ("on_fallback", "on_nonfinite"):
+        with pytest.raises(ValueError, match=name):
+            api.sample(params, cloud, p, num_grasps=NG, config=CFG, **{name: "raise"})
+
+
+def test_under_vmap_nothing_warns_and_the_result_flags_it(params):
+    import warnings
+    demos = [demo(10 + i) for i in range(3)]
+    clouds = jnp.stack([c for c, _ in demos]).at[1].add(3.0)  # object 1's cloud 3 m away: a fallback
+    manos = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[p for _, p in demos])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r = jax.vmap(lambda c, m, k: hgd_jax.sample(params, c, m, key=k, num_grasps=NG, config=CFG))(
+            clouds, manos, jax.random.split(jax.random.PRNGKey(7), 3))
+    assert np.asarray(r.fallback).tolist() == [False, True, False]
+    assert np.asarray(r.ok).shape == (3, NG) and np.asarray(r.ok).all(1).tolist() == [True, False, True]
+    assert np.asarray(r.finite).all()
