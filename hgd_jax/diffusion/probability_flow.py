@@ -41,15 +41,16 @@ Guidance sub-steps (``guidance_substeps`` = M > 0): the guidance leaves the drif
 flow steps and acts as the paper's Langevin guidance does, in the paper's step sizes.  Each
 paper annealed step k (2 per level, 70 levels, step ``c_k = step_size (sigma_k /
 sigma_min)^2``) moves a grasp ``alpha c_k / 2 grad L``; the paper's steps whose level falls
-in flow step i's band (sigma_{i+1}, sigma_i] are split into M consecutive groups, and after
-flow step i's network move M gradient steps on L follow, group j's moving
+in flow step i's band (sigma_{i+1}, sigma_i] are split into M consecutive groups, and before
+flow step i's network move (after its churn) M gradient steps on L are taken, group j's moving
 ``alpha * guidance_gain * step_size * P[i, j] * grad L`` with ``P[i, j]`` = the sum of
 ``(sigma_k / sigma_min)^2 / 2`` over group j (:func:`guidance_pushes`).  grad L is evaluated
 afresh at every sub-step (``jax.grad`` of the pose-only loss, no network call), so the
 guidance's total push and its annealing over noise levels are the paper's, with M
 sub-steps per flow step instead of up to ~40 (M at least the largest band's step count
-reproduces the paper's guidance steps exactly).  Operator splitting: the score moves a
-band's length of noise level, then the guidance its band's push.  The paper's 50 noise-free
+reproduces the paper's guidance steps exactly).  Operator splitting: the guidance pushes by
+its band's share, then the score moves the band's length of noise level, so the network has
+the last word in every step (also in each refine step, whose guidance comes first).  The paper's 50 noise-free
 refine steps (each ``alpha refine_guidance step_size / 2 grad L``) are shared out likewise
 over the flow's refine steps (rows ``num_steps ..`` of the table, scaled by
 ``refine_guidance`` instead of ``guidance_gain``; with no refine steps they join the last
@@ -105,7 +106,7 @@ class FlowConfig:
     churn_noise: multiplies the traced knob ``noise_scale`` in the churn noise's std.
     guidance_gain: multiplies the guidance scale alpha in the flow steps (not in refine steps).
     guidance_substeps: 0: guidance in the drift of the flow steps; M > 0: M guidance-only
-      gradient steps after each flow step, pushing as the paper's Langevin steps of that
+      gradient steps before each flow and refine step's network move, pushing as the paper's Langevin steps of that
       band (:func:`guidance_pushes`; no extra network calls).
     refine_steps: noise-free guided Langevin steps at sigma_min after the flow (the paper's last phase).
     unroll: lax.scan unroll of the step loop.
@@ -285,30 +286,31 @@ def make_flow_sampler(cfg: FlowConfig):
             return FlowState(rot, trans, key)
 
         def heun(state: FlowState, i):
-            state = churned(state, i)
+            state = guided(churned(state, i), i)
             s0, s1 = jnp.asarray(start)[i], jnp.asarray(nxt)[i]
             h = s1 - s0
             d0 = drift(state.rot, state.trans, s0, 2 * i)
             rot_p, trans_p = _move(state.rot, state.trans, h * d0)
             d1 = drift(rot_p, trans_p, s1, 2 * i + 1)
             rot, trans = _move(state.rot, state.trans, 0.5 * h * (d0 + d1))
-            return guided(FlowState(rot, trans, state.key), i), None
+            return FlowState(rot, trans, state.key), None
 
         state = FlowState(rot0, trans0, key)
         if heun_steps:
             state, _ = jax.lax.scan(heun, state, jnp.arange(heun_steps, dtype=jnp.int32), unroll=cfg.unroll)
         if cfg.denoise:  # Euler to sigma = 0: H + sigma^2 s
             i = n - 1
-            state = churned(state, i)
+            state = guided(churned(state, i), i)
             d0 = drift(state.rot, state.trans, float(start[i]), 2 * i)
             rot, trans = _move(state.rot, state.trans, (0.0 - float(start[i])) * d0)
-            state = guided(FlowState(rot, trans, state.key), i)
+            state = FlowState(rot, trans, state.key)
         if cfg.refine_steps:
             last = diffusion.NoiseLevel(times[-1], jnp.int32(2 * n))
 
             def refine(s: FlowState, k):
+                s = guided(s, n + k, knobs.refine_guidance)
                 v = 0.5 * knobs.step_size * score_fn(s.rot, s.trans, last)
-                return guided(FlowState(*_move(s.rot, s.trans, v), s.key), n + k, knobs.refine_guidance), None
+                return FlowState(*_move(s.rot, s.trans, v), s.key), None
             state, _ = jax.lax.scan(refine, state, jnp.arange(cfg.refine_steps, dtype=jnp.int32),
                                     unroll=cfg.unroll)
         return state.rot, state.trans
