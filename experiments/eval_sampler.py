@@ -1,8 +1,26 @@
-"""Task-agnostic sampler ablation on the procedural test split (the paper's DiT vs MLP table).
+"""Unguided grasps checked in simulation: the procedural test split (the paper's DiT vs MLP
+table), any folder of meshes, or the real-mesh validation set.
 
     python -m experiments.eval_sampler --small                         # CPU smoke run
     python -m experiments.eval_sampler --params runs/dit/params.npz --params-mlp runs/mlp/params.npz \
         --objects-per-category 4 --grasps 32 --out experiments/results/eval_sampler.json
+    python -m experiments.eval_sampler --meshes DIR [--units mm | --scale S] [--grasps 32] [--max-objects K]
+    python -m experiments.eval_sampler --real-val --grasps 16           # hgd_jax.objects.real_meshes
+
+Mesh modes (``--meshes`` / ``--real-val``, :func:`run_meshes`): every OBJ / STL / PLY / GLB / GLTF /
+OFF file of the folder, loaded as :func:`hgd_jax.objects.mesh_io.load_mesh` loads it (metres,
+centred on its bounding box; ``--units`` or ``--scale`` converts the file's units), or the
+world's split "real_val".  Per object: a cloud sampled on the mesh's own surface
+(:func:`hgd_jax.objects.sample_mesh_surface`), unguided grasps of one DiT (default
+``hgd_jax.load_pretrained()``), the simulated object from :func:`hgd_jax.sim.from_trimesh`
+(CoACD hulls cached under ``--cache-dir``), each grasp checked by the MJX protocol on a GPU or
+its plain-MuJoCo reference on the CPU (``--labeller auto``).  Writes a per-object table
+(success, collision, no contact, slipped, unstable %) as JSON and markdown, a summary line and a
+picture of the best and worst objects (grasps on the cloud, coloured by outcome).  Each
+object's result is written (atomically) under ``--work-dir`` as it finishes, keyed by the
+settings and the mesh's sha256, so a rerun skips finished objects.  Unreadable files and meshes
+whose longest side after scaling lies outside ``MIN_SIZE_M``..``MAX_SIZE_M`` are named and
+skipped (``--strict``: exit 2 instead).
 
 Unguided sampling of N grasps per test object (the paper's sampler: 70 levels x 2 steps +
 50 refinement steps, prior initialisation), every grasp checked by the MJX protocol
@@ -16,16 +34,23 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import functools
 import json
 import os
+import re
 import sys
 import time
+import zlib
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from experiments import cli
+from hgd_jax import gripper
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax.train import checkpoint
 from hgd_jax.diffusion import guidance
@@ -33,9 +58,15 @@ from hgd_jax.nn import score_network as model_lib
 from hgd_jax.diffusion import langevin as sampler_lib
 from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
+from hgd_jax.objects.mesh_io import UNIT_SCALE
 from hgd_jax.sim import cpu_deadlock
 
 PAPER = {"dit": 80.65, "mlp": 71.35}
+MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
+# Longest bounding-box side a mesh may have after scaling, metres.  The Franka hand opens
+# 8 cm (hgd_jax.gripper.MAX_OPENING) and its pads are 2 cm long: under 1 cm there is little
+# to hold; over 50 cm the file is most likely in millimetres or centimetres.
+MIN_SIZE_M, MAX_SIZE_M = 0.01, 0.5
 
 
 def parse_args(argv=None):
@@ -45,17 +76,56 @@ def parse_args(argv=None):
     p.add_argument("--objects-per-category", type=int, default=4)
     p.add_argument("--categories", default="all")
     p.add_argument("--grasps", type=int, default=32, help="grasps sampled per object")
-    p.add_argument("--points", type=int, default=1024)
+    p.add_argument("--points", type=int, default=None,
+                   help="cloud points (default 1024; mesh modes: the model's training cloud size)")
     p.add_argument("--objects-per-call", type=int, default=32, help="objects vmapped in one sampling call")
-    p.add_argument("--small", action="store_true", help="CPU smoke: 2 categories x 1 object, 4 grasps, short schedule")
+    p.add_argument("--small", action="store_true", help="CPU smoke: 2 categories x 1 object, 4 grasps, short schedule; "
+                                                        "mesh modes: the small model (dit-small), paper schedule")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--labeller", choices=["auto", "mjx", "mujoco"], default="auto",
                    help="auto: MJX on a GPU, plain MuJoCo on the CPU (same protocol)")
     cli.add_sim_set_argument(p)
-    p.add_argument("--out", default="experiments/results/eval_sampler.json")
+    p.add_argument("--out", default=None, help="result JSON (default experiments/results/eval_sampler.json; "
+                                               "mesh modes: experiments/results/eval_meshes.json)")
     p.add_argument("--report", default=None, help="markdown table path (default: next to --out)")
-    p.add_argument("--plot", default=None, help="bar plot PNG (default: next to --out)")
-    return p.parse_args(argv)
+    p.add_argument("--plot", default=None, help="bar plot PNG (mesh modes: best and worst objects; default: next to --out)")
+    m = p.add_argument_group("mesh modes: a folder of meshes or the real-mesh validation set")
+    which = m.add_mutually_exclusive_group()
+    which.add_argument("--meshes", default=None, metavar="DIR",
+                     help=f"evaluate every mesh file of DIR ({', '.join(MESH_SUFFIXES)})")
+    which.add_argument("--real-val", action="store_true",
+                     help="evaluate the real-mesh validation set (the world's split 'real_val')")
+    units = m.add_mutually_exclusive_group()
+    units.add_argument("--scale", type=float, default=None, help="multiply file coordinates by S to get metres")
+    units.add_argument("--units", choices=sorted(UNIT_SCALE), default=None,
+                       help="the files' length unit (default: metres)")
+    m.add_argument("--max-objects", type=int, default=None, help="evaluate the first K meshes (sorted by name)")
+    m.add_argument("--strict", action="store_true",
+                   help="exit with status 2 on an unreadable, unusable or wrongly sized mesh instead of skipping it")
+    m.add_argument("--cache-dir", default="data_cache/decomp", help="folder of cached convex decompositions")
+    m.add_argument("--work-dir", default="data_cache/eval_meshes",
+                   help="per-object results, kept for resuming (one folder per settings hash)")
+    args = p.parse_args(argv)
+    mesh_mode = args.meshes is not None or args.real_val
+    if not mesh_mode:
+        for flag in ("scale", "units", "max_objects"):
+            if getattr(args, flag) is not None:
+                p.error(f"--{flag.replace('_', '-')} needs --meshes or --real-val")
+        if args.strict:
+            p.error("--strict needs --meshes or --real-val")
+        args.points = 1024 if args.points is None else args.points
+        args.out = args.out or "experiments/results/eval_sampler.json"
+    else:
+        if args.real_val and (args.scale is not None or args.units is not None):
+            p.error("--scale / --units apply to --meshes; the real meshes are in metres already")
+        if args.scale is not None and not (np.isfinite(args.scale) and args.scale > 0):
+            p.error(f"--scale must be a finite number > 0, got {args.scale}")
+        if args.max_objects is not None and args.max_objects < 1:
+            p.error(f"--max-objects must be >= 1, got {args.max_objects}")
+        if args.grasps < 1 or (args.points is not None and args.points < 1):
+            p.error("--grasps and --points must be >= 1")
+        args.out = args.out or "experiments/results/eval_meshes.json"
+    return args
 
 
 def load_backbones(args):
@@ -108,6 +178,8 @@ def make_check(objs, labeller: str, cfg=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.meshes is not None or args.real_val:
+        return run_meshes(args)
     from hgd_jax import sim
     if args.small:
         args.objects_per_category, args.grasps = 1, 4
@@ -205,6 +277,364 @@ def plot(res: dict, path: str) -> None:
     ax.set_xticks(x + 0.4 - w / 2, cats, rotation=70, fontsize=7)
     ax.set_ylabel("simulated success %"); ax.set_ylim(0, 100); ax.legend(); ax.grid(axis="y", alpha=0.3)
     fig.tight_layout(); fig.savefig(path, dpi=120); plt.close(fig)
+
+
+
+# --------------------------------------------------------------------------- mesh modes
+
+
+class MeshItem(NamedTuple):
+    """One object of a mesh run.  key: its name in the tables (the file name, or
+    ``"real/<name>"``); mesh: trimesh.Trimesh in metres, centred on its bounding box (object
+    frame); sha256: of the source file; make(): the simulated CompoundObject (CoACD hulls,
+    cached); info: file, scale (file units -> metres), extents_m (axis-aligned bounding box),
+    longest_m, thinnest_m (the smallest side of the axis-aligned or oriented bounding box, metres:
+    the mesh is nowhere wider across that side; above the 8 cm opening only rims, handles and
+    other thin parts can be held)."""
+
+    key: str
+    mesh: object
+    sha256: str
+    make: Callable[[], object]
+    info: dict
+
+
+def _length(m: float) -> str:
+    """A length in metres as text in a readable unit."""
+    m = float(m)
+    if m < 0.01:
+        return f"{m * 1000:.2f} mm"
+    return f"{m * 100:.1f} cm" if m < 1.0 else f"{m:.2f} m"
+
+
+def mesh_files(folder) -> list[str]:
+    """The mesh files of ``folder`` (suffixes ``MESH_SUFFIXES``, any case), sorted by name;
+    ValueError when the folder is missing or holds none."""
+    folder = os.fspath(folder)
+    if not os.path.isdir(folder):
+        raise ValueError(f"--meshes {folder}: no such folder")
+    names = sorted(os.listdir(folder))
+    found = [os.path.join(folder, n) for n in names
+             if os.path.splitext(n)[1].lower() in MESH_SUFFIXES and os.path.isfile(os.path.join(folder, n))]
+    if not found:
+        other = [n for n in names if not n.startswith(".")]
+        held = (f"it holds {len(other)} other entries (e.g. {', '.join(other[:3])})" if other else "it is empty")
+        raise ValueError(f"--meshes {folder}: no mesh files ({', '.join(MESH_SUFFIXES)}); {held}")
+    return found
+
+
+def size_problem(mesh) -> str | None:
+    """Why a mesh (metres) does not suit the Franka hand, or None: its longest bounding-box side
+    outside ``MIN_SIZE_M``..``MAX_SIZE_M``."""
+    longest = float(np.max(mesh.extents))
+    if longest < MIN_SIZE_M:
+        return (f"{_length(longest)} long after scaling: too small for the Franka hand (the longest side must be "
+                f">= {_length(MIN_SIZE_M)}); check the file's units (--units, --scale)")
+    if longest > MAX_SIZE_M:
+        return (f"{_length(longest)} long after scaling: too big for the Franka hand, which opens "
+                f"{_length(gripper.MAX_OPENING)} (the longest side must be <= {_length(MAX_SIZE_M)}); a file in "
+                f"millimetres needs --units mm")
+    return None
+
+
+def _mesh_info(mesh, file: str, scale: float) -> dict:
+    ext = np.asarray(mesh.extents, float)
+    thin = float(ext.min())  # every side of a bounding box bounds the mesh's width across it from above
+    try:
+        thin = min(thin, float(np.min(mesh.bounding_box_oriented.extents)))
+    except Exception:  # noqa: BLE001 - a degenerate hull has no oriented box: keep the axis-aligned one
+        pass
+    return {"file": file, "scale": float(scale), "extents_m": [float(x) for x in ext],
+            "longest_m": float(ext.max()), "thinnest_m": thin}
+
+
+def folder_items(folder, scale: float | None = None, units: str | None = None,
+                 cache_dir: str | None = None) -> tuple[list[MeshItem], list[tuple[str, str]]]:
+    """The usable meshes of ``folder`` and the (file name, reason) of those that are not:
+    unreadable, without triangles, or sized outside ``MIN_SIZE_M``..``MAX_SIZE_M`` after
+    scaling (``scale`` or ``units``, as :func:`hgd_jax.objects.mesh_io.load_mesh`)."""
+    from hgd_jax import sim
+    from hgd_jax.data.dataset import file_sha256
+    import trimesh
+
+    from hgd_jax.objects.mesh_io import load_mesh
+
+    items, problems = [], []
+    for path in mesh_files(folder):
+        name = os.path.basename(path)
+        try:
+            mesh, T = load_mesh(path, scale=scale, units=units)
+            # one vertex per position (STL stores each triangle's corners apart): the mesh's real
+            # topology, so a closed mesh reads as watertight and its decomposition stays exact
+            mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True, validate=False)
+        except (ValueError, OSError) as e:
+            problems.append((name, f"cannot use it: {e}"))
+            continue
+        why = size_problem(mesh)
+        if why is not None:
+            problems.append((name, why))
+            continue
+        make = functools.partial(sim.from_trimesh, mesh, name=name, category="mesh", cache_dir=cache_dir)
+        items.append(MeshItem(name, mesh, file_sha256(path), make, _mesh_info(mesh, name, T[0, 0])))
+    return items, problems
+
+
+def real_val_items(cache_dir: str | None = None) -> list[MeshItem]:
+    """The real-mesh validation set (the world's split "real_val", :mod:`hgd_jax.objects.real_meshes`):
+    each mesh as the world builds it (its density, friction and hulls)."""
+    from hgd_jax.objects import real_meshes, world
+
+    cfg = world.default_config(cache_dir=cache_dir)
+    rows = {r["name"]: r for r in real_meshes.manifest()}
+    items = []
+    for spec in world.object_specs("real_val", cfg):
+        name = spec.object_id.split("/", 1)[1]
+        mesh = real_meshes.load(name)
+        make = functools.partial(world.make, spec, cfg)
+        items.append(MeshItem(spec.object_id, mesh, rows[name]["sha256"], make,
+                              _mesh_info(mesh, f"{name}.stl", rows[name]["scale"])))
+    return items
+
+
+def make_object_check(labeller: str, cfg):
+    """(check(obj, poses (G, 4, 4)) -> outcome codes (G,), labeller name): MJX with every object
+    padded to one layout (one compile for all meshes), or the plain-MuJoCo reference."""
+    from hgd_jax import sim
+    use_mjx = labeller == "mjx" or (labeller == "auto" and jax.devices()[0].platform != "cpu")
+    if not use_mjx:
+        return lambda obj, poses: np.asarray(sim.reference_check(obj, poses, cfg).outcome), "mujoco"
+    from hgd_jax.data.label_shards import padding_objects
+    pads = padding_objects((0, 0, 0, 16))  # from_trimesh keeps <= 16 hulls
+
+    def check(obj, poses):
+        checker = sim.make_checker([obj, *pads], cfg)
+        return np.asarray(checker.check(np.zeros(len(poses), np.int64), poses).outcome)
+    return check, "mjx"
+
+
+def _stream(key: str) -> int:
+    """The per-object random stream: results do not depend on the folder's order or size."""
+    return zlib.crc32(key.encode())
+
+
+def object_cloud(item: MeshItem, points: int, seed: int) -> np.ndarray:
+    """(points, 3) float32 cloud on ``item.mesh``'s surface, object frame, metres."""
+    from hgd_jax.objects import sample_mesh_surface
+    return sample_mesh_surface(item.mesh, points, seed=[seed, _stream(item.key)]).points
+
+
+def evaluate_object(item: MeshItem, sample_fn, params, check, points: int, seed: int) -> dict:
+    """One object's record: grasps sampled on its cloud, decomposed, checked; outcome counts and
+    percentages, the poses (G, 4, 4) and their outcome codes, seconds per stage."""
+    from hgd_jax import sim
+    cloud = object_cloud(item, points, seed)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), _stream(item.key))
+    t = time.perf_counter()
+    poses = np.asarray(jax.block_until_ready(sample_fn(params, jnp.asarray(cloud), key)), np.float64)
+    t_sample = time.perf_counter() - t
+    t = time.perf_counter()
+    obj = item.make()
+    t_decomp = time.perf_counter() - t
+    t = time.perf_counter()
+    outcome = np.asarray(check(obj, poses), np.int64)
+    t_check = time.perf_counter() - t
+    counts = np.bincount(outcome, minlength=len(sim.OUTCOME_NAMES))
+    pct = {n: float(100.0 * counts[k] / len(outcome)) for k, n in enumerate(sim.OUTCOME_NAMES)}
+    return dict(item.info, object=item.key, sha256=item.sha256, hulls=len(obj.primitives), grasps=len(outcome),
+                success_pct=pct["success"], outcome_pct=pct,
+                outcome_counts={n: int(counts[k]) for k, n in enumerate(sim.OUTCOME_NAMES)},
+                sample_s=t_sample, decompose_s=t_decomp, check_s=t_check,
+                poses=np.round(poses, 7).tolist(), outcomes=outcome.tolist())
+
+
+def _record_path(work: str, item: MeshItem) -> str:
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", item.key)
+    return os.path.join(work, f"{safe}-{item.sha256[:12]}.json")
+
+
+def _finished(path: str, item: MeshItem) -> dict | None:
+    """The saved record of ``item`` at ``path`` (None when missing, damaged or of another mesh)."""
+    from hgd_jax import files
+    if not os.path.isfile(path):
+        return None
+    try:
+        rec = files.read_json(path, "eval_sampler object record")
+    except files.FileFormatError:
+        return None
+    ok = isinstance(rec, dict) and rec.get("object") == item.key and rec.get("sha256") == item.sha256
+    return rec if ok else None
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Pooled outcome rates over every grasp and the spread of per-object success."""
+    from hgd_jax import sim
+    counts = {n: sum(r["outcome_counts"][n] for r in rows) for n in sim.OUTCOME_NAMES}
+    total = sum(counts.values())
+    per = np.array([r["success_pct"] for r in rows], float)
+    return {"objects": len(rows), "grasps": total,
+            "success_pct": 100.0 * counts["success"] / max(total, 1),
+            "outcome_pct": {n: 100.0 * c / max(total, 1) for n, c in counts.items()},
+            "mean_object_success_pct": float(per.mean()) if len(per) else float("nan"),
+            "median_object_success_pct": float(np.median(per)) if len(per) else float("nan"),
+            "objects_at_zero": int((per == 0).sum()),
+            "objects_at_zero_pct": float(100.0 * (per == 0).mean()) if len(per) else float("nan")}
+
+
+def summary_line(res: dict) -> str:
+    s, o = res["summary"], res["summary"]["outcome_pct"]
+    return (f"{s['objects']} objects x {res['grasps_per_object']} grasps ({res['labeller']}): success "
+            f"{s['success_pct']:.1f} % (collision {o['collision']:.1f}, no contact {o['no_contact']:.1f}, "
+            f"slipped {o['slipped']:.1f}, unstable {o['unstable']:.1f} %); per object median "
+            f"{s['median_object_success_pct']:.0f} %, {s['objects_at_zero']} at 0 % "
+            f"({s['objects_at_zero_pct']:.0f} %); {len(res['skipped'])} skipped")
+
+
+def run_meshes(args) -> int:
+    """The mesh modes (``--meshes DIR`` / ``--real-val``): see the module docstring."""
+    from hgd_jax import sim
+    from hgd_jax.data.dataset import config_hash, file_sha256
+    from hgd_jax.train import pretrained
+
+    params_path = args.params or pretrained.pretrained_path("dit-small" if args.small else "dit")
+    if not os.path.isfile(params_path):
+        raise SystemExit(f"error: no parameter file at {params_path}: pass --params PATH")
+    params, model_cfg, meta = checkpoint.load_params(params_path)
+    points = args.points or int(meta.get("sizes", {}).get("points", 1024))
+    sc = sampler_lib.SamplerConfig()  # the paper's schedule (the small model runs it fast on a CPU)
+    try:
+        if args.real_val:
+            items, problems, source = real_val_items(args.cache_dir), [], "real_val"
+        else:
+            items, problems = folder_items(args.meshes, args.scale, args.units, args.cache_dir)
+            source = os.path.abspath(args.meshes)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    for name, why in problems:
+        print(f"{'error' if args.strict else 'warning: skipping'} {name}: {why}", file=sys.stderr)
+    if problems and args.strict:
+        print(f"--strict: {len(problems)} unusable mesh file(s); nothing evaluated", file=sys.stderr)
+        return 2
+    if args.max_objects is not None:
+        items = items[:args.max_objects]
+    if not items:
+        raise SystemExit(f"error: no usable mesh in {source} ({len(problems)} skipped)")
+
+    sim_cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(args.sim_set))
+    check, labeller = make_object_check(args.labeller, sim_cfg)
+    settings = {"format": 1, "params_sha256": file_sha256(params_path), "grasps": args.grasps, "points": points,
+                "seed": args.seed, "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
+                "labeller": labeller, "sim_config": dataclasses.asdict(sim_cfg), "scale": args.scale,
+                "units": args.units, "cache_dir": args.cache_dir, "mode": "real_val" if args.real_val else "meshes"}
+    work = os.path.join(args.work_dir, config_hash(settings)[:16])
+    rows, todo = {}, []
+    for item in items:
+        rec = _finished(_record_path(work, item), item)
+        if rec is None:
+            todo.append(item)
+        else:
+            rows[item.key] = rec
+    device = jax.devices()[0].device_kind
+    print(f"{len(items)} objects x {args.grasps} grasps, {points} points; labeller {labeller}; device {device}; "
+          f"{len(rows)} finished earlier in {work}", file=sys.stderr)
+
+    fn = sampling.make_grasp_sampler(model_cfg, sc, args.grasps, guided=False)
+    kn, gk, tgt = sampler_lib.default_knobs(), guidance.default_knobs(), sampling.identity_target()
+    sample_fn = jax.jit(lambda p, cloud, key: fn(p, cloud, key, kn, tgt, gk, jnp.eye(4)))
+    bar = tqdm(todo, desc="eval meshes", unit="object", file=sys.stderr, disable=not todo)
+    for item in bar:
+        bar.set_postfix_str(item.key)
+        try:
+            rec = evaluate_object(item, sample_fn, params, check, points, args.seed)
+        except ValueError as e:  # the mesh cannot be decomposed (no volume, bad faces)
+            problems.append((item.key, f"cannot simulate it: {e}"))
+            print(f"{'error' if args.strict else 'warning: skipping'} {item.key}: {problems[-1][1]}", file=sys.stderr)
+            if args.strict:
+                bar.close()
+                return 2
+            continue
+        atomic_write_text(_record_path(work, item), json.dumps(rec))
+        rows[item.key] = rec
+    bar.close()
+    ordered = [rows[i.key] for i in items if i.key in rows]
+    if not ordered:
+        raise SystemExit(f"error: no mesh of {source} could be evaluated ({len(problems)} skipped)")
+    res = {"mode": settings["mode"], "source": source, "date": datetime.date.today().isoformat(), "device": device,
+           "labeller": labeller, "params": params_path, "params_meta": meta, "settings": settings,
+           "grasps_per_object": args.grasps, "points": points, "schedule": settings["schedule"],
+           "summary": summarise(ordered),
+           "objects": [{k: v for k, v in r.items() if k not in ("poses", "outcomes")} for r in ordered],
+           "skipped": [{"object": n, "reason": why} for n, why in problems]}
+    atomic_write_text(args.out, json.dumps(res, indent=1))
+    write_mesh_report(res, args.report or os.path.splitext(args.out)[0] + ".md")
+    plot_best_and_worst(res, {i.key: i for i in items}, ordered, args.plot or os.path.splitext(args.out)[0] + ".png",
+                        points, args.seed)
+    print(summary_line(res), file=sys.stderr)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def write_mesh_report(res: dict, path: str) -> None:
+    """The per-object markdown table of a mesh run, with its summary line and skipped files."""
+    src = "the real-mesh validation set" if res["mode"] == "real_val" else f"mesh folder `{res['source']}`"
+    st = res["settings"]
+    units = "" if res["mode"] == "real_val" else (
+        f", units {st['units']}" if st["units"] else (f", scale {st['scale']:g}" if st["scale"] else ", metres"))
+    lines = [f"Unguided grasps on {src}{units}: {res['summary']['objects']} objects x {res['grasps_per_object']} "
+             f"grasps, {res['points']}-point clouds on the mesh surface, DiT `{res['params']}` "
+             f"(step {res['params_meta'].get('step', '?')}), schedule {' x '.join(map(str, res['schedule'][:2]))} + "
+             f"{res['schedule'][2]}, labeller {res['labeller']}, {res['device']}, {res['date']}.", "",
+             f"**Summary**: {summary_line(res)}.", "",
+             "| object | longest side cm | thinnest side cm | hulls | success % | collision % | no contact % | "
+             "slipped % | unstable % |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["objects"]:
+        o = r["outcome_pct"]
+        lines.append(f"| {r['object']} | {r['longest_m'] * 100:.1f} | {r['thinnest_m'] * 100:.1f} | {r['hulls']} | "
+                     f"{o['success']:.0f} | {o['collision']:.0f} | {o['no_contact']:.0f} | {o['slipped']:.0f} | "
+                     f"{o['unstable']:.0f} |")
+    if res["skipped"]:
+        lines += ["", "Skipped:", ""] + [f"- {s['object']}: {s['reason']}" for s in res["skipped"]]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def plot_best_and_worst(res: dict, items: dict, rows: list[dict], path: str, points: int, seed: int,
+                        per_side: int = 2) -> None:
+    """PNG of the ``per_side`` best and worst objects: each cloud with its grasps, coloured by outcome
+    (:func:`hgd_jax.viz.plot_scene`, one panel each, side by side)."""
+    import tempfile
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from hgd_jax import sim, viz
+    from hgd_jax.atomic import atomic_write
+
+    order = sorted(rows, key=lambda r: (-r["success_pct"], r["object"]))
+    k = min(per_side, len(order) // 2) if len(order) > 1 else 1
+    chosen = [("best", r) for r in order[:k]] + [("worst", r) for r in order[::-1][:k]]
+    with tempfile.TemporaryDirectory() as tmp:
+        panels = []
+        for i, (which, r) in enumerate(chosen):
+            colors = np.array([viz.OUTCOME_COLORS[int(o)] for o in r["outcomes"]])
+            panel = os.path.join(tmp, f"{i}.png")
+            viz.plot_scene(panel, object_cloud(items[r["object"]], points, seed), grasps=np.asarray(r["poses"]),
+                           grasp_colors=colors, views=("iso",), dpi=90,
+                           title=f"{which}: {r['object']}\n{r['success_pct']:.0f} % of {r['grasps']} held")
+            panels.append(plt.imread(panel))
+        fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 4.4), squeeze=False)
+        for ax, img in zip(axes[0], panels):
+            ax.imshow(img)
+            ax.axis("off")
+        fig.legend([Line2D([], [], color=viz.OUTCOME_COLORS[c], lw=2) for c in range(len(sim.OUTCOME_NAMES))],
+                   list(sim.OUTCOME_NAMES), loc="lower center", ncol=len(sim.OUTCOME_NAMES))
+        fig.suptitle(summary_line(res), fontsize=8)
+        fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+        try:
+            atomic_write(path, lambda f: fig.savefig(f, dpi=110, format="png"))
+        finally:
+            plt.close(fig)
 
 
 if __name__ == "__main__":

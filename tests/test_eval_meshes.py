@@ -1,0 +1,122 @@
+"""``experiments.eval_sampler --meshes``: a folder of meshes the test writes (a box, a torus, a cup
+made with trimesh) evaluated on the CPU, resumed, and its bad inputs refused clearly."""
+import json
+import os
+
+import numpy as np
+import pytest
+import trimesh
+
+from experiments import eval_sampler
+
+BOX = (0.03, 0.04, 0.06)  # m
+
+
+def _cup(sections: int = 10) -> trimesh.Trimesh:
+    """A 7 cm wide, 9 cm tall cup with 5 mm walls and a 5 mm floor (watertight)."""
+    outer = trimesh.creation.cylinder(0.035, 0.09, sections=sections)
+    inner = trimesh.creation.cylinder(0.03, 0.09, sections=sections)
+    inner.apply_translation((0.0, 0.0, 0.005))
+    return outer.difference(inner)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    d = tmp_path_factory.mktemp("meshes")
+    trimesh.creation.box(BOX).export(d / "box.stl")
+    trimesh.creation.torus(0.04, 0.012, major_sections=12, minor_sections=6).export(d / "torus.obj")
+    _cup().export(d / "cup.ply")
+    return d
+
+
+def _argv(folder, tmp, *extra):
+    return ["--meshes", str(folder), "--small", "--grasps", "8", "--labeller", "mujoco", "--out",
+            str(tmp / "res.json"), "--work-dir", str(tmp / "work"), "--cache-dir", str(tmp / "decomp"), *extra]
+
+
+@pytest.fixture(scope="module")
+def run(folder, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("out")
+    assert eval_sampler.main(_argv(folder, tmp)) == 0
+    return tmp, json.loads((tmp / "res.json").read_text())
+
+
+def test_a_folder_of_meshes_runs_on_the_cpu_and_the_box_is_grasped(run):
+    tmp, res = run
+    assert res["labeller"] == "mujoco" and res["mode"] == "meshes"
+    rows = {r["object"]: r for r in res["objects"]}
+    assert list(rows) == ["box.stl", "cup.ply", "torus.obj"]  # every mesh file, sorted by name
+    for r in rows.values():
+        assert r["grasps"] == 8 and sum(r["outcome_counts"].values()) == 8
+        assert abs(sum(r["outcome_pct"].values()) - 100.0) < 1e-9
+        assert 1 <= r["hulls"] <= 16
+    box = rows["box.stl"]
+    assert box["outcome_counts"]["success"] > 0, box
+    np.testing.assert_allclose(sorted(box["extents_m"]), sorted(BOX), atol=1e-9)  # metres, as written
+    assert box["hulls"] == 1  # a closed convex mesh is its own hull (STL corners merged)
+    s = res["summary"]
+    assert s["objects"] == 3 and s["grasps"] == 24
+    assert s["success_pct"] == pytest.approx(100 * sum(r["outcome_counts"]["success"] for r in rows.values()) / 24)
+    md = (tmp / "res.md").read_text()
+    for name in rows:
+        assert f"| {name} |" in md
+    assert "**Summary**: 3 objects x 8 grasps" in md
+    png = (tmp / "res.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_a_rerun_skips_finished_objects_and_writes_the_same_table(run, folder, monkeypatch):
+    tmp, res = run
+
+    def fail(*a, **k):
+        raise AssertionError("a finished object was evaluated again")
+
+    monkeypatch.setattr(eval_sampler, "evaluate_object", fail)
+    assert eval_sampler.main(_argv(folder, tmp)) == 0
+    again = json.loads((tmp / "res.json").read_text())
+    assert again["objects"] == res["objects"] and again["summary"] == res["summary"]
+    assert len(os.listdir(tmp / "work")) == 1 and len(os.listdir(next((tmp / "work").iterdir()))) == 3
+
+
+def test_empty_and_meshless_folders_are_refused(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="no mesh files .*it is empty"):
+        eval_sampler.main(["--meshes", str(tmp_path / "empty")])
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "readme.txt").write_text("x")
+    with pytest.raises(SystemExit, match="holds 1 other entries .*readme.txt"):
+        eval_sampler.main(["--meshes", str(tmp_path / "notes")])
+    with pytest.raises(SystemExit, match="no such folder"):
+        eval_sampler.main(["--meshes", str(tmp_path / "missing")])
+
+
+def test_unreadable_and_wrongly_sized_files_are_named_and_skipped_or_fatal_with_strict(tmp_path, capsys):
+    d = tmp_path / "m"
+    d.mkdir()
+    trimesh.creation.box((30.0, 40.0, 60.0)).export(d / "box_mm.stl")  # millimetres, read as metres
+    trimesh.creation.box((0.003, 0.004, 0.005)).export(d / "bead.stl")
+    (d / "broken.obj").write_text("not a mesh\n")
+    items, problems = eval_sampler.folder_items(d)
+    assert items == [] and [n for n, _ in problems] == ["bead.stl", "box_mm.stl", "broken.obj"]
+    why = dict(problems)
+    assert "5.00 mm long" in why["bead.stl"] and "too small" in why["bead.stl"]
+    assert "60.00 m long" in why["box_mm.stl"] and "--units mm" in why["box_mm.stl"]
+    assert "broken.obj" in why["broken.obj"]
+    items, problems = eval_sampler.folder_items(d, units="mm")  # the millimetre box fits, the others do not
+    assert [i.key for i in items] == ["box_mm.stl"] and np.isclose(items[0].info["longest_m"], 0.06)
+    assert items[0].info["scale"] == 0.001
+    assert eval_sampler.main(["--meshes", str(d), "--strict", "--out", str(tmp_path / "r.json")]) == 2
+    err = capsys.readouterr().err
+    assert all(n in err for n in ("bead.stl", "box_mm.stl", "broken.obj")) and not (tmp_path / "r.json").exists()
+    with pytest.raises(SystemExit, match="no usable mesh"):
+        eval_sampler.main(["--meshes", str(d), "--out", str(tmp_path / "r.json")])
+
+
+def test_mesh_flags_need_a_mesh_mode_and_units_exclude_real_val():
+    for argv in (["--units", "mm"], ["--max-objects", "2"], ["--strict"], ["--real-val", "--units", "cm"],
+                 ["--meshes", "x", "--real-val"], ["--meshes", "x", "--scale", "0"]):
+        with pytest.raises(SystemExit):
+            eval_sampler.parse_args(argv)
+    a = eval_sampler.parse_args([])  # the split mode keeps its defaults
+    assert a.out == "experiments/results/eval_sampler.json" and a.points == 1024
+    assert eval_sampler.parse_args(["--real-val"]).out == "experiments/results/eval_meshes.json"
