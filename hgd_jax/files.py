@@ -1,7 +1,8 @@
 """Reading the project's files: one error type for a file that exists but cannot be read.
 
 Every reader of a file the project writes or takes (parameter files, training states,
-dataset and label shards, manifests, MANO and OakInk pickles) raises
+dataset and label shards, manifests, MANO and OakInk pickles, ACRONYM grasp files, meshes)
+raises
 
 - ``FileNotFoundError`` when the file is not there, and
 - :class:`FileFormatError` (a ``ValueError``) when it is there but is not what the reader
@@ -16,18 +17,22 @@ into that error, so a caller catches one type.
 from __future__ import annotations
 
 import json
+import lzma
 import os
 import pickle
+import struct
 import zipfile
 import zlib
 from pathlib import Path
 
 import numpy as np
 
-# What a damaged file can make the libraries raise while reading it
+# What a damaged file can make the libraries raise while reading it (a flipped bit in a zip
+# header can name an unknown compression method, NotImplementedError, or set the encrypted
+# flag, RuntimeError; a cut header fails struct.unpack, struct.error)
 _READ_ERRORS = (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError, KeyError, TypeError,
                 IndexError, AttributeError, zlib.error, UnicodeDecodeError, OSError, OverflowError,
-                MemoryError, ImportError)
+                MemoryError, ImportError, RuntimeError, struct.error, lzma.LZMAError)
 
 
 class FileFormatError(ValueError):
@@ -43,6 +48,11 @@ def _check_exists(path, what: str) -> Path:
     if not p.is_file():
         raise FileNotFoundError(f"no {what} at {p}")
     return p
+
+
+def describe(e: BaseException) -> str:
+    """A one-line description of a reading library's exception ``e``, for :class:`FileFormatError`."""
+    return _problem(e)
 
 
 def _problem(e: BaseException) -> str:
@@ -93,3 +103,27 @@ def field(arrays: dict, key: str, path, what: str) -> np.ndarray:
     if key not in arrays:
         raise FileFormatError(path, what, f"no field {key!r}")
     return arrays[key]
+
+
+def interpret(path, what: str, build):
+    """``build()`` (which reads fields of an already-parsed file), with the exceptions a
+    damaged file's contents make it raise (a missing key, a wrong shape or type, a value that
+    will not convert) turned into :class:`FileFormatError` naming ``path``."""
+    try:
+        return build()
+    except FileFormatError:
+        raise
+    except _READ_ERRORS as e:
+        raise FileFormatError(path, what, _problem(e)) from None
+
+
+def check_zip_directory(path, what: str = "numpy .npz file") -> None:
+    """Cheap check that ``path`` is a complete zip archive (its central directory at the end
+    reads, as a truncated file's does not); :class:`FileFormatError` otherwise.  Reads the
+    directory only, not the members."""
+    p = _check_exists(path, what)
+    try:
+        with zipfile.ZipFile(p) as z:
+            z.infolist()
+    except _READ_ERRORS as e:
+        raise FileFormatError(p, what, _problem(e)) from None

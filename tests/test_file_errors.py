@@ -1,9 +1,11 @@
 """Damaged files: every reader raises FileNotFoundError or hgd_jax.files.FileFormatError naming the file.
 
 Fuzzed with hypothesis: random bytes, truncations and bit flips of real files the project
-writes (parameter file, training checkpoint, MANO pickle, OakInk hand_param), plus the
-empty file.  Property: a reader either returns what was written or raises FileFormatError
-whose message starts with the file's path; never another exception type.
+writes or reads (parameter file, training checkpoint, MANO pickle, OakInk hand_param, dataset
+shard, label shard, ACRONYM grasp file, OBJ and STL meshes), plus the empty file.  Property:
+a reader either returns what was written (the npz files: their members carry CRCs) or a
+readable file of its kind (a text mesh cut after a face is still a mesh), or raises
+FileFormatError whose message starts with the file's path; never another exception type.
 """
 import pickle
 
@@ -11,10 +13,14 @@ import jax
 import numpy as np
 import optax
 import pytest
+import trimesh
 from hypothesis import given, strategies as st
 
+import h5py  # a dev dependency
 from hgd_jax import files
+from hgd_jax.data import acronym, dataset, label_shards
 from hgd_jax.hand import mano, oakink
+from hgd_jax.objects import mesh_io
 from hgd_jax.nn import score_network as model
 from hgd_jax.train import checkpoint
 from hgd_jax.train import loop as trainer
@@ -44,15 +50,57 @@ def originals(tmp_path_factory):
     with open(d / "MANO_RIGHT.pkl", "wb") as fh:
         pickle.dump(m, fh, protocol=2)
     oakink.save_hand_param(d / "hand_param.pkl", dict(pose=np.zeros(48), shape=np.zeros(10), trans=np.zeros(3)))
+    k = 12
+    dataset.save_shard(d / "shard.npz", dataset.ObjectRecord(
+        "mug_0000001", "mug", rng.normal(0, 0.03, (64, 3)).astype(np.float32), np.tile(np.eye(4), (k, 1, 1)),
+        np.arange(k) % 3 == 0))
+    poses = np.tile(np.eye(4), (k, 1, 1))
+    poses[:, :3, 3] = rng.normal(0, 0.05, (k, 3))
+    pos, quat = label_shards.encode_poses(poses)
+    label_shards.save_label_shard(d / "labels.npz", label_shards.LabelShard(
+        "train", 0, ("a", "b"), ("mug", "cup"), np.array([1, 2]), (np.arange(k) % 2).astype(np.uint16), pos, quat,
+        (np.arange(k) % 5).astype(np.uint8), ("success", "collision", "no_contact", "slipped", "unstable"), 0,
+        "settings", "procedural", "procedural-1"))
+    with h5py.File(d / "Mug_abc_0.01.h5", "w") as f:
+        f["grasps/transforms"] = poses
+        f["grasps/qualities/flex/object_in_gripper"] = (np.arange(k) % 2).astype(np.int64)
+        f["object/file"] = "meshes/Mug/abc.obj"
+        f["object/scale"] = 0.01
+    box = trimesh.creation.box(extents=(0.04, 0.06, 0.1))
+    box.export(d / "box.obj")
+    box.export(d / "box.stl")
     return {
         "params": (d / "params.npz", lambda p: checkpoint.load_params(str(p))),
         "state": (d / "state.npz", lambda p: trainer.load_train_state(str(p), opt)),
         "mano": (d / "MANO_RIGHT.pkl", lambda p: mano.load_mano(p)),
         "hand_param": (d / "hand_param.pkl", lambda p: oakink.load_hand_param(p)),
+        "shard": (d / "shard.npz", dataset.load_shard),
+        "label_shard": (d / "labels.npz", label_shards.load_label_shard),
+        "acronym": (d / "Mug_abc_0.01.h5", acronym.read_acronym),
+        "obj": (d / "box.obj", lambda p: mesh_io.load_mesh(p)[0]),
+        "stl": (d / "box.stl", lambda p: mesh_io.load_mesh(p)[0]),
     }
 
 
-KINDS = ("params", "state", "mano", "hand_param")
+KINDS = ("params", "state", "mano", "hand_param", "shard", "label_shard", "acronym", "obj", "stl")
+NPZ = ("params", "state", "shard", "label_shard")  # zip members carry CRCs: what loads is what was written
+PARTIAL_OK = ("obj", "stl", "acronym")  # a cut text mesh is a smaller mesh; HDF5 data has no checksums
+
+
+def _same(a, b) -> None:
+    """The values two reads of one reader returned are equal (arrays, tuples, records)."""
+    if isinstance(a, tuple) and hasattr(a, "_fields") or isinstance(a, (tuple, list, dict)):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    elif hasattr(a, "__dataclass_fields__"):
+        for name in a.__dataclass_fields__:
+            x, y = getattr(a, name), getattr(b, name)
+            if isinstance(x, np.ndarray):
+                np.testing.assert_array_equal(x, y)
+            else:
+                assert x == y, name
+    else:
+        raise AssertionError(f"no comparison for {type(a).__name__}")
 
 
 def _read_or_format_error(reader, path):
@@ -81,37 +129,50 @@ def test_empty_and_missing(originals, kind, tmp_path):
         reader(tmp_path / "missing")
 
 
-@given(kind=st.sampled_from(KINDS), data=st.binary(min_size=1, max_size=4096))
+def _copy_path(tmp_path_factory, tag: str, like):
+    """A fresh path with the suffix of ``like`` (mesh loaders pick their format by it)."""
+    return tmp_path_factory.mktemp(tag) / ("f" + like.suffix)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@given(data=st.binary(min_size=1, max_size=4096))
 def test_random_bytes(originals, tmp_path_factory, kind, data):
-    _, reader = originals[kind]
-    p = tmp_path_factory.mktemp("rand") / "f"
+    path, reader = originals[kind]
+    p = _copy_path(tmp_path_factory, "rand", path)
     p.write_bytes(data)
-    with pytest.raises(files.FileFormatError):
-        reader(p)
+    if kind in PARTIAL_OK:
+        _read_or_format_error(reader, p)
+    else:
+        with pytest.raises(files.FileFormatError):
+            reader(p)
 
 
-@given(kind=st.sampled_from(KINDS), frac=st.floats(0.0, 0.999))
+@pytest.mark.parametrize("kind", KINDS)
+@given(frac=st.floats(0.0, 0.999))
 def test_truncated(originals, tmp_path_factory, kind, frac):
     path, reader = originals[kind]
     data = path.read_bytes()
-    p = tmp_path_factory.mktemp("trunc") / "f"
+    p = _copy_path(tmp_path_factory, "trunc", path)
     p.write_bytes(data[:int(len(data) * frac)])
-    with pytest.raises(files.FileFormatError):
-        reader(p)
+    if kind in PARTIAL_OK:
+        _read_or_format_error(reader, p)
+    else:
+        with pytest.raises(files.FileFormatError):
+            reader(p)
 
 
-@given(kind=st.sampled_from(KINDS), pos=st.floats(0.0, 0.999), bit=st.integers(0, 7))
+@pytest.mark.parametrize("kind", KINDS)
+@given(pos=st.floats(0.0, 0.999), bit=st.integers(0, 7))
 def test_bit_flip_is_caught_or_harmless(originals, tmp_path_factory, kind, pos, bit):
     path, reader = originals[kind]
     data = bytearray(path.read_bytes())
     data[int(len(data) * pos)] ^= 1 << bit
-    p = tmp_path_factory.mktemp("flip") / "f"
+    p = _copy_path(tmp_path_factory, "flip", path)
     p.write_bytes(bytes(data))
     got = _read_or_format_error(reader, p)
-    if got is not None and kind in ("params", "state"):  # npz members carry CRCs: what loads is what was written
-        want = jax.tree_util.tree_leaves(reader(path)[0])
-        for a, b in zip(jax.tree_util.tree_leaves(got[0]), want):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    if got is not None and kind in NPZ:  # npz members carry CRCs: what loads is what was written
+        want = reader(path)
+        _same(got[0] if kind in ("params", "state") else got, want[0] if kind in ("params", "state") else want)
 
 
 def test_numpy_advice_is_not_passed_on(tmp_path):

@@ -9,6 +9,7 @@ import textwrap
 import numpy as np
 import pytest
 
+from hgd_jax import files
 from hgd_jax.data import label_shards as ls
 from hgd_jax.data.generate import GeometricLabeller, MujocoLabeller
 
@@ -135,7 +136,7 @@ def test_resume_skips_finished_shards_and_redoes_corrupt_or_missing_ones(labelle
     with pytest.raises(ValueError, match="other settings"):
         ls.label_split(work, "train", lab, ls.default_config(shard_objects=2, candidates_per_object=13, seed=3),
                        world=tiny_world(), progress=False)
-    with pytest.raises(ValueError, match="not a readable npz"):
+    with pytest.raises(files.FileFormatError, match="bad.npz: not a readable hgd-jax label shard"):
         (work / "bad.npz").write_bytes(b"xx")
         ls.load_label_shard(work / "bad.npz")
 

@@ -20,6 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
+from hgd_jax import files
 from hgd_jax.data.dataset import GraspDataset, ObjectRecord
 from hgd_jax.objects.mesh_io import load_mesh
 from hgd_jax.objects.pointcloud import sample_mesh_surface
@@ -74,8 +75,16 @@ def _str(v) -> str:
     return v.decode() if isinstance(v, (bytes, np.bytes_)) else str(v)
 
 
+ACRONYM_WHAT = "ACRONYM grasp file"
+REQUIRED_KEYS = ("grasps/transforms", SUCCESS_KEY, "object/file", "object/scale")
+
+
 def read_acronym(path) -> AcronymFile:
-    """Read one ACRONYM grasp file (FileNotFoundError if missing, ValueError if not ACRONYM)."""
+    """Read one ACRONYM grasp file.
+
+    FileNotFoundError when missing; :class:`hgd_jax.files.FileFormatError` naming the file when
+    it is not HDF5 (truncated, random bytes, another format), lacks a required key, or holds a
+    field of the wrong shape or type, or non-finite transforms."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"ACRONYM file not found: {path}")
@@ -83,30 +92,43 @@ def read_acronym(path) -> AcronymFile:
     cat, oid, _ = parse_acronym_name(path)
     try:
         f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path} is not an HDF5 file: {e}") from e
+    except Exception as e:  # noqa: BLE001 - HDF5 reports a damaged file as OSError, and others
+        raise files.FileFormatError(path, ACRONYM_WHAT, f"not an HDF5 file: {files.describe(e)}") from None
     with f:
-        for key in ("grasps/transforms", SUCCESS_KEY, "object/file", "object/scale"):
-            if key not in f:
-                raise ValueError(f"{path} is not an ACRONYM grasp file: missing '{key}'")
-        tf = np.asarray(f["grasps/transforms"], np.float64)
-        if tf.ndim != 3 or tf.shape[1:] != (4, 4):
-            raise ValueError(f"{path}: grasps/transforms must be (N, 4, 4), got {tf.shape}")
-        ok = np.asarray(f[SUCCESS_KEY]).reshape(-1)
-        if ok.shape != (len(tf),):
-            raise ValueError(f"{path}: {SUCCESS_KEY} has {ok.shape[0]} entries for {len(tf)} grasps")
-        qual = {}
-        if "grasps/qualities/flex" in f:
-            for k, v in f["grasps/qualities/flex"].items():
-                qual[k] = np.asarray(v)
-        get = lambda k, d=None: f[k][()] if k in f else d  # noqa: E731
-        return AcronymFile(
-            path=path, category=cat, object_id=oid, transforms=tf, success=ok > 0.5,
-            mesh_file=_str(f["object/file"]), scale=float(np.asarray(get("object/scale")).reshape(-1)[0]),
-            mass=None if get("object/mass") is None else float(get("object/mass")),
-            com=None if get("object/com") is None else np.asarray(get("object/com"), float),
-            density=float(get("object/density", 150.0)), friction=float(get("object/friction", 1.0)),
-            gripper_type=_str(f["gripper/type"]) if "gripper/type" in f else "panda", qualities=qual)
+        def build() -> AcronymFile:
+            for key in REQUIRED_KEYS:
+                if key not in f:
+                    raise files.FileFormatError(path, ACRONYM_WHAT, f"missing '{key}'")
+            tf = np.asarray(f["grasps/transforms"], np.float64)
+            if tf.ndim != 3 or tf.shape[1:] != (4, 4):
+                raise files.FileFormatError(path, ACRONYM_WHAT, f"grasps/transforms must be (N, 4, 4), got {tf.shape}")
+            if not np.all(np.isfinite(tf)):
+                raise files.FileFormatError(path, ACRONYM_WHAT, "grasps/transforms holds NaN or inf")
+            ok = np.asarray(f[SUCCESS_KEY], np.float64).reshape(-1)
+            if ok.shape != (len(tf),):
+                raise files.FileFormatError(path, ACRONYM_WHAT,
+                                            f"{SUCCESS_KEY} has {ok.shape[0]} entries for {len(tf)} grasps")
+            qual = {}
+            if "grasps/qualities/flex" in f:
+                for k, v in f["grasps/qualities/flex"].items():
+                    qual[k] = np.asarray(v)
+            get = lambda k, d=None: f[k][()] if k in f else d  # noqa: E731
+            scale = float(np.asarray(get("object/scale"), np.float64).reshape(-1)[0])
+            if not (np.isfinite(scale) and scale > 0):
+                raise files.FileFormatError(path, ACRONYM_WHAT, f"object/scale must be finite and > 0, got {scale}")
+            return AcronymFile(
+                path=path, category=cat, object_id=oid, transforms=tf, success=ok > 0.5,
+                mesh_file=_str(f["object/file"]), scale=scale,
+                mass=None if get("object/mass") is None else float(np.asarray(get("object/mass")).reshape(-1)[0]),
+                com=None if get("object/com") is None else np.asarray(get("object/com"), float),
+                density=float(np.asarray(get("object/density", 150.0)).reshape(-1)[0]),
+                friction=float(np.asarray(get("object/friction", 1.0)).reshape(-1)[0]),
+                gripper_type=_str(f["gripper/type"]) if "gripper/type" in f else "panda", qualities=qual)
+
+        try:
+            return files.interpret(path, ACRONYM_WHAT, build)
+        except RuntimeError as e:  # h5py reports damaged chunks and headers while reading as these too
+            raise files.FileFormatError(path, ACRONYM_WHAT, files.describe(e)) from None
 
 
 def resolve_mesh(mesh_file: str, mesh_root) -> str:

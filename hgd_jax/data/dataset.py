@@ -117,10 +117,13 @@ def arrays_sha256(arrays: dict) -> str:
     return h.hexdigest()
 
 
+SHARD_WHAT = "hgd-jax grasp shard"
+
+
 def shard_sha256(path) -> str:
-    """Content hash (:func:`arrays_sha256`) of a shard file's arrays."""
-    with np.load(os.fspath(path), allow_pickle=False) as z:
-        return arrays_sha256({k: z[k] for k in z.files})
+    """Content hash (:func:`arrays_sha256`) of a shard file's arrays (FileNotFoundError /
+    :class:`hgd_jax.files.FileFormatError` for a missing or damaged file)."""
+    return arrays_sha256(files.read_npz(path, SHARD_WHAT))
 
 
 def save_shard(path, rec: ObjectRecord) -> str:
@@ -152,23 +155,42 @@ def save_shard(path, rec: ObjectRecord) -> str:
 
 
 def load_shard(path) -> ObjectRecord:
-    """Read a shard written by :func:`save_shard` (FileNotFoundError / ValueError on bad files)."""
+    """Read a shard written by :func:`save_shard` (FileNotFoundError when missing;
+    :class:`hgd_jax.files.FileFormatError` naming the file when damaged, another file, of a
+    newer version, or with a missing or ill-shaped field)."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"shard not found: {path}")
-    with np.load(path, allow_pickle=False) as z:
-        if "format" not in z.files or str(z["format"]) != SHARD_FORMAT:
-            raise ValueError(f"{path} is not a {SHARD_FORMAT} file")
-        if int(z["version"]) > VERSION:
-            raise ValueError(f"{path}: shard version {int(z['version'])} is newer than {VERSION}")
-        a = {k: z[k] for k in z.files}
-    s = lambda k: str(a[k])  # noqa: E731
-    return ObjectRecord(
-        name=s("name"), category=s("category"), cloud=a["cloud"], grasps=a["grasps"], success=a["success"],
-        cloud_normals=a["cloud_normals"], cloud_parts=a["cloud_parts"], part_names=tuple(a["part_names"].tolist()),
-        outcome=a["outcome"], outcome_names=tuple(a["outcome_names"].tolist()), widths=a["widths"],
-        contacts=a["contacts"], contact_parts=a["contact_parts"], source=s("source"), split=s("split"),
-        seed=int(a["seed"]), scale=float(a["scale"]), density=float(a["density"]), friction=float(a["friction"]))
+    a = files.read_npz(path, SHARD_WHAT)
+    if "format" not in a or a["format"].shape != () or str(a["format"]) != SHARD_FORMAT:
+        raise files.FileFormatError(path, SHARD_WHAT, f"no 'format' = {SHARD_FORMAT!r}")
+    for k in _SHARD_FIELDS:
+        files.field(a, k, path, SHARD_WHAT)
+
+    def build() -> ObjectRecord:
+        if int(a["version"]) > VERSION:
+            raise files.FileFormatError(path, SHARD_WHAT, f"shard version {int(a['version'])} is newer than {VERSION}")
+        s = lambda k: str(a[k].item())  # noqa: E731  (a 0-d string array; .item() refuses other sizes)
+        rec = ObjectRecord(
+            name=s("name"), category=s("category"), cloud=a["cloud"], grasps=a["grasps"], success=a["success"],
+            cloud_normals=a["cloud_normals"], cloud_parts=a["cloud_parts"],
+            part_names=tuple(a["part_names"].tolist()), outcome=a["outcome"],
+            outcome_names=tuple(a["outcome_names"].tolist()), widths=a["widths"], contacts=a["contacts"],
+            contact_parts=a["contact_parts"], source=s("source"), split=s("split"), seed=int(a["seed"].item()),
+            scale=float(a["scale"].item()), density=float(a["density"].item()),
+            friction=float(a["friction"].item()))
+        m, k = len(rec.cloud), len(rec.grasps)
+        want = dict(cloud_normals=(m, 3), cloud_parts=(m,), outcome=(k,), widths=(k,), contacts=(k, 2, 3),
+                    contact_parts=(k, 2))
+        for key, shape in want.items():
+            if np.shape(a[key]) != shape:
+                raise files.FileFormatError(path, SHARD_WHAT, f"{key} has shape {np.shape(a[key])}, expected {shape}")
+        return rec
+
+    return files.interpret(path, SHARD_WHAT, build)
+
+
+_SHARD_FIELDS = ("version", "name", "category", "source", "split", "seed", "scale", "density", "friction",
+                 "part_names", "cloud", "cloud_normals", "cloud_parts", "grasps", "success", "outcome",
+                 "outcome_names", "widths", "contacts", "contact_parts")
 
 
 # --------------------------------------------------------------------------- manifest
@@ -276,7 +298,9 @@ class GraspDataset(Sequence):
 def load_dataset(root, split: str | None = None, categories: Sequence[str] | None = None,
                  verify: bool = False) -> GraspDataset:
     """Load every shard listed in ``root/manifest.json`` (optionally one split / some categories);
-    `verify` checks each shard's sha256 against the manifest (ValueError on mismatch)."""
+    `verify` checks each shard's sha256 against the manifest.  A damaged shard or manifest, or
+    with `verify` a shard whose hash differs, raises :class:`hgd_jax.files.FileFormatError`
+    naming the file."""
     root = os.fspath(root)
     m = read_manifest(root)
     recs = []
@@ -287,7 +311,7 @@ def load_dataset(root, split: str | None = None, categories: Sequence[str] | Non
             continue
         path = os.path.join(root, e["shard"])
         if verify and shard_sha256(path) != e["sha256"]:
-            raise ValueError(f"shard {path} does not match its manifest hash")
+            raise files.FileFormatError(path, SHARD_WHAT, "its content hash differs from the manifest hash")
         recs.append(load_shard(path))
     return GraspDataset(recs, m, root)
 

@@ -266,26 +266,43 @@ def save_label_shard(path, shard: LabelShard) -> tuple[str, str]:
     return file_sha256(path), arrays_sha256(arrays)
 
 
+SHARD_WHAT = "hgd-jax label shard"
+_SHARD_FIELDS = ("version", "settings_hash", "world", "world_version", "split", "index", "object_ids",
+                 "object_families", "object_seeds", "grasp_object", "position", "quat", "outcome", "outcome_names",
+                 "success_code")
+
+
 def load_label_shard(path) -> LabelShard:
-    """Read a shard written by :func:`save_label_shard` (FileNotFoundError / ValueError on bad files)."""
+    """Read a shard written by :func:`save_label_shard` (FileNotFoundError when missing;
+    :class:`hgd_jax.files.FileFormatError` naming the file when damaged, another file, of a
+    newer version, or with a missing or ill-shaped field)."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"label shard not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
-    except Exception as e:  # a truncated or overwritten zip
-        raise ValueError(f"{path} is not a readable npz file: {e}") from None
-    if str(a.get("format", "")) != SHARD_FORMAT:
-        raise ValueError(f"{path} is not a {SHARD_FORMAT} file")
-    if int(a["version"]) > VERSION:
-        raise ValueError(f"{path}: shard version {int(a['version'])} is newer than {VERSION}")
-    return LabelShard(
-        split=str(a["split"]), index=int(a["index"]), object_ids=tuple(a["object_ids"].tolist()),
-        object_families=tuple(a["object_families"].tolist()), object_seeds=a["object_seeds"],
-        grasp_object=a["grasp_object"], position=a["position"], quat=a["quat"], outcome=a["outcome"],
-        outcome_names=tuple(a["outcome_names"].tolist()), success_code=int(a["success_code"]),
-        settings_hash=str(a["settings_hash"]), world=str(a["world"]), world_version=str(a["world_version"]))
+    a = files.read_npz(path, SHARD_WHAT)
+    if "format" not in a or a["format"].shape != () or str(a["format"]) != SHARD_FORMAT:
+        raise files.FileFormatError(path, SHARD_WHAT, f"no 'format' = {SHARD_FORMAT!r}")
+    for k in _SHARD_FIELDS:
+        files.field(a, k, path, SHARD_WHAT)
+
+    def build() -> LabelShard:
+        if int(a["version"].item()) > VERSION:
+            raise files.FileFormatError(path, SHARD_WHAT, f"shard version {int(a['version'])} is newer than {VERSION}")
+        n, k = len(a["outcome"]), len(a["object_ids"])
+        want = dict(object_families=(k,), object_seeds=(k,), grasp_object=(n,), position=(n, 3), quat=(n, 4),
+                    outcome=(n,))
+        for key, shape in want.items():
+            if np.shape(a[key]) != shape:
+                raise files.FileFormatError(path, SHARD_WHAT, f"{key} has shape {np.shape(a[key])}, expected {shape}")
+        if n and int(a["grasp_object"].max()) >= k:
+            raise files.FileFormatError(path, SHARD_WHAT, f"grasp_object indexes past its {k} objects")
+        s = lambda key: str(a[key].item())  # noqa: E731
+        return LabelShard(
+            split=s("split"), index=int(a["index"].item()), object_ids=tuple(a["object_ids"].tolist()),
+            object_families=tuple(a["object_families"].tolist()), object_seeds=a["object_seeds"],
+            grasp_object=a["grasp_object"], position=a["position"], quat=a["quat"], outcome=a["outcome"],
+            outcome_names=tuple(a["outcome_names"].tolist()), success_code=int(a["success_code"].item()),
+            settings_hash=s("settings_hash"), world=s("world"), world_version=s("world_version"))
+
+    return files.interpret(path, SHARD_WHAT, build)
 
 
 # --------------------------------------------------------------------------- settings and manifests
@@ -391,13 +408,15 @@ def merge(root, sources: Sequence = ()) -> dict:
 
 def iter_label_shards(root, split: str | None = None, verify: bool = False):
     """Yield the :class:`LabelShard` of ``root/manifest.json`` (one split, or all) in order;
-    ``verify`` checks every file's sha256 first (ValueError on a mismatch)."""
+    ``verify`` checks every file's sha256 first (:class:`hgd_jax.files.FileFormatError` on a
+    mismatch, as for a damaged shard)."""
     m = read_label_manifest(os.path.join(os.fspath(root), MANIFEST))
     for e in m["shards"]:
         if split is not None and e["split"] != split:
             continue
         if verify and not shard_ok(root, e):
-            raise ValueError(f"shard {e['file']} in {root} does not match its manifest hash")
+            raise files.FileFormatError(os.path.join(os.fspath(root), e["file"]), SHARD_WHAT,
+                                        "missing, or its file hash differs from the manifest's")
         yield load_label_shard(os.path.join(os.fspath(root), e["file"]))
 
 

@@ -11,6 +11,7 @@ import os
 import numpy as np
 import trimesh
 
+from hgd_jax import files
 from hgd_jax.shapes import CompoundObject
 
 UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -25,24 +26,47 @@ def load_mesh(path, scale: float | None = None, units: str | None = None, centre
     at most one of them.  Scenes (GLB, multi-object OBJ) are merged into one mesh.
     Returns (mesh, T) with T (4, 4) mapping file coordinates to the returned mesh's frame:
     ``x_mesh = T[:3, :3] @ x_file + T[:3, 3]`` (a uniform scale and a translation).
-    Raises FileNotFoundError if `path` does not exist, ValueError for a mesh without faces
-    or with non-finite vertices.
+    Raises FileNotFoundError if `path` does not exist, :class:`hgd_jax.files.FileFormatError`
+    (a ValueError) naming the file when it is not a readable mesh (see :func:`read_mesh`).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"mesh file not found: {path}")
     if sum(v is not None for v in (scale, units, target_size)) > 1:
         raise ValueError("give at most one of scale, units, target_size")
+    loaded = read_mesh(path)
+    return prepare_mesh(loaded, scale=scale, units=units, centre=centre, target_size=target_size, name=path)
+
+
+MESH_WHAT = "mesh file"
+
+
+def read_mesh(path) -> trimesh.Trimesh:
+    """The triangles of a mesh file as one Trimesh, in the file's own units and frame.
+
+    FileNotFoundError when missing; :class:`hgd_jax.files.FileFormatError` naming the file
+    when trimesh cannot read it, or it holds no triangles, non-finite vertices or faces that
+    index past its vertices."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"mesh file not found: {path}")
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # noqa: BLE001 - trimesh raises many types on bad files
-        raise ValueError(f"cannot read mesh {path}: {e}") from e
-    if isinstance(loaded, trimesh.Scene):  # force='mesh' may still give an empty scene
-        geoms = list(loaded.dump()) if len(loaded.geometry) else []
-        loaded = trimesh.util.concatenate(geoms) if geoms else None
+        if isinstance(loaded, trimesh.Scene):  # force='mesh' may still give an empty scene
+            geoms = list(loaded.dump()) if len(loaded.geometry) else []
+            loaded = trimesh.util.concatenate(geoms) if geoms else None
+    except Exception as e:  # noqa: BLE001 - trimesh and its loaders raise many types on bad files
+        raise files.FileFormatError(path, MESH_WHAT, files.describe(e)) from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise ValueError(f"mesh {path} has no triangles")
-    return prepare_mesh(loaded, scale=scale, units=units, centre=centre, target_size=target_size, name=path)
+        raise files.FileFormatError(path, MESH_WHAT, "no triangles")
+    v, f = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3:
+        raise files.FileFormatError(path, MESH_WHAT, f"vertices of shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise files.FileFormatError(path, MESH_WHAT, "NaN or inf vertices")
+    if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
+        raise files.FileFormatError(path, MESH_WHAT, f"faces that index outside its {len(v)} vertices")
+    return loaded
 
 
 def prepare_mesh(mesh: trimesh.Trimesh, scale: float | None = None, units: str | None = None, centre: bool = True,
