@@ -30,7 +30,8 @@ contact_parts      (K, 2) int16    part index of each contact (-1 if unknown)
 =================  ==============  ==========================================================
 
 The manifest lists every finished object with the sha256 of its shard's arrays (names,
-dtypes, shapes, bytes - not the zip container, whose timestamps vary); ``content_hash``
+dtypes, shapes, bytes - not the zip container, whose timestamps vary) and the shard file's
+size in bytes (``bytes``, what resuming checks cheaply); ``content_hash``
 is the sha256 of the sorted ``name:sha256`` lines, so two datasets with equal content
 hash hold identical data.  Shards and the manifest are written atomically (temp file +
 ``os.replace``), so an interrupted run leaves a valid dataset that a re-run resumes.
@@ -232,8 +233,9 @@ class DatasetWriter:
 
     An existing manifest with a different generation config raises ValueError unless
     ``overwrite`` (then its entries are dropped and rewritten).  ``done(name)`` is True for
-    objects already in the manifest whose shard exists (and, with ``verify``, whose
-    sha256 still matches).
+    objects already in the manifest whose shard exists, has the recorded size and is a
+    complete archive (and, with ``verify``, whose sha256 still matches); a truncated or
+    damaged shard is not done, so a re-run writes it again.
     """
 
     def __init__(self, root, config: dict, overwrite: bool = False, verify: bool = False):
@@ -251,20 +253,34 @@ class DatasetWriter:
         self.manifest = write_manifest(self.root, self.config, list(self.entries.values()))
 
     def done(self, name: str) -> bool:
+        """Whether ``name`` is finished: in the manifest, its shard there, of the size the
+        manifest records (entries that record one) and a complete zip archive (its directory
+        reads: a cut file fails); with ``verify`` also hashing to the manifest's sha256.  A
+        shard that fails any of these is not done, so the run makes it again."""
         e = self.entries.get(name)
         if e is None:
             return False
         path = os.path.join(self.root, e["shard"])
         if not os.path.isfile(path):
             return False
-        return (not self.verify) or shard_sha256(path) == e["sha256"]
+        if "bytes" in e and os.path.getsize(path) != e["bytes"]:
+            return False
+        try:
+            if self.verify:
+                return shard_sha256(path) == e["sha256"]
+            files.check_zip_directory(path, SHARD_WHAT)
+        except files.FileFormatError:
+            return False
+        return True
 
     def add(self, rec: ObjectRecord) -> dict:
         rel = f"shards/{rec.name}.npz"
-        sha = save_shard(os.path.join(self.root, rel), rec)
+        path = os.path.join(self.root, rel)
+        sha = save_shard(path, rec)
         self.entries[rec.name] = dict(name=rec.name, category=rec.category, source=rec.source, split=rec.split,
                                       seed=rec.seed, scale=rec.scale, shard=rel, sha256=sha,
-                                      num_grasps=len(rec.grasps), num_success=rec.num_success)
+                                      bytes=os.path.getsize(path), num_grasps=len(rec.grasps),
+                                      num_success=rec.num_success)
         self.manifest = write_manifest(self.root, self.config, list(self.entries.values()))
         return self.entries[rec.name]
 
