@@ -117,7 +117,7 @@ def test_guidance_alone_pulls_grasps_towards_region_and_orientation(seed):
     (in 15 calls the rotation of the rest is not yet there: a few-step limit); without
     guidance the same chains stay spread out."""
     target, gk = _target(seed), guidance.default_knobs()
-    run = _guided_zero_score(FLOW, 32)
+    run = _guided_zero_score(dataclasses.replace(FLOW, guidance_substeps=0), 32)  # guidance in the drift
     poses = run(_cloud(), jax.random.PRNGKey(seed), sampler.default_knobs(refine_guidance=10.0), target, gk)
     chex.assert_tree_all_finite(poses)
     v = guidance.constraint_values(poses, target)
@@ -147,14 +147,14 @@ def test_guidance_pushes_split_the_paper_guidance_over_the_flow_bands():
     no_refine = pf.guidance_pushes(dataclasses.replace(FLOW, guidance_substeps=2, refine_steps=0))
     np.testing.assert_allclose(no_refine.sum(), annealed + refine, rtol=1e-9)
     with pytest.raises(ValueError, match="guidance_substeps"):
-        pf.guidance_pushes(FLOW)
+        pf.guidance_pushes(dataclasses.replace(FLOW, guidance_substeps=0))
     with pytest.raises(ValueError):
         pf.FlowConfig(guidance_substeps=-1)
 
 
 def test_guidance_substeps_alone_pull_grasps_into_the_region_with_no_extra_network_calls():
     cfg = dataclasses.replace(FLOW, guidance_substeps=4)
-    assert cfg.num_calls == FLOW.num_calls
+    assert cfg.num_calls == dataclasses.replace(FLOW, guidance_substeps=0).num_calls
     target, gk = _target(0), guidance.default_knobs()
     run = _guided_zero_score(cfg, 32)
     poses = run(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(), target, gk)

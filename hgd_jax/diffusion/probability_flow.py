@@ -146,9 +146,9 @@ class FlowConfig:
 def default_config() -> FlowConfig:
     """The tuned few-step schedule: 6 levels (5 Heun steps + the denoising step), churn 1
     with churn noise 0.2 x noise_scale (0.1 at the default knobs), 4 refine steps: 15
-    network calls.  Tuned on the validation split (docs/results.md,
-    ``experiments/eval_fewstep.py``)."""
-    return FlowConfig(num_steps=6, churn=1.0, churn_noise=0.2, refine_steps=4)
+    network calls; the guidance as 8 sub-steps per step, pushing as the paper's Langevin
+    steps do.  Tuned on the validation split (docs/results.md, ``experiments/eval_fewstep.py``)."""
+    return FlowConfig(num_steps=6, churn=1.0, churn_noise=0.2, refine_steps=4, guidance_substeps=8)
 
 
 def noise_levels(cfg: FlowConfig) -> np.ndarray:
