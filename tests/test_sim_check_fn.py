@@ -111,3 +111,37 @@ def test_large_batches_run_in_chunks_of_the_config_size(checker):
     assert outside <= 32 * 4 * 4 * 4  # the float32 poses
     assert _largest(body) > 10 * outside  # the simulation state lives in the body
     assert many.out_avals[0].shape == (32,)
+
+
+def test_new_small_batch_sizes_do_not_recompile(checker, host):
+    # batches of 1 .. 8 grasps all run padded to one chunk of 8 (protocol.MIN_CHUNK), the prescreen
+    # and the protocol alike: no compilation after the first, and the real grasps' results unchanged
+    from hgd_jax.sim import protocol
+    coll = np.repeat(POSES8[2:3], 5, 0)  # palm through the box: only the prescreen runs
+    first = checker.check(np.zeros(2, int), coll[:2])
+    sizes = protocol._start_penetration._cache_size(), protocol._chunk._cache_size()
+    for n in (1, 3, 5):
+        r = checker.check(np.zeros(n, int), coll[:n])
+        assert r.outcome.tolist() == [sim.COLLISION] * n
+        np.testing.assert_array_equal(r.penetration[:2], first.penetration[:min(n, 2)])
+    r = checker.check(IDX[0, :3], POSES8[:3])  # 2 free grasps of object 0 (the host fixture compiled the chunk of 8)
+    np.testing.assert_array_equal(r.outcome, host.outcome[0, :3])
+    assert (protocol._start_penetration._cache_size(), protocol._chunk._cache_size()) == sizes
+
+
+def test_check_grasps_validates_before_building(monkeypatch):
+    # a NaN pose is refused at once, before the (slow) model build and compilation
+    from hgd_jax.sim import protocol
+
+    def no_build(*a, **k):
+        raise AssertionError("the checker was built before the poses were validated")
+
+    monkeypatch.setattr(protocol, "_Scene", no_build)
+    bad = POSES8[:2].copy()
+    bad[1, 0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        sim.check_grasps(BOX, bad)
+    with pytest.raises(ValueError, match=r"\(B, 4, 4\)"):
+        sim.check_grasps(BOX, np.zeros((2, 3, 4)))
+    with pytest.raises(ValueError, match="rigid"):
+        sim.check_grasps(BOX, np.zeros((2, 4, 4)))

@@ -414,26 +414,30 @@ def _chunks(n: int, chunk_size: int) -> int:
 
 
 TAIL_FLOOR = 8  # a remainder chunk is padded to at least chunk / TAIL_FLOOR grasps
+MIN_CHUNK = 8  # GraspChecker.check pads every chunk to at least this many grasps (or the chunk size)
 
 
-def _chunk_lengths(n: int, chunk_size: int) -> list[int]:
+def _chunk_lengths(n: int, chunk_size: int, min_length: int = 1) -> list[int]:
     """Padded lengths of the chunks that run n grasps: full chunks of ``_chunks(n, chunk_size)``,
-    then the remainder padded to the next power of two, at least a ``TAIL_FLOOR``-th of a chunk.
+    then the remainder padded to the next power of two, at least a ``TAIL_FLOOR``-th of a chunk;
+    every length at least ``min(min_length, chunk_size)``.
 
     So a batch just over one chunk (common after the prescreen drops the collisions) costs one
     chunk and a small one, not two, while the compiled shapes stay few: the chunk and at most
-    log2(TAIL_FLOOR) smaller powers of two below it."""
-    c = _chunks(n, chunk_size)
+    log2(TAIL_FLOOR) smaller powers of two below it; with ``min_length`` the small batches of
+    1 .. min_length grasps share one shape too."""
+    floor = min(int(min_length), int(chunk_size))
+    c = max(_chunks(n, chunk_size), floor)
     full, rem = divmod(n, c)
-    return [c] * full + ([min(c, max(_chunks(rem, c), c // TAIL_FLOOR))] if rem else [])
+    return [c] * full + ([min(c, max(_chunks(rem, c), c // TAIL_FLOOR, floor))] if rem else [])
 
 
-def run_chunks(fn, arrays, chunk_size: int) -> dict:
+def run_chunks(fn, arrays, chunk_size: int, min_length: int = 1) -> dict:
     """``fn(*arrays)`` (-> dict of arrays) over chunks of ``arrays`` (numpy, leading axis n) of the
     lengths :func:`_chunk_lengths` gives, a short one padded with its last grasp; -> dict of numpy
     arrays (n, ...)."""
     dtypes = (jnp.int32,) + (jnp.float32,) * (len(arrays) - 1)
-    lengths = _chunk_lengths(len(arrays[0]), chunk_size)
+    lengths = _chunk_lengths(len(arrays[0]), chunk_size, min_length)
     cpu_deadlock.warn_if_unsafe(max(lengths, default=0))  # large chunks can hang jaxlib 0.10's CPU LAPACK
     outs, s = [], 0
     for c in lengths:
@@ -483,8 +487,10 @@ class GraspChecker:
         Runs in chunks of ``chunk_size`` (default ``config.chunk_size``) grasps; the remainder
         runs as one more chunk padded to the next power of two (at least an eighth of a chunk),
         so a few chunk sizes compile once each.  Fewer grasps than a chunk run
-        as one chunk padded to the next power of two (at most ``chunk_size``), so calls with
-        varying small batch sizes share a few compiled shapes instead of one per size.
+        as one chunk padded to the next power of two, at least :data:`MIN_CHUNK` (8) and at
+        most ``chunk_size``, so calls with varying small batch sizes share a few compiled
+        shapes (8, 16, 32, ...) instead of one per size; the padding repeats the last grasp
+        and changes no real grasp's result.  Poses and indices are validated first.
 
         ``prescreen`` (default): a first pass computes every grasp's start penetration (one
         ``mjx.forward`` each) and only the grasps that are not collisions run the protocol,
@@ -500,15 +506,15 @@ class GraspChecker:
         if len(p) == 0:
             return GraspResult(**_empty_result(0))
         if not prescreen:
-            return GraspResult(**run_chunks(self._fn, (oi, p), chunk))
-        pen = run_chunks(self._penetration, (oi, p), chunk)["penetration"]
+            return GraspResult(**run_chunks(self._fn, (oi, p), chunk, MIN_CHUNK))
+        pen = run_chunks(self._penetration, (oi, p), chunk, MIN_CHUNK)["penetration"]
         free = np.flatnonzero(~(pen > self.config.collision_depth))  # NaN-safe: same test as the protocol's
         out = _empty_result(len(p))
         out["outcome"][:] = COLLISION
         out["penetration"] = pen.astype(np.float32)
         out["opening"][:] = 2 * FINGER_OPEN  # fingers stay open
         if len(free):
-            r = run_chunks(self._fn, (oi[free], p[free]), chunk)
+            r = run_chunks(self._fn, (oi[free], p[free]), chunk, MIN_CHUNK)
             for k, v in r.items():
                 out[k] = out[k].astype(v.dtype)
                 out[k][free] = v
@@ -523,5 +529,8 @@ def make_checker(objs: Sequence[CompoundObject], config: SimConfig | None = None
 
 
 def check_grasps(obj: CompoundObject, poses, config: SimConfig | None = None) -> GraspResult:
-    """Check grasps (B, 4, 4) on one object (builds a checker; compiles only for a new layout)."""
-    return make_checker([obj], config).check(np.zeros(len(validate_poses(poses)), np.int64), poses)
+    """Check grasps (B, 4, 4) on one object (builds a checker; compiles only for a new layout).
+
+    The poses are validated (ValueError) before anything is built or compiled."""
+    p = validate_poses(poses)
+    return make_checker([obj], config).check(np.zeros(len(p), np.int64), p)
