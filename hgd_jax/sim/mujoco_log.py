@@ -6,7 +6,10 @@ printing it and appending it to ``MUJOCO_LOG.TXT`` in the working directory, unl
 warning handler is set (``mujoco.set_mju_user_warning``; with one set, MuJoCo neither prints nor
 writes the file).  Within a :func:`routed` block this module's handler is set: each warning
 goes to the logger :data:`LOGGER` (``"hgd_jax.sim.mujoco"``) at WARNING level and is counted
-in the block's :class:`WarningCount`.  The handler is process-wide (MuJoCo has one); counts are
+in the block's :class:`WarningCount`.  :data:`LOGGER` has a ``NullHandler``, so the messages
+are not printed unless the program configures logging (``logging.basicConfig()`` shows
+them); the checks report the counts in their results instead (``GraspResult.warnings``:
+a grasp whose simulation raised one is ``UNSTABLE`` when the state went bad).  The handler is process-wide (MuJoCo has one); counts are
 per thread (MuJoCo calls the handler in the thread that raised the warning), nested blocks
 all count, and the handler in place before the outermost block is restored after it.
 MJX (JAX) raises no MuJoCo warnings: only plain-MuJoCo calls (model compilation, ``mj_step``)
@@ -21,6 +24,7 @@ import threading
 import mujoco
 
 LOGGER = logging.getLogger("hgd_jax.sim.mujoco")
+LOGGER.addHandler(logging.NullHandler())  # a library's logger: silent unless the program configures logging
 
 _lock = threading.Lock()
 _local = threading.local()

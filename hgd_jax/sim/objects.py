@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from hgd_jax.shapes import CompoundObject, Primitive
+from hgd_jax.sim import mujoco_log
 from hgd_jax.sim.config import SimConfig
 
 KIND_ORDER = ("box", "sphere", "capsule", "convex")
@@ -88,7 +89,8 @@ def mass_properties(obj: CompoundObject, cfg: SimConfig) -> dict:
     assets, geoms = _geoms_xml(obj.primitives, "m", 'contype="0" conaffinity="0"', density)
     xml = f"""<mujoco><asset>{assets}</asset><worldbody><body name="o"><freejoint/>{geoms}
       </body></worldbody></mujoco>"""
-    m = mujoco.MjModel.from_xml_string(xml)
+    with mujoco_log.routed():  # compiler warnings to logging, not MUJOCO_LOG.TXT in the working directory
+        m = mujoco.MjModel.from_xml_string(xml)
     mass = float(m.body_mass[1])
     scale = max(1.0, cfg.min_mass / mass)  # uniform density scaled up: mass and inertia by one factor
     return dict(mass=mass * scale, com=np.array(m.body_ipos[1]), iquat=np.array(m.body_iquat[1]),
