@@ -252,3 +252,24 @@ def test_sample_config_schedule_names():
 def test_bad_flow_configs_raise(kw):
     with pytest.raises(ValueError):
         pf.FlowConfig(**kw)
+
+
+def test_refine_step_gain_scales_the_refine_score_move_like_the_step_size_knob():
+    """Unguided, refine_step_gain g with step_size c is the same sampler as step_size g c."""
+    p = model.init(jax.random.PRNGKey(0), CFG)
+    leaves, tree = jax.tree_util.tree_flatten(p)  # off the zero-initialised output: a score that moves
+    keys = jax.random.split(jax.random.PRNGKey(9), len(leaves))
+    p = jax.tree_util.tree_unflatten(tree, [x + 0.05 * jax.random.normal(k, x.shape, x.dtype)
+                                            for x, k in zip(leaves, keys)])
+    base = dataclasses.replace(FLOW, num_steps=2, refine_steps=2, churn=0.0)
+    kw = dict(model_cfg=CFG, num_grasps=3)  # no target: unguided
+    a = sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(1), sampler_cfg=dataclasses.replace(base, refine_step_gain=4.0),
+                               knobs=sampler.default_knobs(step_size=1e-3), **kw)
+    b = sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(1), sampler_cfg=base,
+                               knobs=sampler.default_knobs(step_size=4e-3), **kw)
+    c = sampling.sample_grasps(p, _cloud(), jax.random.PRNGKey(1), sampler_cfg=base,
+                               knobs=sampler.default_knobs(step_size=1e-3), **kw)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    assert float(jnp.max(jnp.abs(a - c))) > 1e-5
+    with pytest.raises(ValueError, match="refine_step_gain"):
+        pf.FlowConfig(refine_step_gain=0.0)

@@ -57,8 +57,9 @@ over the flow's refine steps (rows ``num_steps ..`` of the table, scaled by
 flow step).  In this mode the refine steps' score carries no guidance of its own.
 
 Refinement (optional, the paper's last phase): ``refine_steps`` noise-free guided steps at
-sigma_min, ``v = c/2 (s - alpha * refine_guidance * grad L)`` with c = ``step_size``,
-exactly :mod:`hgd_jax.diffusion.langevin`'s refine step.  They sharpen samples towards a
+sigma_min, ``v = c/2 (s - alpha * refine_guidance * grad L)`` with c = ``step_size`` x
+``refine_step_gain`` (1: exactly :mod:`hgd_jax.diffusion.langevin`'s refine step; with
+guidance sub-steps the guidance part is taken by those).  They sharpen samples towards a
 mode of the sigma_min density.
 
 Network calls per grasp: ``num_calls`` = 2 per Heun step, 1 for the final denoising step,
@@ -109,6 +110,8 @@ class FlowConfig:
       gradient steps before each flow and refine step's network move, pushing as the paper's Langevin steps of that
       band (:func:`guidance_pushes`; no extra network calls).
     refine_steps: noise-free guided Langevin steps at sigma_min after the flow (the paper's last phase).
+    refine_step_gain: multiplies the knob ``step_size`` in the refine steps' score move (a few
+      refine steps stand for the paper's 50; the guidance sub-steps keep the paper's push).
     unroll: lax.scan unroll of the step loop.
     """
 
@@ -122,6 +125,7 @@ class FlowConfig:
     guidance_gain: float = 1.0
     guidance_substeps: int = 0
     refine_steps: int = 0
+    refine_step_gain: float = 1.0
     unroll: int = 1
 
     def __post_init__(self):
@@ -130,6 +134,8 @@ class FlowConfig:
         if not SIGMA_T_MIN * (1 - 1e-6) <= self.sigma_min < self.sigma_max <= SIGMA_T_MAX * (1 + 1e-6):
             raise ValueError(f"need {SIGMA_T_MIN:.5f} <= sigma_min < sigma_max <= {SIGMA_T_MAX:.5f} "
                              f"(the trained noise levels), got {self.sigma_min}, {self.sigma_max}")
+        if not self.refine_step_gain > 0:
+            raise ValueError(f"need refine_step_gain > 0, got {self.refine_step_gain}")
         if not self.rho > 0 or not self.churn >= 0 or not self.churn_noise >= 0 or not self.guidance_gain >= 0:
             raise ValueError(f"need rho > 0 and churn, churn_noise, guidance_gain >= 0; got {self.rho}, {self.churn}, "
                              f"{self.churn_noise}, {self.guidance_gain}")
@@ -309,7 +315,7 @@ def make_flow_sampler(cfg: FlowConfig):
 
             def refine(s: FlowState, k):
                 s = guided(s, n + k, knobs.refine_guidance)
-                v = 0.5 * knobs.step_size * score_fn(s.rot, s.trans, last)
+                v = 0.5 * cfg.refine_step_gain * knobs.step_size * score_fn(s.rot, s.trans, last)
                 return FlowState(*_move(s.rot, s.trans, v), s.key), None
             state, _ = jax.lax.scan(refine, state, jnp.arange(cfg.refine_steps, dtype=jnp.int32),
                                     unroll=cfg.unroll)
