@@ -18,8 +18,9 @@ one-line description, options).  It runs its benchmark commands as subprocesses 
 process group, each killed at the stage's deadline; its JSON lands in the work folder
 (``--out``, default ``runs/device``) as soon as the command ends, then ``summary.json`` is
 rewritten, ``results.tgz`` (the folder without ``*.npz`` / ``*.tgz``) is refreshed, and these
-two with the top-level ``*.tgz`` archives are copied to ``--deliver`` (default ``$OUT``), so a
-call cut short loses nothing that finished and at most 8 files come back.  A stage whose timeout does
+two with the top-level ``*.tgz`` archives and the training states are copied to ``--deliver``
+(default ``$OUT``; :func:`deliver`), so a call cut short loses nothing that finished and at
+most 8 files come back.  A stage whose timeout does
 not fit the budget left is skipped and recorded so.  ``summary.json`` per stage: status
 (ok / failed / timeout / skipped; "running" while it runs), seconds, output files, return
 code, commands with their logs, the card, the JAX version and the date.  Options:
@@ -672,22 +673,29 @@ def pack_parts(folder: Path, out_dir: Path, stem: str, max_mb: float = PART_MAX_
     return parts
 
 
+RETURN_GLOBS = ("*.tgz", "train/*/*.npz")  # beside summary.json and results.tgz: archives, training states
+
+
 def deliver(out_dir: Path, deliver_dir: Path | None) -> list:
-    """Copy what comes back from a lent machine (summary.json, results.tgz and the top-level
-    ``*.tgz`` archives: a compilation cache, label parts) from the work folder into
-    ``deliver_dir`` (its files beyond these are removed: at most 8 files come back). -> names."""
+    """Copy what comes back from a lent machine from the work folder into ``deliver_dir``:
+    summary.json, results.tgz, the top-level ``*.tgz`` archives (a compilation cache, label
+    parts) and the training stage's ``train/<backbone>/*.npz``; files of ``deliver_dir``
+    beyond these are removed (at most 8 files come back). -> relative names."""
     if deliver_dir is None or deliver_dir.resolve() == out_dir.resolve():
         return []
     deliver_dir.mkdir(parents=True, exist_ok=True)
-    keep = [f for f in sorted(out_dir.iterdir()) if f.is_file() and (f.name in (SUMMARY, PACK) or f.name.endswith(".tgz"))]
-    names = {f.name for f in keep}
-    for f in deliver_dir.iterdir():
-        if f.is_file() and f.name not in names:
+    keep = [out_dir / n for n in (SUMMARY, PACK) if (out_dir / n).is_file()]
+    keep += [f for g in RETURN_GLOBS for f in sorted(out_dir.glob(g)) if f.is_file()]
+    names = {f.relative_to(out_dir).as_posix() for f in keep}
+    for f in list(deliver_dir.rglob("*")):
+        if f.is_file() and f.relative_to(deliver_dir).as_posix() not in names:
             f.unlink()
     for f in keep:
-        tmp = deliver_dir / (f.name + ".tmp")
+        dst = deliver_dir / f.relative_to(out_dir)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(dst.name + ".tmp")
         shutil.copy2(f, tmp)
-        os.replace(tmp, deliver_dir / f.name)
+        os.replace(tmp, dst)
     return sorted(names)
 
 

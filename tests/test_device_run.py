@@ -331,11 +331,14 @@ def test_deliver_copies_only_the_summary_and_the_archives(tmp_path):
     work, dst = tmp_path / "work", tmp_path / "out"
     work.mkdir()
     dst.mkdir()
-    for name in (device_run.SUMMARY, device_run.PACK, "labels-00.tgz", "jax_cache.tgz", "a.json", "a.log"):
+    for name in (device_run.SUMMARY, device_run.PACK, "labels-00.tgz", "jax_cache.tgz", "a.json", "a.log",
+                 "train/dit/state.npz", "train/dit/log.csv", "labels/shards/s.npz"):
+        (work / name).parent.mkdir(parents=True, exist_ok=True)
         (work / name).write_text(name)
     (dst / "old.json").write_text("x")
     names = device_run.deliver(work, dst)
-    assert names == sorted([device_run.SUMMARY, device_run.PACK, "labels-00.tgz", "jax_cache.tgz"])
-    assert sorted(f.name for f in dst.iterdir()) == names
+    assert names == sorted([device_run.SUMMARY, device_run.PACK, "labels-00.tgz", "jax_cache.tgz",
+                            "train/dit/state.npz"])
+    assert sorted(f.relative_to(dst).as_posix() for f in dst.rglob("*") if f.is_file()) == names
     assert (dst / "labels-00.tgz").read_text() == "labels-00.tgz"
     assert device_run.deliver(work, work) == [] and device_run.deliver(work, None) == []
