@@ -1,8 +1,11 @@
 """End-to-end latency of guided grasp sampling (object encoding + all Langevin steps + guidance).
 
-    python -m benchmarks.latency                      # defaults for the device found
+    python -m benchmarks.latency                      # defaults for the device found -> runs/latency/
     python -m benchmarks.latency --model paper --out benchmarks/results/latency-h100.json
     python -m benchmarks.latency --schedule paper,flow     # both samplers, same run, speed-up per case
+
+Without ``--out`` the JSON goes to ``runs/latency/latency-<device>.json`` (outside the
+tracked files); ``--out benchmarks/results/...`` writes a result that docs/benchmarks.md cites.
 
 Cases: 1, 10, 100, 1000 grasps on one object and 32 objects x 100 grasps (vmap over
 objects).  For each: compile time, median / p10 / p90 / min of >= 20 timed runs after a
@@ -104,6 +107,11 @@ def device_name() -> str:
     return getattr(d, "device_kind", d.platform) if d.platform != "cpu" else f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
 
 
+def default_out(device: str) -> str:
+    """Where the JSON goes without ``--out``: ``runs/latency/latency-<device>.json``."""
+    return os.path.join("runs", "latency", "latency-" + device.split(" ")[0].lower().replace("/", "-") + ".json")
+
+
 def _flops(compiled) -> float | None:
     try:
         ca = compiled.cost_analysis()
@@ -183,7 +191,7 @@ def main(argv=None):
                          "+ 50 refinement steps), small (20 x 2 + 10), flow (probability flow, 15 network calls)")
     ap.add_argument("--kernel", choices=["xla", "pallas", "both"], default="xla",
                     help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.nn.fused_dit)")
-    ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/latency-<device>.json)")
+    ap.add_argument("--out", default=None, help="JSON path (default runs/latency/latency-<device>.json)")
     args = ap.parse_args(argv)
 
     names = [n for n in args.schedule.split(",") if n]
@@ -197,8 +205,7 @@ def main(argv=None):
     dev = device_name()
     rows = []
     key = jax.random.PRNGKey(0)
-    out = args.out or os.path.join("benchmarks", "results",
-                                   "latency-" + dev.split(" ")[0].lower().replace("/", "-") + ".json")
+    out = args.out or default_out(dev)
 
     def write_json():  # after every case, so a run cut short by a timeout keeps what it measured
         atomic.atomic_write_text(out, json.dumps({"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,

@@ -1,6 +1,7 @@
 """Train the HGDiffuser score network by denoising score matching.
 
-Smoke run on a fresh machine (CPU, a few minutes; builds a small dataset if missing)::
+Smoke run on a fresh machine (CPU, a few minutes; builds make_dataset's default dataset in
+``data/grasps_cpu`` if missing, plain MuJoCo labels on a CPU)::
 
     python -m experiments.train
 
@@ -17,6 +18,11 @@ ACRONYM), or ``--acronym DIR --mesh-root DIR`` to read ACRONYM .h5 files directl
 Outputs in ``--out``: ``state.npz`` (full training state, atomic), ``params.npz`` (EMA
 parameters, portable), ``log.csv`` (step, loss, grad norm, wall time) and ``loss.png``.
 Data parallel over all visible devices (batch objects sharded, parameters replicated).
+Several hosts: the same command on each, with ``--coordinator HOST:PORT --num-processes P
+--process-id I`` (or ``$JAX_COORDINATOR_ADDRESS``, ``$JAX_NUM_PROCESSES``, ``$JAX_PROCESS_ID``):
+each process reads only its share of the objects (``hgd_jax.train.loop``), the batch and the
+gradient average span every device of every host, and only process 0 writes ``--out``
+(``--resume`` reads ``state.npz`` in every process: a folder every host sees).
 """
 from __future__ import annotations
 
@@ -61,6 +67,10 @@ def parse_args(argv=None):
     p.add_argument("--time-limit", type=float, default=None,
                    help="stop (checkpoint + export) after the call that passes this many seconds")
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--coordinator", default=None,
+                   help="host:port of process 0, for a run over several hosts [$JAX_COORDINATOR_ADDRESS]")
+    p.add_argument("--num-processes", type=int, default=None, help="processes, one per host [$JAX_NUM_PROCESSES]")
+    p.add_argument("--process-id", type=int, default=None, help="this process's index [$JAX_PROCESS_ID]")
     return p.parse_args(argv)
 
 
@@ -77,16 +87,30 @@ def load_records(args):
         from hgd_jax.data.acronym import acronym_files, load_acronym_record
         if not args.mesh_root:
             raise SystemExit("--acronym needs --mesh-root")
-        return [load_acronym_record(f, args.mesh_root)[0] for f in acronym_files(args.acronym)], "acronym"
-    from hgd_jax.data.dataset import load_dataset, read_manifest
+        return [load_acronym_record(f, args.mesh_root)[0]
+                for f in trainer.process_share(acronym_files(args.acronym))], "acronym"
+    from hgd_jax.data.dataset import read_manifest
     if not os.path.exists(os.path.join(args.data, "manifest.json")):
         if args.config != "small":
             raise SystemExit(f"no dataset at {args.data}: run python -m experiments.make_dataset first")
-        print(f"no dataset at {args.data}: building the small default one (CPU, MJX labels)", file=sys.stderr)
+        print(f"no dataset at {args.data}: building make_dataset's default one ({default_labels()})", file=sys.stderr)
         from experiments import make_dataset
-        make_dataset.main(["--out", args.data, "--objects-per-category", "1", "--grasps-per-object", "48"])
-    ds = load_dataset(args.data, split=args.split)
-    return list(ds), read_manifest(args.data).get("content_hash", "")
+        make_dataset.main(default_dataset_argv(args.data))
+    records = trainer.load_process_records(args.data, split=args.split)  # this process's share: all, with one
+    return records, read_manifest(args.data).get("content_hash", "")
+
+
+def default_dataset_argv(out: str) -> list[str]:
+    """The make_dataset arguments of the dataset a small run builds when ``--data`` has none:
+    make_dataset's defaults, so ``python -m experiments.make_dataset`` and this share one
+    folder (``data/grasps_cpu``) with one config, in either order."""
+    return ["--out", out]
+
+
+def default_labels() -> str:
+    """Which labeller make_dataset's default (``--labeller auto``) uses on this machine."""
+    backend = jax.default_backend()
+    return "plain MuJoCo labels on the CPU" if backend == "cpu" else f"MJX labels on the {backend.upper()}"
 
 
 def write_log(path: str, rows: list[dict], header: bool) -> None:
@@ -129,6 +153,7 @@ def last_wall_s(log_path: str) -> float:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    trainer.init_distributed(args.coordinator, args.num_processes, args.process_id)
     sz = dict(SIZES[args.config])
     for k in sz:
         v = getattr(args, k)
@@ -171,22 +196,24 @@ def main(argv=None) -> int:
         key = jax.random.PRNGKey(args.seed)
         k_init, base_key = jax.random.split(key)
         state = training.init_state(k_init, model_cfg, optimizer)
-        if os.path.exists(log_path):
+        if os.path.exists(log_path) and trainer.is_main_process():
             os.remove(log_path)
     print(f"model: {model_cfg.backbone}, {model_lib.num_params(state.params):,} parameters", file=sys.stderr)
 
-    mesh = trainer.data_mesh()
+    mesh = trainer.process_mesh()
     # commit the state to its (replicated) sharding once, so the first call's output
     # has the same signature as its input and the step compiles only once
     state, base_key = trainer.replicate((state, base_key), mesh)
-    sample_batch = trainer.make_batch_sampler(ds, sz["batch_objects"], sz["grasps_per_object"], sz["points"])
+    data = trainer.process_dataset(ds, mesh)
     start = int(state.step)
     total = sz["steps"]
     spc = sz["steps_per_call"]
     runners = {}
     ckpt_every = args.ckpt_every or spc
-    extra = {"data_hash": data_hash, "data": args.acronym or args.data, "sizes": sz}
-    bar = tqdm(total=total, initial=start, desc=f"train {model_cfg.backbone}", unit="step")
+    extra = {"data_hash": data_hash, "data": args.acronym or args.data, "sizes": sz,
+             **trainer.data_provenance(None if args.acronym else args.data)}
+    bar = tqdm(total=total, initial=start, desc=f"train {model_cfg.backbone}", unit="step",
+               disable=not trainer.is_main_process())
     t0 = time.perf_counter()
     wall_before = last_wall_s(log_path)  # seconds the run had taken before this call (resume)
     last_ckpt = start
@@ -194,15 +221,19 @@ def main(argv=None) -> int:
     while step < total:
         n = min(spc, total - step)
         if n not in runners:
-            runners[n] = trainer.make_parallel_train(model_cfg, train_cfg, optimizer, sample_batch, n, mesh)
-        state, metrics = runners[n](state, base_key)
-        m = jax.device_get(metrics)
+            runners[n] = trainer.make_process_train(model_cfg, train_cfg, optimizer, sz["batch_objects"],
+                                                    sz["grasps_per_object"], sz["points"], n, mesh)
+        state, metrics = runners[n](state, data, base_key)
+        m = trainer.host_values(metrics)
         step = int(state.step)
         if not np.all(np.isfinite(m["loss"])):
             bar.close()
             raise SystemExit(f"non-finite loss near step {step}; last good checkpoint: {state_path}")
-        write_log(log_path, [{"step": step, "loss": float(np.mean(m["loss"])), "grad_norm": float(np.mean(m["grad_norm"])),
-                              "wall_s": wall_before + time.perf_counter() - t0}], header=not os.path.exists(log_path))
+        if trainer.is_main_process():
+            write_log(log_path, [{"step": step, "loss": float(np.mean(m["loss"])),
+                                  "grad_norm": float(np.mean(m["grad_norm"])),
+                                  "wall_s": wall_before + time.perf_counter() - t0}],
+                      header=not os.path.exists(log_path))
         bar.update(n)
         bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}")
         if step - last_ckpt >= ckpt_every or step >= total:
@@ -214,7 +245,7 @@ def main(argv=None) -> int:
     bar.close()
     trainer.save_train_state(state_path, state, base_key, model_cfg, train_cfg, extra)
     trainer.export_params(state_path, os.path.join(out, "params.npz"), optimizer)
-    if not args.no_plot:
+    if not args.no_plot and trainer.is_main_process():
         plot_log(log_path, os.path.join(out, "loss.png"), f"{model_cfg.backbone} ({args.config})")
     print(f"done: {step - start} steps in {time.perf_counter() - t0:.1f} s (step {step} of {total}) -> "
           f"{out}/params.npz", file=sys.stderr)

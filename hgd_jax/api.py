@@ -273,12 +273,10 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
     ``num_keep``.  So the same request is deterministic, and a chunked request draws other
     random numbers than one batch of all the grasps would.
     """
-    num_grasps = int(num_grasps)
-    if num_grasps < 1:
-        raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
+    num_grasps = _count(num_grasps, "num_grasps")
     if num_keep is not None:
-        num_keep = int(num_keep)
-        if not 1 <= num_keep <= num_grasps:
+        num_keep = _count(num_keep, "num_keep")
+        if num_keep > num_grasps:
             raise ValueError(f"num_keep must be in [1, num_grasps={num_grasps}], got {num_keep}")
     init = "pose" if config.init == "hand" else "prior"
     chunks, per_chunk = chunking(num_grasps, config.grasps_per_chunk)
@@ -322,6 +320,15 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
                             hand_distance)
 
     return fn
+
+
+def _count(n, name: str) -> int:
+    """``n`` as an int >= 1: a Python or NumPy integer (a float such as 2.7, or a bool, is refused)."""
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)):
+        raise ValueError(f"{name} must be an int >= 1, got {n!r} ({type(n).__name__})")
+    if n < 1:
+        raise ValueError(f"{name} must be >= 1, got {n}")
+    return int(n)
 
 
 @functools.lru_cache(maxsize=64)
@@ -373,8 +380,11 @@ def _check_key(key):
             raise ValueError(f"key must be a single PRNG key, got shape {key.shape}")
         return key
     s = tuple(np.shape(key))
-    if s != (2,) or np.dtype(getattr(key, "dtype", np.int64)) != np.uint32:
-        raise ValueError(f"key must be a jax.random.PRNGKey (shape (2,) uint32), got shape {s}")
+    dtype = getattr(key, "dtype", None)
+    dtype = np.asarray(key).dtype if dtype is None else np.dtype(dtype)
+    if s != (2,) or dtype != np.uint32:
+        raise ValueError(f"key must be a jax.random.PRNGKey(seed) (shape (2,) uint32) or jax.random.key(seed), "
+                         f"got shape {s} dtype {dtype}")
     return key
 
 
@@ -468,7 +478,9 @@ def sample(params, cloud, mano, key=None, *, num_grasps: int = 1, num_keep: int 
         raise ValueError(f"hand must be a HandModel, got {type(hand).__name__}")
     _check_policy(on_nonfinite, "on_nonfinite")
     _check_policy(on_fallback, "on_fallback")
-    fn = _jitted(config, int(num_grasps), None if num_keep is None else int(num_keep))
+    num_grasps = _count(num_grasps, "num_grasps")
+    num_keep = None if num_keep is None else _count(num_keep, "num_keep")
+    fn = _jitted(config, num_grasps, num_keep)
     result = fn(params, jnp.asarray(cloud, jnp.float32), mano, key, knobs, hand)
     if validation.concrete(result.grasps):  # eager: the values exist, so they can be checked here
         _report(result, params, cloud, mano, knobs, on_nonfinite, on_fallback)

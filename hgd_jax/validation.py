@@ -11,6 +11,7 @@ import jax
 import numpy as np
 
 MIN_CLOUD_POINTS = 16
+MAX_CLOUD_EXTENT = 10.0  # m: a cloud larger than this, or farther from its frame's origin, is refused
 
 
 def concrete(x) -> bool:
@@ -35,7 +36,8 @@ def check_vector(x, length: int, name: str):
 
 
 def check_cloud(cloud, name: str = "cloud"):
-    """An object cloud: (N, 3) float, N >= 16, finite, metres."""
+    """An object cloud: (N, 3) float, N >= 16, finite, metres, object frame (within
+    :data:`MAX_CLOUD_EXTENT` of the origin); the messages say which of these fails."""
     shape = getattr(cloud, "shape", None)
     if shape is None:
         cloud = np.asarray(cloud)
@@ -55,8 +57,15 @@ def check_cloud(cloud, name: str = "cloud"):
             raise ValueError(f"{name} contains NaN or inf")
         if np.ptp(c, axis=0).max() <= 1e-6:
             raise ValueError(f"{name} is degenerate: all points coincide")
-        if np.abs(c).max() > 10.0:
-            raise ValueError(f"{name} spans more than 10 m; clouds must be in metres")
+        extent = float(np.ptp(c, axis=0).max())
+        if extent > MAX_CLOUD_EXTENT:
+            raise ValueError(f"{name} spans {extent:.3g} m (more than {MAX_CLOUD_EXTENT:g} m); clouds must be in metres")
+        if np.abs(c).max() > MAX_CLOUD_EXTENT:
+            centre = (c.min(0) + c.max(0)) / 2
+            raise ValueError(f"{name} lies {float(np.linalg.norm(centre)):.3g} m from the origin of its frame (its "
+                             f"centre is [{', '.join(f'{x:.3g}' for x in centre)}] m, its extent {extent:.3g} m): "
+                             f"give it in the object frame (origin at the object), in metres, with the hand in "
+                             f"that frame too")
     return cloud
 
 

@@ -336,3 +336,28 @@ def test_under_vmap_nothing_warns_and_the_result_flags_it(params):
     assert np.asarray(r.fallback).tolist() == [False, True, False]
     assert np.asarray(r.ok).shape == (3, NG) and np.asarray(r.ok).all(1).tolist() == [True, False, True]
     assert np.asarray(r.finite).all()
+
+
+def test_counts_and_keys_are_checked_exactly(params):
+    cloud, p = demo(0)
+    for bad in (2.7, 3.0, True, "4"):
+        with pytest.raises(ValueError, match="num_grasps must be an int"):
+            api.sample(params, cloud, p, num_grasps=bad, config=CFG)
+    with pytest.raises(ValueError, match="num_keep must be an int"):
+        api.sample(params, cloud, p, num_grasps=4, num_keep=1.5, config=CFG)
+    with pytest.raises(ValueError, match="num_grasps must be an int"):
+        api.make_sample_fn(CFG, 2.7)
+    key64 = np.array([0, 7], np.int64)  # the right shape, the wrong dtype
+    with pytest.raises(ValueError, match=r"uint32.*got shape \(2,\) dtype int64"):
+        api.sample(params, cloud, p, key=key64, num_grasps=NG, config=CFG)
+    r = api.sample(params, cloud, p, key=key64.astype(np.uint32), num_grasps=np.int64(NG), config=CFG)
+    assert r.grasps.shape == (NG, 4, 4)
+
+
+def test_a_small_cloud_far_from_the_origin_is_told_its_offset(params):
+    cloud, p = demo(0)
+    with pytest.raises(ValueError, match=r"lies (9\.9|10\.)\d* m from the origin.*extent 0\.\d+ m") as e:
+        api.sample(params, cloud + np.float32([10.0, 0.0, 0.0]), p, num_grasps=NG, config=CFG)
+    assert "spans" not in str(e.value)
+    with pytest.raises(ValueError, match=r"spans \d+(\.\d+)? m.*metres"):
+        api.sample(params, cloud * 1000.0, p, num_grasps=NG, config=CFG)

@@ -1,0 +1,52 @@
+"""Command lines say what they do: benchmarks.latency's help names only files of the
+repository and its JSON goes under runs/ by default; experiments.train builds make_dataset's
+default dataset (one folder, one config, either order) and says which labeller it uses."""
+import pathlib
+import re
+import subprocess
+import sys
+
+import pytest
+
+from benchmarks import latency
+from experiments import make_dataset, train
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_latency_help_names_only_files_in_the_repository():
+    r = subprocess.run([sys.executable, "-m", "benchmarks.latency", "--help"], cwd=REPO, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    paths = set(re.findall(r"[\w.-]+(?:/[\w.-]+)+\.(?:json|md|py|csv|npz)", r.stdout))
+    assert paths, r.stdout
+    missing = [p for p in paths if not (REPO / p).is_file()]
+    assert missing == [], missing
+    assert "runs/latency/latency-<device>.json" in r.stdout
+
+
+@pytest.mark.parametrize("device", ["cpu (x86_64, 2 cores)", "NVIDIA H100 80GB HBM3"])
+def test_latency_writes_under_runs_by_default(device):
+    out = pathlib.PurePath(latency.default_out(device))
+    assert out.parts[0] == "runs" and out.suffix == ".json" and "results" not in out.parts
+
+
+def test_train_builds_make_datasets_default_dataset(monkeypatch, tmp_path, capsys):
+    data = str(tmp_path / "grasps_cpu")
+    seen = []
+
+    class Built(Exception):
+        pass
+
+    def fake_main(argv):
+        seen.append(make_dataset.parse_args(argv))
+        raise Built
+
+    monkeypatch.setattr(make_dataset, "main", fake_main)
+    with pytest.raises(Built):
+        train.load_records(train.parse_args(["--data", data]))
+    want = make_dataset.parse_args(["--out", data])
+    assert vars(seen[0]) == vars(want)  # the same settings as `make_dataset --out DATA`: one config
+    assert make_dataset.parse_args([]).out == train.parse_args([]).data  # the README's order shares the folder
+    err = capsys.readouterr().err
+    assert "plain MuJoCo labels on the CPU" in err and "MJX" not in err
