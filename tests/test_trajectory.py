@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import hgd_jax
 from hgd_jax import api, se3
 from hgd_jax.diffusion import langevin, probability_flow, trajectory
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
-from hgd_jax.nn import score_network as model_lib, vn_pointnet
 from hgd_jax.objects import make_object, sample_surface
 
 CFG = langevin.SamplerConfig(num_levels=3, steps_per_level=2, refine_steps=2)  # 8 steps
@@ -34,9 +34,9 @@ def test_langevin_trajectory_is_the_samplers_chain_and_vmaps():
     rot0, trans0 = langevin.prior_init(jax.random.PRNGKey(4), 5)
     knobs = langevin.default_knobs(step_size=0.05)
     score = langevin.guided_score(_pull_to_identity, lambda r, t: jnp.sum(jnp.square(t - 0.3)), 2.0)
-    traj = jax.jit(jax.vmap(lambda k: trajectory.make_langevin_trajectory(CFG)(score, rot0, trans0, k, knobs)))
-    end = jax.jit(jax.vmap(lambda k: langevin.make_langevin_sampler(CFG)(score, rot0, trans0, k, knobs)))
-    (rots, trans), (rot_end, trans_end) = traj(keys), end(keys)
+    traj = jax.vmap(lambda k: trajectory.make_langevin_trajectory(CFG)(score, rot0, trans0, k, knobs))
+    end = jax.vmap(lambda k: langevin.make_langevin_sampler(CFG)(score, rot0, trans0, k, knobs))
+    (rots, trans), (rot_end, trans_end) = jax.jit(lambda k: (traj(k), end(k)))(keys)  # one compile
     assert rots.shape == (2, CFG.num_steps + 1, 5, 3, 3) and trans.shape == (2, CFG.num_steps + 1, 5, 3)
     for b in range(2):  # each key's chain: starts at the start, ends at the sampler's output
         np.testing.assert_array_equal(rots[b, 0], rot0)
@@ -51,21 +51,26 @@ def test_langevin_trajectory_is_the_samplers_chain_and_vmaps():
 
 @pytest.mark.filterwarnings("ignore::UserWarning")  # a fallback target (hand off the cloud) is fine here
 def test_sample_trajectory_ends_at_the_grasps_of_sample():
-    """The demonstration-level trajectory ends where hgd_jax.sample ends (same inputs, select='none')."""
+    """The demonstration-level trajectory ends where hgd_jax.sample's function ends (same inputs,
+    select='none'): the same target, the same keys, the same updates."""
     obj = make_object("mug", 2_000_000)
     cloud = sample_surface(obj, 64, seed=0).points
     hand = builtin_hand()
-    cfg = model_lib.small_config(width=16, depth=1, num_heads=2, num_points=6, time_freq_dim=16,
-                                 vn=vn_pointnet.VNConfig(hidden=8, latent=8, knn=4))
-    params = model_lib.init(jax.random.PRNGKey(0), cfg)
+    params, cfg, _ = hgd_jax.load_pretrained("dit-small")  # loading is quicker than an eager init
     mano = mano_lib.ManoParams(np.zeros(48, np.float32), np.zeros(10, np.float32),
                                np.array([0.0, 0.07, 0.0], np.float32))
     config = api.SampleConfig(model=cfg, sampler=langevin.SamplerConfig(num_levels=2, steps_per_level=1,
                                                                         refine_steps=1))
     key = jax.random.PRNGKey(1)
-    ref = api.sample(params, cloud, mano, key, num_grasps=3, config=config, hand=hand)
-    tr = trajectory.sample_trajectory(params, cloud, mano, key, num_grasps=3, config=config, hand=hand,
-                                      record_every=2)
+    sample_fn = api.make_sample_fn(config, 3)  # what hgd_jax.sample runs
+    traj_fn = trajectory._make_demo_trajectory_fn(config, 3, 2)  # what sample_trajectory runs
+
+    @jax.jit  # one compile for both (their shared prefix, MANO -> target -> encoding, compiles once)
+    def both(params, cloud, mano, key, knobs):
+        return sample_fn(params, cloud, mano, key, knobs, hand), traj_fn(params, cloud, mano, key, knobs, hand)
+
+    ref, (poses, target) = both(params, jnp.asarray(cloud, jnp.float32), mano, key, api.default_knobs())
+    tr = trajectory.TrajectoryResult(poses, trajectory.recorded_steps(config.sampler, 2), target)
     np.testing.assert_array_equal(tr.steps, [0, 2, 3])
     assert tr.poses.shape == (3, 3, 4, 4)
     np.testing.assert_allclose(tr.poses[-1], ref.grasps, atol=1e-5)
@@ -75,3 +80,5 @@ def test_sample_trajectory_ends_at_the_grasps_of_sample():
     with pytest.raises(ValueError, match="Langevin"):
         trajectory.sample_trajectory(params, cloud, mano, key, config=api.SampleConfig(model=cfg, schedule="flow"),
                                      hand=hand)
+    with pytest.raises(ValueError, match="record_every"):
+        trajectory.sample_trajectory(params, cloud, mano, key, config=config, hand=hand, record_every=0)
