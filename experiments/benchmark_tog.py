@@ -15,6 +15,11 @@ Methods (ids for ``--methods``, :mod:`experiments.tog_methods`):
                           from a single-view cloud / 4 views merged, then the same filter
                           (stands in for the Contact-GraspNet based RTAGrasp / RTAGrasp-MV)
   mlp_1                   guided sampling with the MLP backbone (ablation, needs --params-mlp)
+  hgdt_N                  N guided chains ranked by the loss + the pads' distance to the demonstrated
+                          contacts (hgd_jax.selection)
+  hgdd_N                  the same + the grasp discriminator (--params-disc)
+  hgdv_N                  hgdd_N, then the best --verify-top candidates checked by MJX inside the
+                          same jitted call, the best verified one returned
 
 Cases (demonstration, object, clouds, target) come from :mod:`hgd_jax.demos.cases`, scores
 from :mod:`hgd_jax.demos.scoring`, the tables and plots from :mod:`experiments.tog_report`.
@@ -25,10 +30,13 @@ Times are wall-clock per object of the jitted call after a warm-up (first object
 once untimed), including the demonstration -> target step.  Outputs: JSON (``--out``),
 markdown tables (``--report``), plots (``--plots DIR``: success vs time, per category).
 
-Keys: one stream from ``--seed``, split in the order of ``--methods``, so a method's row
-reproduces exactly only with the same ``--methods`` list.  The spread this gives the
-model-free baselines is a few points: on the test set ``--methods rta_sv`` alone gives
-35.2 %, the same method sixth of seven 32.0 %, second of two 32.8 %.
+Keys: method ``m`` runs on ``fold_in(PRNGKey(--seed), crc32(m))`` (:func:`experiments.tog_methods.method_key`),
+split once per case in case order, so a method's row does not depend on which other methods
+run or in what order (``tests/test_demos_benchmark.py`` checks it).
+
+GPU run scored by MJX (docs/tog.md has the command): ``--sim mjx`` checks every method's grasps
+with the batched MJX check; the hgdv_* methods use the same checker's pure function inside
+their jitted call.
 """
 from __future__ import annotations
 
@@ -43,10 +51,11 @@ import time
 import jax
 
 from experiments import cli, tog_methods
-from experiments.tog_methods import (ALL_METHODS, DEFAULT_COLLISION_GAMMA, DEFAULT_PAD_WEIGHT, PAPER, SMALL_METHODS,
-                                     build_methods, label, parse_method)
+from experiments.tog_methods import (ALL_METHODS, DEFAULT_COLLISION_GAMMA, DEFAULT_PAD_WEIGHT, DEFAULT_VERIFY_TOP,
+                                     DISCRIMINATOR_FAMILIES, PAPER, SMALL_METHODS, build_methods, label,
+                                     method_key, parse_method)
 from experiments.tog_report import report_markdown, write_plots
-from hgd_jax import api
+from hgd_jax import api, selection
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax.demos import cases as cases_lib
 from hgd_jax.demos import scoring
@@ -72,6 +81,36 @@ def knobs_from_args(args) -> api.Knobs:
         return api.default_knobs(**over)
     except ValueError as e:
         raise SystemExit(f"--knob: {e}")
+
+
+def select_knobs_from_args(args) -> selection.SelectKnobs:
+    """Selection knobs of the hgdt / hgdd / hgdv methods: defaults with every --select-knob NAME=VALUE."""
+    over = {}
+    for kv in getattr(args, "select_knob", None) or ():
+        name, sep, value = kv.partition("=")
+        try:
+            over[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or name not in selection.SelectKnobs._fields:
+            raise SystemExit(f"--select-knob wants NAME=NUMBER, NAME one of {', '.join(selection.SelectKnobs._fields)};"
+                             f" got {kv!r}")
+    return selection.default_knobs(**over)
+
+
+def load_discriminator(path, small: bool, seed: int):
+    """(params, DiscriminatorConfig, source): the file of --params-disc, else an untrained one
+    (a loud warning on stderr)."""
+    from hgd_jax.nn import discriminator as disc_lib
+    from hgd_jax.train import discriminator as disc_train
+    if path:
+        params, cfg, _ = disc_train.load_params(path)
+        return params, cfg, path
+    cfg = disc_lib.small_config() if small else disc_lib.default_config()
+    bar = "!" * 78
+    print(f"{bar}\n!! WARNING: no --params-disc: the discriminator methods use an UNTRAINED discriminator.\n{bar}",
+          file=sys.stderr)
+    return jax.jit(disc_lib.init, static_argnums=1)(jax.random.PRNGKey(seed + 2), cfg), cfg, "untrained"
 
 
 def knobs_dict(knobs) -> dict:
@@ -101,9 +140,9 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
     per_cat = args.objects_per_category or 1
     hand_model = builtin_hand() if args.mano is None else hand_loader.hand_model(args.mano)
     demo_dir = args.demos or os.path.join(tempfile.gettempdir(), f"hgd_demos_{'small' if small else 'full'}_"
-                                          f"{per_cat}_{args.demo_seed}")
+                                          f"{'' if args.split == 'test' else args.split + '_'}{per_cat}_{args.demo_seed}")
     t0 = time.perf_counter()
-    cases, t_demos = cases_lib.load_cases(demo_dir, "test", per_cat, args.demo_seed, cats, tasks, hand_model,
+    cases, t_demos = cases_lib.load_cases(demo_dir, args.split, per_cat, args.demo_seed, cats, tasks, hand_model,
                                           args.num_points, args.seed, args.max_demos, progress=not args.quiet)
     t_cases = time.perf_counter() - t0
     phase(f"{len(cases)} cases ready ({t_demos:.1f} s demo set, {t_cases - t_demos:.1f} s objects and clouds)")
@@ -114,25 +153,43 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
         (None, None, None)
     sampler_cfg = cli.sampler_config(args.sampler)
     knobs = knobs_from_args(args)
-    fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
-                        args.collision_gamma, args.pad_weight)
+    select_knobs = select_knobs_from_args(args)
+    need_disc = any(parse_method(m)[0] in DISCRIMINATOR_FAMILIES for m in methods)
+    disc_params, disc_cfg, src_disc = load_discriminator(args.params_disc, small, args.seed) if need_disc else \
+        (None, None, None)
     key = jax.random.PRNGKey(args.seed)
     t0 = time.perf_counter()
     sim_cfg = sim_config(args)
     checker = scoring.case_checker(cases, sim_cfg) if args.sim == "mjx" else None
+    names = list(dict.fromkeys(c.record.spec.object_name for c in cases))  # the checker's object order
+    check = None
+    if any(parse_method(m)[0] == "hgdv" for m in methods):  # the pure MJX check inside the jitted methods
+        if checker is not None:
+            check = checker.check_fn
+        else:
+            from hgd_jax import sim as sim_lib
+            objs = [next(c.obj for c in cases if c.record.spec.object_name == n) for n in names]
+            check = sim_lib.make_check_fn(objs, scoring.check_config(getattr(args, "sim_set", None) or [], "mjx"))
     t_checker = time.perf_counter() - t0
-    if checker is not None:
-        phase(f"MJX checker for {len(checker.objects)} objects built in {t_checker:.1f} s")
+    if checker is not None or check is not None:
+        phase(f"MJX check for {len(names)} objects built in {t_checker:.1f} s")
+    fns = build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_model, knobs,
+                        args.collision_gamma, args.pad_weight, disc_params=disc_params, disc_cfg=disc_cfg,
+                        select_knobs=select_knobs, verify_top=args.verify_top, check=check,
+                        object_index=lambda case: names.index(case.record.spec.object_name))
     cats_of = [c.record.spec.category for c in cases]
     res = {"meta": {"small": small, "device": str(jax.devices()[0]), "card": jax.devices()[0].device_kind,
                     "backend": jax.default_backend(),
                     "jax": jax.__version__, "params": src, "params_mlp": src_mlp, "model": cfg.to_dict(),
+                    "params_disc": src_disc, "verify_top": args.verify_top,
+                    "select_knobs": {k: float(v) for k, v in select_knobs._asdict().items()},
+                    "keys": "fold_in(PRNGKey(seed), crc32(method)), split per case",
                     "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
                     "sim_config": dataclasses.asdict(sim_cfg),
                     "num_points": args.num_points, "mano": args.mano,
                     "demo_set": demo_meta,
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),
-                    "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed,
+                    "tasks": sorted({c.record.spec.task for c in cases}), "seed": args.seed, "split": args.split,
                     "methods_planned": list(methods),
                     "seconds": {"demos": t_demos, "cases": t_cases, "checker_build": t_checker, "sim": 0.0}},
            "paper": {k: {"success": v[0], "time": v[1]} for k, v in PAPER.items()},
@@ -140,7 +197,7 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
     from tqdm import tqdm
     for m in tqdm(methods, desc="methods", disable=args.quiet):
         t0 = time.perf_counter()
-        poses, times, extras, key = tog_methods.run_method(fns[m], cases, key)
+        poses, times, extras, _ = tog_methods.run_method(fns[m], cases, method_key(key, m))
         wall = time.perf_counter() - t0
         ev = scoring.evaluate(cases, poses[None], args.sim, checker, sim_cfg)
         t_sim = ev.seconds
@@ -164,6 +221,8 @@ def parser() -> argparse.ArgumentParser:
                                objects_help="test objects per category (default 1)",
                                categories_help="comma-separated (default: all; --small: knife,mug,bottle)",
                                tasks_help="comma-separated (default: all four; --small: use,handover)")
+    ap.add_argument("--split", default="test", choices=("test", "val"),
+                    help="the demonstrations' objects: test (the reported numbers) or val (for choosing knobs)")
     ap.add_argument("--methods", default=None, help=f"comma-separated (default: {','.join(ALL_METHODS)})")
     ap.add_argument("--mano", default=None, help="MANO_RIGHT.pkl for demos and targets (default built-in hand)")
     cli.add_sampler_argument(ap, None, help="Langevin schedule (default paper; --small: tiny)")
@@ -179,6 +238,12 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of the hgdp_* methods' pad-contact term (hgd_jax.diffusion.guidance.pads_off_contacts)")
     ap.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
                     help="any runtime knob of hgd_jax.api.default_knobs, e.g. approach_only=1 (repeatable)")
+    ap.add_argument("--params-disc", default=None,
+                    help="grasp discriminator (.npz of experiments.train_discriminator) for hgdd_* / hgdv_*")
+    ap.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP,
+                    help="hgdv_*: candidates checked by MJX inside the jitted call (at most N)")
+    ap.add_argument("--select-knob", action="append", default=[], metavar="NAME=VALUE",
+                    help="a knob of hgd_jax.selection.default_knobs for hgdt/hgdd/hgdv, e.g. contact_weight=0 (repeatable)")
     cli.add_cloud_and_seed_arguments(ap)
     cli.add_output_arguments(ap, "benchmark_tog.json", report_help="markdown report path")
     ap.add_argument("--plots", default=None, help="directory for the PNG plots")

@@ -75,13 +75,18 @@ def parse_args(argv=None):
     p.add_argument("--perturbed-fraction", type=float, default=0.25,
                    help="share of each object's grasps replaced by perturbed copies with geometric labels")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="run folder: state.npz, params.npz, log.csv")
+    p.add_argument("--out", default=None, help="run folder: state.npz, params.npz, log.csv (required unless --clouds-only)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--overwrite", action="store_true", help="start afresh in an --out that holds a run")
     p.add_argument("--time-limit", type=float, default=None, help="stop after the call that passes this many seconds")
     p.add_argument("--result", default=None, help="evaluation JSON")
     p.add_argument("--eval-only", action="store_true", help="evaluate --out/params.npz, no training")
-    return p.parse_args(argv)
+    p.add_argument("--clouds-only", action="store_true",
+                   help="build --cloud-cache for the splits and exit (e.g. here, before carrying it to a GPU)")
+    args = p.parse_args(argv)
+    if args.out is None and not args.clouds_only:
+        p.error("--out is required (unless --clouds-only)")
+    return args
 
 
 # --------------------------------------------------------------------------- data
@@ -302,6 +307,9 @@ def main(argv=None) -> dict:
     if len(cache) > n_cache:
         write_cloud_cache(args.cloud_cache, cache)
     t_data = time.perf_counter() - t0
+    if args.clouds_only:
+        print(f"{args.cloud_cache}: {len(cache)} clouds of {args.num_points} points", file=sys.stderr)
+        return {"clouds": len(cache)}
     if tr is None and not args.eval_only:
         raise SystemExit(f"no labelled grasps of split {args.train_split!r}")
     model_cfg = disc_lib.small_config() if args.model == "small" else disc_lib.default_config()

@@ -4,7 +4,7 @@ Score of candidate i (lower is better)::
 
     s_i = disc_weight * softplus(-logit_i)        # -log p(hold), the discriminator (hgd_jax.nn.discriminator)
         + loss_weight * loss_i                    # the guidance loss the sampler returns
-        + pad_weight  * pad_distance_i            # [1/m] x [m], the pads' distance to the demonstrated contacts
+        + contact_weight * pad_distance_i         # [1/m] x [m], the pads' distance to the demonstrated contacts
 
 ``pad_distance`` (:func:`pad_contact_distance`) is the larger of the two pads' distances from
 where each pad first meets the cloud while closing to the nearest cloud point the
@@ -17,8 +17,8 @@ Verification (``SelectConfig.verify_top = m > 0``): the m best-scored candidates
 :func:`hgd_jax.sim.make_check_fn`, or any jittable function of that signature) inside the
 same program; the kept grasps are then ordered in tiers, by score within a tier:
 
-  0. verified success whose approach is within ``max_angle`` of D_direct and whose pads are
-     within ``pad_tolerance`` of the contacts (the run-time stand-in for task compliance),
+  0. verified success whose approach is within ``compliant_angle`` of D_direct and whose pads
+     are within ``contact_tolerance`` of the contacts (the run-time stand-in for task compliance),
   1. other verified successes,
   2. candidates left unchecked (rank > m),
   3. verified failures (collision, no contact, slipped, unstable).
@@ -56,28 +56,29 @@ PAD_OPEN_X = 0.04  # m, |x| of the open pads' inner faces
 
 
 class SelectKnobs(NamedTuple):
-    """Traced knobs (float32 scalars).  disc_weight: weight of -log p(hold); loss_weight:
-    weight of the guidance loss; pad_weight [1/m]: weight of the pads' distance to the
-    demonstrated contacts; pad_empty [m]: the distance of a pad that closes on nothing;
-    pad_margin [m]: how far outside the pad's face a cloud point still counts as met;
-    max_angle [rad], pad_tolerance [m]: the compliance stand-in of verified tier 0."""
+    """Traced knobs (float32 scalars; names distinct from :class:`hgd_jax.api.Knobs`' fields).
+    disc_weight: weight of -log p(hold); loss_weight: weight of the guidance loss;
+    contact_weight [1/m]: weight of the pads' distance to the demonstrated contacts;
+    contact_empty [m]: the distance of a pad that closes on nothing; contact_margin [m]: how
+    far outside the pad's face a cloud point still counts as met; compliant_angle [rad],
+    contact_tolerance [m]: the compliance stand-in of verified tier 0."""
 
     disc_weight: jax.Array
     loss_weight: jax.Array
-    pad_weight: jax.Array
-    pad_empty: jax.Array
-    pad_margin: jax.Array
-    max_angle: jax.Array
-    pad_tolerance: jax.Array
+    contact_weight: jax.Array
+    contact_empty: jax.Array
+    contact_margin: jax.Array
+    compliant_angle: jax.Array
+    contact_tolerance: jax.Array
 
 
-def default_knobs(disc_weight: float = 1.0, loss_weight: float = 1.0, pad_weight: float = 30.0,
-                  pad_empty: float = 0.1, pad_margin: float = 0.002, max_angle: float = float(np.pi / 4),
-                  pad_tolerance: float = 0.015) -> SelectKnobs:
-    """pad_weight = 30 /m makes 1 cm of pad distance weigh 0.3, like 0.3 rad of orientation
+def default_knobs(disc_weight: float = 1.0, loss_weight: float = 1.0, contact_weight: float = 30.0,
+                  contact_empty: float = 0.1, contact_margin: float = 0.002,
+                  compliant_angle: float = float(np.pi / 4), contact_tolerance: float = 0.015) -> SelectKnobs:
+    """contact_weight = 30 /m makes 1 cm of pad distance weigh 0.3, like 0.3 rad of orientation
     loss or a drop of p(hold) from 1 to 0.74."""
-    return SelectKnobs(*(jnp.float32(v) for v in (disc_weight, loss_weight, pad_weight, pad_empty, pad_margin,
-                                                  max_angle, pad_tolerance)))
+    return SelectKnobs(*(jnp.float32(v) for v in (disc_weight, loss_weight, contact_weight, contact_empty,
+                                                  contact_margin, compliant_angle, contact_tolerance)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,7 +167,7 @@ def selection_score(loss: jax.Array, knobs: SelectKnobs, logit: jax.Array | None
     if logit is not None:
         s = s + knobs.disc_weight * jax.nn.softplus(-logit)
     if pad_distance is not None:
-        s = s + knobs.pad_weight * pad_distance
+        s = s + knobs.contact_weight * pad_distance
     return s
 
 
@@ -209,7 +210,7 @@ def make_selector(config: SelectConfig = SelectConfig(),
         if config.num_keep > k:
             raise ValueError(f"num_keep {config.num_keep} > {k} candidates")
         logit = disc_lib.apply(disc_params, cloud, grasps, config.disc) if config.discriminator else None
-        pad_d = (pad_contact_distance(grasps, cloud, contact_mask, knobs.pad_empty, knobs.pad_margin)
+        pad_d = (pad_contact_distance(grasps, cloud, contact_mask, knobs.contact_empty, knobs.contact_margin)
                  if config.pads else jnp.zeros((k,), grasps.dtype))
         score = selection_score(loss, knobs, logit, pad_d if config.pads else None)
         angle = approach_angle(grasps, target_rot)
@@ -217,7 +218,7 @@ def make_selector(config: SelectConfig = SelectConfig(),
         if config.verify_top:
             m = min(config.verify_top, k)
             res = check(jnp.broadcast_to(jnp.asarray(obj_index, jnp.int32), (m,)), grasps[order[:m]])
-            compliant = (angle <= knobs.max_angle) & (pad_d <= knobs.pad_tolerance)
+            compliant = (angle <= knobs.compliant_angle) & (pad_d <= knobs.contact_tolerance)
             tier, outcome = verified_tiers(order, res.outcome, compliant)
             order = rank(score, tier)
         else:

@@ -165,7 +165,7 @@ def test_pad_term_prefers_both_pads_on_the_touched_part():
 
 def test_discriminator_term_and_bad_config(objects):
     cfg_d = disc.small_config()
-    params = disc.init(jax.random.PRNGKey(0), cfg_d)
+    params = jax.jit(disc.init, static_argnums=1)(jax.random.PRNGKey(0), cfg_d)
     cfg = selection.SelectConfig(discriminator=True, pads=False, num_keep=3, disc=cfg_d)
     sel = jax.jit(lambda p, c, m, g, l, r: selection.make_selector(cfg)(p, c, m, g, l, r, selection.default_knobs()))
     out = sel(params, objects["clouds"][0], objects["masks"][0], objects["grasps"][0], objects["losses"][0],

@@ -139,8 +139,8 @@ def make_optimizer(cfg: DiscriminatorTrainConfig = DiscriminatorTrainConfig()) -
 
 
 def init_state(key: jax.Array, model_cfg: disc_lib.DiscriminatorConfig, optimizer) -> DiscriminatorState:
-    params = disc_lib.init(key, model_cfg)
-    return DiscriminatorState(params, optimizer.init(params), jnp.zeros((), jnp.int32))
+    params = jax.jit(disc_lib.init, static_argnums=1)(key, model_cfg)  # one compile, not one per random draw
+    return DiscriminatorState(params, jax.jit(optimizer.init)(params), jnp.zeros((), jnp.int32))
 
 
 # --------------------------------------------------------------------------- batches
