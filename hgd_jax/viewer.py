@@ -30,6 +30,7 @@ functions that need it.
 """
 from __future__ import annotations
 
+import html
 import os
 import shutil
 import subprocess
@@ -270,7 +271,7 @@ def legend_html(scene: ViewerScene) -> str:
                 f'background:rgb{tuple(rgb)}"></span><span>{text}</span></div>')
     rows = []
     if scene.title:
-        rows.append(f"<div style='font-weight:600;margin-bottom:4px'>{scene.title}</div>")
+        rows.append(f"<div style='font-weight:600;margin-bottom:4px'>{html.escape(scene.title)}</div>")
     for code, idx in outcome_groups(scene.outcomes).items():
         rows.append(row(outcome_color(code), f"grasp: {outcome_label(code)} ({len(idx)})"))
     if len(scene.hand_vertices):
@@ -280,7 +281,7 @@ def legend_html(scene: ViewerScene) -> str:
     used = sorted(set(scene.cloud_parts.tolist()) - {-1})
     for i in used:
         rows.append(row(_rgb255(viz.SCENE_PART_COLORS[i % len(viz.SCENE_PART_COLORS)]),
-                        f"cloud: part {scene.part_names[i]}", "border-radius:6px"))
+                        f"cloud: part {html.escape(scene.part_names[i])}", "border-radius:6px"))
     if len(scene.cloud) and not used:
         rows.append(row(_rgb255(viz.SCENE_PART_COLORS[0]), "object cloud", "border-radius:6px"))
     if has_target(scene):
@@ -338,20 +339,33 @@ def _step_text(scene: ViewerScene, frame: int) -> str:
     return f"**step {s} of {scene.num_steps}** ({phase}; frame {frame + 1} of {len(scene.steps)})"
 
 
+def _lines_of(scene: ViewerScene, frame: int, indices) -> np.ndarray:
+    return grasp_lines(scene.trajectory[frame][indices]).reshape(-1, 2, 3).astype(np.float32)
+
+
+def _set_visible(nodes, visible: bool) -> None:
+    for node in nodes:
+        node.visible = visible
+
+
+def _check_frame(scene: ViewerScene, frame: int) -> int:
+    n = len(scene.steps)
+    if not -n <= int(frame) < n:
+        raise ValueError(f"frame must be in [-{n}, {n}), got {frame}")
+    return int(frame) % n
+
+
 def show_frame(handles: SceneHandles, frame: int) -> None:
     """Move every grasp drawn by :func:`add_scene` to recorded frame ``frame`` (negative:
     from the end) and update the step text; the slider is not moved."""
     scene = handles.scene
-    n = len(scene.steps)
-    if not -n <= int(frame) < n:
-        raise ValueError(f"frame must be in [-{n}, {n}), got {frame}")
-    frame = int(frame) % n
+    frame = _check_frame(scene, frame)
     with handles.server.atomic():
         for grp in handles.groups:
             wxyz, pos = frame_poses(scene, frame, grp.indices)
             grp.hands.batched_wxyzs = wxyz
             grp.hands.batched_positions = pos
-            grp.lines.points = grasp_lines(scene.trajectory[frame][grp.indices]).reshape(-1, 2, 3).astype(np.float32)
+            grp.lines.points = _lines_of(scene, frame, grp.indices)
     handles.step_text.content = _step_text(scene, frame)
 
 
@@ -365,10 +379,12 @@ def add_scene(server, scene: ViewerScene, *, frame: int = -1, point_size: float 
     hand_opacity: opacity of the Franka hand boxes (their outlines stay opaque);
     environment_map: light the scene with viser's image-based lighting (off: its default
     lights only; software WebGL draws the first frame much sooner).
-    Sets the scene's up direction (+z) and the initial camera (looking at the scene from
-    the front-left, above).  Returns the handles; moving the slider calls :func:`show_frame`.
+    Sets the scene's up direction (+z), the initial camera (looking at the scene from -y and
+    +x, above; the whole scene in view) and docks the GUI panel on the right.  Returns the
+    handles; moving the slider calls :func:`show_frame`.
     """
     check_scene(scene)
+    first = _check_frame(scene, frame)
     _require_viser()
     sc, gui = server.scene, server.gui
     sc.set_up_direction("+z")
@@ -383,7 +399,8 @@ def add_scene(server, scene: ViewerScene, *, frame: int = -1, point_size: float 
     gui.main_panel.dock_right()  # the 3-D view takes the space left of the panel, centred there
     if not environment_map:
         sc.configure_environment_map(hdri=None)
-        sc.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(150, 150, 160), intensity=2.2)
+        sc.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(150, 150, 160),
+                                intensity=2.2)
 
     elements = {}
     if len(scene.object_vertices):
@@ -416,7 +433,6 @@ def add_scene(server, scene: ViewerScene, *, frame: int = -1, point_size: float 
 
     legend = gui.add_html(legend_html(scene))
     n = len(scene.steps)
-    first = int(frame) % n
     with gui.add_folder(GUI_READY_TEXT):
         step_text = gui.add_markdown(_step_text(scene, first))
         slider = gui.add_slider("frame", min=0, max=max(n - 1, 1), step=1, initial_value=first,
@@ -435,8 +451,8 @@ def add_scene(server, scene: ViewerScene, *, frame: int = -1, point_size: float 
                                                  batched_colors=np.tile(np.array(col, np.uint8), (len(idx), 1)),
                                                  opacity=hand_opacity, lod="off", cast_shadow=False,
                                                  receive_shadow=False)
-            pts = grasp_lines(scene.trajectory[first][idx]).reshape(-1, 2, 3).astype(np.float32)
-            lines = sc.add_line_segments(f"/grasps/{name}/lines", pts, col, thickness=line_width_px,
+            lines = sc.add_line_segments(f"/grasps/{name}/lines", _lines_of(scene, first, idx), col,
+                                         thickness=line_width_px,
                                          thickness_units="screen")
             box = gui.add_checkbox(f"grasps: {outcome_label(code)} ({len(idx)})", True)
             groups.append(GraspGroup(code, idx, hands, lines, box))
@@ -446,19 +462,22 @@ def add_scene(server, scene: ViewerScene, *, frame: int = -1, point_size: float 
             box = gui.add_checkbox(key.replace("_", " "), True)
             targets = [handle] + ([elements["target_direction"], elements["target_closing"]]
                                   if key == "target_region" else [])
-            box.on_update(lambda ev, t=targets, b=box: [setattr(x, "visible", b.value) for x in t])
+            box.on_update(lambda ev, t=targets, b=box: _set_visible(t, b.value))
     for grp in groups:
-        grp.checkbox.on_update(lambda ev, g=grp: (setattr(g.hands, "visible", g.checkbox.value),
-                                                  setattr(g.lines, "visible", g.checkbox.value)))
+        grp.checkbox.on_update(lambda ev, g=grp: _set_visible((g.hands, g.lines), g.checkbox.value))
 
     handles = SceneHandles(server, scene, elements, tuple(groups), slider, step_text, legend)
     slider.on_update(lambda ev: show_frame(handles, int(slider.value)))
 
-    def _play(_ev):
+    def _play(_ev):  # every recorded frame in about 3 s, the button off meanwhile
         def run():
-            for f in range(n):
-                slider.value = f  # triggers show_frame
-                time.sleep(max(0.02, 3.0 / n))
+            play.disabled = True
+            try:
+                for f in range(n):
+                    slider.value = f  # triggers show_frame
+                    time.sleep(max(0.02, 3.0 / n))
+            finally:
+                play.disabled = False
         threading.Thread(target=run, daemon=True).start()
     play.on_click(_play)
     return handles

@@ -173,6 +173,8 @@ def test_slider_moves_the_grasps_along_their_trajectory(served):
         np.testing.assert_allclose(grp.hands.batched_positions, scene.trajectory[-1][grp.indices, :3, 3], atol=1e-6)
     with pytest.raises(ValueError, match="frame"):
         viewer.show_frame(handles, len(scene.steps))
+    with pytest.raises(ValueError, match="frame"):  # checked before anything is drawn
+        viewer.add_scene(handles.server, scene, frame=-len(scene.steps) - 1)
 
 
 def test_visibility_checkboxes_hide_their_elements(served):
