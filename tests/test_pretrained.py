@@ -30,6 +30,35 @@ def test_shipped_checkpoint_loads_and_samples(name):
     assert max(float(np.abs(np.asarray(x)).max()) for x in leaves) > 0
 
 
+def test_parameter_files_record_the_world_version_and_the_data_manifest_hash(tmp_path, monkeypatch):
+    import hashlib
+    import json
+
+    from hgd_jax.nn import score_network as model_lib
+    from hgd_jax.train import checkpoint, pretrained
+    from hgd_jax.train import loop as trainer
+    from hgd_jax.train import step as training
+    for name in pretrained.FILES:  # every shipped file answers both keys (None: not recorded)
+        meta = hgd_jax.load_pretrained(name)[2]
+        assert set(checkpoint.PROVENANCE_KEYS) <= set(meta), name
+    # a parameter file exported from a run on labelled world shards carries them back through load_pretrained
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    (labels / "manifest.json").write_text(json.dumps({"format": "hgd-jax-label-manifest", "world_version": "1"}))
+    cfg = model_lib.small_config(width=16, depth=1, num_heads=2, num_points=6, time_freq_dim=16,
+                                 vn=model_lib.vn_pointnet.VNConfig(hidden=8, latent=6, knn=4))
+    tcfg = training.TrainConfig()
+    opt = training.make_optimizer(tcfg)
+    state = training.init_state(jax.random.PRNGKey(0), cfg, opt)
+    trainer.save_train_state(str(tmp_path / "state.npz"), state, jax.random.PRNGKey(1), cfg, tcfg,
+                             {"data_hash": "c", **trainer.data_provenance(labels)})
+    monkeypatch.setattr(pretrained, "ASSETS", str(tmp_path))
+    trainer.export_params(str(tmp_path / "state.npz"), pretrained.pretrained_path("dit"), opt)
+    params, cfg2, meta = hgd_jax.load_pretrained("dit")
+    assert cfg2 == cfg and meta["world_version"] == "1" and meta["data_hash"] == "c"
+    assert meta["data_manifest_sha256"] == hashlib.sha256((labels / "manifest.json").read_bytes()).hexdigest()
+
+
 def test_unknown_backbone_is_rejected():
     with pytest.raises(ValueError, match="backbone"):
         hgd_jax.load_pretrained("cnn")

@@ -4,7 +4,11 @@ Layout of a parameter file (format version 1):
 - one array per leaf, named by its path in the params dict joined with '/'
   (e.g. ``params/blocks/b0/attn/qkv/w``);
 - ``__format__``: the string ``"hgd-jax-params"``; ``__version__``: int format version;
-- ``__config__``: JSON of the :class:`ModelConfig` (and anything in ``meta``).
+- ``__config__``: JSON of the :class:`ModelConfig` (and anything in ``meta``; files exported
+  by training record ``step``, ``ema``, ``sizes``, ``data_hash``, ``world_version`` (the
+  version of ``hgd_jax.objects.world`` the training labels were made from) and
+  ``data_manifest_sha256`` (sha256 of the training data's ``manifest.json``), see
+  :func:`hgd_jax.train.loop.data_provenance`).
 
 Writes are atomic (temp file in the same folder, then ``os.replace``), so a crash never
 leaves a half-written file under the final name.
@@ -99,6 +103,9 @@ def read_record(arrays: dict, path: str, what: str, format_name: str, max_versio
     if not isinstance(record, dict):
         raise files.FileFormatError(path, what, "'__config__' is not a JSON object")
     return record
+
+
+PROVENANCE_KEYS = ("world_version", "data_manifest_sha256")  # what training data a parameter file came from
 
 
 def load_params(path: str):

@@ -6,14 +6,26 @@
 - Data parallelism with ``jax.sharding``: a 1-d mesh over all visible devices; the
   batch's object axis is sharded, parameters and optimiser state are replicated.  The
   same code runs on 1 or N devices.
+- Several processes (one per host, ``jax.distributed``): :func:`init_distributed` joins the
+  run, each process loads only its share of the objects (:func:`load_process_records`,
+  object i goes to process i mod P) and :func:`process_dataset` makes them one global array
+  whose row p lives on process p's devices (mesh axes "hosts" x "local",
+  :func:`process_mesh`).  :func:`make_process_train` draws the global batch as P parts, part p
+  from process p's objects with key ``fold_in(key, p)`` (with one process: the batch of
+  :func:`make_batch_sampler`, so a one-process run equals :func:`make_parallel_train`); every
+  device gathers only its own rows, gradients are averaged over the whole mesh, and only
+  process 0 writes checkpoints and parameter files.
 - The random stream depends only on the step number (``fold_in(base_key, step)``), so
   training N steps in one go or in resumed pieces of any size gives the same result.
 - Checkpoints (one ``.npz``): params, EMA params, optimiser state, step, base key,
-  model / train configs and the data manifest hash; written atomically.
+  model / train configs and what the data was (:func:`data_provenance`: the world's version
+  and the data manifest's sha256, carried into the exported parameter file); written
+  atomically.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from typing import NamedTuple, Sequence
@@ -93,8 +105,12 @@ def data_mesh(devices=None) -> Mesh:
 
 
 def replicate(tree, mesh: Mesh):
-    """Place a pytree on every device of the mesh (replicated)."""
-    return jax.device_put(tree, NamedSharding(mesh, P()))
+    """Place a pytree on every device of the mesh (replicated).  A mesh over several processes
+    takes each process's host copy (they must be equal: same seeds, same checkpoint)."""
+    sharding = NamedSharding(mesh, P())
+    if not sharding.is_fully_addressable:
+        tree = host_values(tree)
+    return jax.device_put(tree, sharding)
 
 
 def make_parallel_train(model_cfg: model_lib.ModelConfig, train_cfg: training.TrainConfig, optimizer,
@@ -122,19 +138,227 @@ def make_parallel_train(model_cfg: model_lib.ModelConfig, train_cfg: training.Tr
                    donate_argnums=(0,))
 
 
+# --- several processes (one per host) ----------------------------------------------------
+
+HOSTS, LOCAL = "hosts", "local"  # the mesh axes of :func:`process_mesh`
+
+
+def _env_int(name: str) -> int | None:
+    v = os.environ.get(name, "").strip()
+    return int(v) if v else None
+
+
+def init_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
+                     process_id: int | None = None) -> tuple[int, int]:
+    """Join a run of several processes, one per host -> (process index, process count).
+
+    Arguments left None come from ``$JAX_COORDINATOR_ADDRESS`` (host:port of process 0),
+    ``$JAX_NUM_PROCESSES`` and ``$JAX_PROCESS_ID``.  ``jax.distributed.initialize`` runs when a
+    coordinator is given or more than one process is asked for; otherwise (one process) nothing
+    is initialised and the answer is (0, 1).  Call it before anything touches a device.
+    """
+    addr = coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS") or None
+    count = num_processes if num_processes is not None else _env_int("JAX_NUM_PROCESSES")
+    pid = process_id if process_id is not None else _env_int("JAX_PROCESS_ID")
+    if addr is None and (count or 1) == 1:
+        return 0, 1
+    if addr is None:
+        raise ValueError(f"{count} processes need a coordinator address (host:port of process 0)")
+    if count is not None and count < 1:
+        raise ValueError(f"the process count must be >= 1, got {count}")
+    if pid is not None and count is not None and not 0 <= pid < count:
+        raise ValueError(f"process id {pid} must lie in [0, {count})")
+    jax.distributed.initialize(coordinator_address=addr, num_processes=count, process_id=pid)
+    return jax.process_index(), jax.process_count()
+
+
+def is_main_process() -> bool:
+    """True in process 0 (the one that writes files), and in a run of one process."""
+    return jax.process_index() == 0
+
+
+def process_share(items: Sequence, process_index: int | None = None, process_count: int | None = None) -> list:
+    """This process's share of an ordered sequence: item i when ``i % process_count == process_index``
+    (default: ``jax.process_index()`` / ``jax.process_count()``)."""
+    p = jax.process_index() if process_index is None else int(process_index)
+    n = jax.process_count() if process_count is None else int(process_count)
+    if not 0 <= p < n:
+        raise ValueError(f"process_index {p} must lie in [0, {n})")
+    return list(items)[p::n]
+
+
+def load_process_records(root, split: str | None = None, process_index: int | None = None,
+                         process_count: int | None = None) -> list:
+    """This process's objects of a dataset directory (``experiments.make_dataset``): the manifest's
+    objects of ``split`` in manifest order, shared by :func:`process_share`; only those shards are
+    read."""
+    from hgd_jax.data import dataset as data_lib
+
+    m = data_lib.read_manifest(root)
+    entries = [e for e in m["objects"] if split is None or e["split"] == split]
+    return [data_lib.load_shard(os.path.join(os.fspath(root), e["shard"]))
+            for e in process_share(entries, process_index, process_count)]
+
+
+def process_mesh(devices=None) -> Mesh:
+    """2-d mesh ("hosts", "local"): row p holds process p's devices (every process must have
+    the same number).  One process: one row of all its devices."""
+    devs = list(jax.devices() if devices is None else devices)
+    procs = sorted({d.process_index for d in devs})
+    rows = [sorted((d for d in devs if d.process_index == p), key=lambda d: d.id) for p in procs]
+    if len({len(r) for r in rows}) != 1:
+        raise ValueError(f"processes hold different device counts: {[len(r) for r in rows]}")
+    return Mesh(np.array(rows), (HOSTS, LOCAL))
+
+
+class ProcessDataset(NamedTuple):
+    """Training objects of every process as one global array: row p (the leading axis, sharded
+    over the mesh's "hosts" axis, replicated over "local") holds process p's objects, padded to
+    the largest count; ``num_objects`` (P,) says how many of each row are real."""
+
+    clouds: jax.Array  # (P, O, M, 3) float32 metres, object frame
+    grasps: jax.Array  # (P, O, Kmax, 4, 4) float32 successful grasps, padded
+    counts: jax.Array  # (P, O) int32 real grasps per object (>= 1; 1 for padding objects)
+    num_objects: jax.Array  # (P,) int32
+
+
+def process_dataset(local: DeviceDataset, mesh: Mesh) -> ProcessDataset:
+    """This process's :class:`DeviceDataset` as its row of the global :class:`ProcessDataset`.
+
+    Every process calls it (collectively) with its own objects; object counts may differ (rows
+    are padded to the largest), cloud sizes and grasp capacities must not."""
+    local = jax.tree_util.tree_map(np.asarray, local)
+    n_proc = mesh.shape[HOSTS]
+    if n_proc != jax.process_count():
+        raise ValueError(f"mesh has {n_proc} host rows for {jax.process_count()} processes")
+    n = len(local.counts)
+    shapes = np.array([n, *local.clouds.shape[1:], *local.grasps.shape[1:2]], np.int64)
+    if n_proc > 1:
+        from jax.experimental import multihost_utils
+
+        every = np.asarray(multihost_utils.process_allgather(shapes)).reshape(n_proc, -1)
+        if np.any(every[:, 1:] != every[0, 1:]):
+            raise ValueError(f"processes hold clouds / grasp capacities of different sizes: {every[:, 1:].tolist()}")
+        width = int(every[:, 0].max())
+    else:
+        width = n
+    pad = width - n
+
+    def padded(x, fill):
+        return np.concatenate([x, np.broadcast_to(fill, (pad, *x.shape[1:]))])[None] if pad else x[None]
+
+    rows = ProcessDataset(padded(local.clouds, np.float32(0)), padded(local.grasps, np.eye(4, dtype=np.float32)),
+                          padded(local.counts, np.int32(1)), np.array([n], np.int32))
+    sharding = NamedSharding(mesh, P(HOSTS))
+    return jax.tree_util.tree_map(
+        lambda x: jax.make_array_from_process_local_data(sharding, x, (n_proc, *x.shape[1:])), rows)
+
+
+def make_process_batch_sampler(batch_objects: int, grasps_per_object: int, points: int, mesh: Mesh):
+    """``sample(data: ProcessDataset, key) -> batch`` (object axis sharded over the whole mesh).
+
+    Part p of the batch (``batch_objects / P`` objects) is drawn from process p's objects with
+    ``fold_in(key, p)`` (``key`` itself when P = 1) exactly as :func:`make_batch_sampler` draws
+    a batch; each device gathers only its own rows of its process's part."""
+    n_proc, n_local = mesh.shape[HOSTS], mesh.shape[LOCAL]
+    if batch_objects % (n_proc * n_local):
+        raise ValueError(f"batch_objects={batch_objects} must be a multiple of the {n_proc * n_local} devices")
+    part, rows = batch_objects // n_proc, batch_objects // (n_proc * n_local)
+
+    def local(data: ProcessDataset, key):
+        clouds, grasps, counts = data.clouds[0], data.grasps[0], data.counts[0]
+        m = clouds.shape[1]
+        if points > m:
+            raise ValueError(f"points={points} > stored cloud size {m}")
+        p, l = jax.lax.axis_index(HOSTS), jax.lax.axis_index(LOCAL)
+        key = key if n_proc == 1 else jax.random.fold_in(key, p)
+        ko, kg, kp = jax.random.split(key, 3)
+        mine = lambda x: jax.lax.dynamic_slice_in_dim(x, l * rows, rows)  # noqa: E731 - this device's rows
+        obj = mine(jax.random.randint(ko, (part,), 0, data.num_objects[0]))
+        u = mine(jax.random.uniform(kg, (part, grasps_per_object)))
+        pk = mine(jax.random.split(kp, part))
+        gi = jnp.minimum((u * counts[obj][:, None]).astype(jnp.int32), counts[obj][:, None] - 1)
+        pi = jax.vmap(lambda k: jax.random.permutation(k, m)[:points])(pk)  # (rows, N)
+        cloud = jnp.take_along_axis(clouds[obj], pi[..., None], axis=1)
+        return {"cloud": cloud, "grasps": grasps[obj[:, None], gi]}
+
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(HOSTS), P()), out_specs=P((HOSTS, LOCAL)))
+
+
+def make_process_train(model_cfg: model_lib.ModelConfig, train_cfg: training.TrainConfig, optimizer,
+                       batch_objects: int, grasps_per_object: int, points: int, steps_per_call: int, mesh: Mesh):
+    """Jitted ``run(state, data: ProcessDataset, base_key) -> (state, metrics (steps_per_call,))``
+    over a :func:`process_mesh`: step s draws its batch (:func:`make_process_batch_sampler`) and
+    its noise from ``fold_in(base_key, s)``, the loss is the mean over the global batch, so the
+    gradient is averaged over every device of every process; state and metrics are replicated."""
+    step_fn = training.make_train_step(model_cfg, optimizer, train_cfg)
+    sample = make_process_batch_sampler(batch_objects, grasps_per_object, points, mesh)
+    replicated = NamedSharding(mesh, P())
+    rows = NamedSharding(mesh, P(HOSTS))
+
+    def run(state, data, base_key):
+        def body(state, _):
+            kb, ks = jax.random.split(jax.random.fold_in(base_key, state.step))
+            return step_fn(state, sample(data, kb), ks)
+
+        return jax.lax.scan(body, state, None, length=steps_per_call)
+
+    return jax.jit(run, in_shardings=(replicated, rows, replicated), out_shardings=(replicated, replicated),
+                   donate_argnums=(0,))
+
+
+def host_values(tree):
+    """A pytree of (replicated) arrays as numpy on this host, also when the arrays span several
+    processes (each process reads its own copy)."""
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            if not x.is_fully_replicated:
+                raise ValueError(f"array of shape {x.shape} is split over processes; gather it first")
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(x)
+    return jax.tree_util.tree_map(one, tree)
+
+
+# --- what the data was ------------------------------------------------------------------
+
+def data_provenance(root) -> dict:
+    """What a run trains on, for its checkpoints and parameter file: ``data_manifest_sha256``
+    (sha256 of the bytes of ``<root>/manifest.json``: a dataset of ``experiments.make_dataset``
+    or a folder of labelled world shards) and ``world_version`` (the version of
+    ``hgd_jax.objects.world`` the labels were made from, as the manifest records it: a label
+    manifest's ``world_version``, or a dataset config's; None when it records none).  Both None
+    when ``root`` is None or holds no manifest (e.g. ACRONYM files read directly)."""
+    path = None if root is None else os.path.join(os.fspath(root), "manifest.json")
+    if path is None or not os.path.isfile(path):
+        return {"world_version": None, "data_manifest_sha256": None}
+    with open(path, "rb") as f:
+        raw = f.read()
+    m = files.read_json(path, "data manifest")
+    version = m.get("world_version") if isinstance(m, dict) else None
+    if version is None and isinstance(m, dict) and isinstance(m.get("config"), dict):
+        version = m["config"].get("world_version")
+    return {"world_version": None if version is None else str(version),
+            "data_manifest_sha256": hashlib.sha256(raw).hexdigest()}
+
+
 # --- checkpoints -----------------------------------------------------------------------
 
 def save_train_state(path: str, state: training.TrainState, base_key: jax.Array, model_cfg, train_cfg,
                      extra: dict | None = None) -> None:
-    """Atomically write the full training state and its configs to one .npz."""
-    arrays = checkpoint.flatten(jax.device_get(state._asdict()), "state")
+    """Atomically write the full training state and its configs to one .npz (process 0 only:
+    in the other processes of a multi-process run this writes nothing)."""
+    if not is_main_process():
+        return
+    if jax.dtypes.issubdtype(base_key.dtype, jax.dtypes.prng_key):
+        base_key = jax.random.key_data(base_key)
+    state, base_key = host_values((state, base_key))
+    arrays = checkpoint.flatten(state._asdict(), "state")
     record = {"model": model_cfg.to_dict(), "train": dataclasses.asdict(train_cfg),
               "step": int(state.step), "extra": extra or {}}
     arrays["__format__"] = np.array(CKPT_FORMAT)
     arrays["__version__"] = np.array(CKPT_VERSION)
     arrays["__config__"] = np.array(json.dumps(record))
-    arrays["__base_key__"] = np.asarray(jax.random.key_data(base_key)
-                                        if jax.dtypes.issubdtype(base_key.dtype, jax.dtypes.prng_key) else base_key)
+    arrays["__base_key__"] = np.asarray(base_key)
     checkpoint.save_npz(path, arrays)
 
 
@@ -157,8 +381,13 @@ def load_train_state(path: str, optimizer):
 
 
 def export_params(ckpt_path: str, out_path: str, optimizer, use_ema: bool = True, meta: dict | None = None):
-    """Write the (EMA) parameters of a training checkpoint as a portable parameter file."""
+    """Write the (EMA) parameters of a training checkpoint as a portable parameter file (process 0
+    only).  Its metadata: step, ema, the checkpoint's ``extra`` record and ``meta``; always with
+    ``world_version`` and ``data_manifest_sha256`` (None where the run did not record them)."""
+    if not is_main_process():
+        return
     state, _, model_cfg, _, record = load_train_state(ckpt_path, optimizer)
     params = state.ema_params if use_ema else state.params
-    m = {"step": record["step"], "ema": use_ema, **record.get("extra", {}), **(meta or {})}
+    m = {"step": record["step"], "ema": use_ema, **dict.fromkeys(checkpoint.PROVENANCE_KEYS),
+         **record.get("extra", {}), **(meta or {})}
     checkpoint.save_params(out_path, params, model_cfg, meta=m)

@@ -29,10 +29,14 @@ def pretrained_path(backbone: str = "dit") -> str:
 
 
 def load_pretrained(backbone: str = "dit"):
-    """-> (params, ModelConfig, meta) of the shipped checkpoint for ``backbone``."""
+    """-> (params, ModelConfig, meta) of the shipped checkpoint for ``backbone``.  ``meta``: the
+    training run's record (step, ema, sizes, data_hash, ...) with ``world_version`` (the version
+    of ``hgd_jax.objects.world`` its labels were made from) and ``data_manifest_sha256`` (sha256
+    of its data's ``manifest.json``), None where the file does not record them."""
     path = pretrained_path(backbone)
     if not os.path.exists(path):
         raise FileNotFoundError(
             f"no shipped checkpoint at {path}; train one with `python -m experiments.train --config paper "
             f"--backbone {backbone.split('-')[0]}` and pass its params.npz instead")
-    return checkpoint.load_params(path)
+    params, cfg, meta = checkpoint.load_params(path)
+    return params, cfg, {**dict.fromkeys(checkpoint.PROVENANCE_KEYS), **meta}
