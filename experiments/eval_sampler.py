@@ -88,7 +88,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default=None, help="result JSON (default experiments/results/eval_sampler.json; "
                                                "mesh modes: experiments/results/eval_meshes.json)")
     p.add_argument("--report", default=None, help="markdown table path (default: next to --out)")
-    p.add_argument("--plot", default=None, help="bar plot PNG (mesh modes: best and worst objects; default: next to --out)")
+    p.add_argument("--plot", default=None,
+                   help="bar plot PNG (mesh modes: best and worst objects; default: next to --out)")
     m = p.add_argument_group("mesh modes: a folder of meshes or the real-mesh validation set")
     which = m.add_mutually_exclusive_group()
     which.add_argument("--meshes", default=None, metavar="DIR",
@@ -620,17 +621,19 @@ def plot_best_and_worst(res: dict, items: dict, rows: list[dict], path: str, poi
             colors = np.array([viz.OUTCOME_COLORS[int(o)] for o in r["outcomes"]])
             panel = os.path.join(tmp, f"{i}.png")
             viz.plot_scene(panel, object_cloud(items[r["object"]], points, seed), grasps=np.asarray(r["poses"]),
-                           grasp_colors=colors, views=("iso",), dpi=90,
+                           grasp_colors=colors, views=("iso",), dpi=100,
                            title=f"{which}: {r['object']}\n{r['success_pct']:.0f} % of {r['grasps']} held")
             panels.append(plt.imread(panel))
-        fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 4.4), squeeze=False)
-        for ax, img in zip(axes[0], panels):
+        nrow = 2 if len(panels) == 4 else 1  # best on the first row, worst on the second
+        ncol = len(panels) // nrow
+        fig, axes = plt.subplots(nrow, ncol, figsize=(5 * ncol, 5 * nrow + 0.6), squeeze=False)
+        for ax, img in zip(axes.ravel(), panels):
             ax.imshow(img)
             ax.axis("off")
         fig.legend([Line2D([], [], color=viz.OUTCOME_COLORS[c], lw=2) for c in range(len(sim.OUTCOME_NAMES))],
                    list(sim.OUTCOME_NAMES), loc="lower center", ncol=len(sim.OUTCOME_NAMES))
-        fig.suptitle(summary_line(res), fontsize=8)
-        fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+        fig.suptitle(summary_line(res), fontsize=9, wrap=True)
+        fig.tight_layout(rect=(0, 0.05, 1, 0.95))
         try:
             atomic_write(path, lambda f: fig.savefig(f, dpi=110, format="png"))
         finally:

@@ -1,4 +1,5 @@
-"""Training loop: exact resume, data-parallel == single device, checkpoint files, CLI."""
+"""Training loop: exact resume, data-parallel == single device, the one-process batch of the
+process path, checkpoint files and what data they record, CLI."""
 import os
 import subprocess
 import sys
@@ -102,12 +103,20 @@ def test_data_parallel_on_4_cpu_devices_matches_one_device():
         from hgd_jax.train import loop as trainer
         assert jax.device_count() == 4, jax.devices()
         out = {}
+        # one device, the replicated sampler; four devices, the process path experiments.train
+        # runs (one process: the same batches, each device gathering its own rows)
         for n in (1, 4):
             ds, tcfg, opt, _, state0, base = _setup()
-            sample = trainer.make_batch_sampler(ds, 4, 4, 32)
-            mesh = trainer.data_mesh(jax.devices()[:n])
-            run = trainer.make_parallel_train(TINY, tcfg, opt, sample, 3, mesh)
-            s, m = run(trainer.replicate(state0, mesh), trainer.replicate(base, mesh))
+            if n == 1:
+                mesh = trainer.data_mesh(jax.devices()[:1])
+                run = trainer.make_parallel_train(TINY, tcfg, opt, trainer.make_batch_sampler(ds, 4, 4, 32), 3, mesh)
+                s, m = run(trainer.replicate(state0, mesh), trainer.replicate(base, mesh))
+            else:
+                mesh = trainer.process_mesh()
+                assert dict(mesh.shape) == {"hosts": 1, "local": 4}
+                run = trainer.make_process_train(TINY, tcfg, opt, 4, 4, 32, 3, mesh)
+                s, m = run(trainer.replicate(state0, mesh), trainer.process_dataset(ds, mesh),
+                           trainer.replicate(base, mesh))
             out[n] = (np.asarray(m["loss"]), jax.tree_util.tree_leaves(jax.device_get(s.params)))
         np.testing.assert_allclose(out[4][0], out[1][0], rtol=1e-4, atol=1e-5)
         for a, b in zip(out[4][1], out[1][1]):
@@ -119,10 +128,40 @@ def test_data_parallel_on_4_cpu_devices_matches_one_device():
     assert r.returncode == 0 and "OK" in r.stdout, r.stdout + r.stderr
 
 
+def test_one_process_batch_sampler_draws_the_replicated_samplers_batch():
+    ds = trainer.to_device_dataset(_records(), max_grasps=16, cloud_points=96)
+    mesh = trainer.process_mesh(jax.devices()[:1])
+    data = trainer.process_dataset(ds, mesh)
+    assert data.clouds.shape == (1, 4, 96, 3) and np.asarray(data.num_objects).tolist() == [4]
+    key = jax.random.PRNGKey(3)
+    got = jax.jit(trainer.make_process_batch_sampler(3, 5, 32, mesh))(data, key)
+    want = trainer.make_batch_sampler(ds, 3, 5, 32)(key)
+    chex.assert_trees_all_equal(got, want)
+    with pytest.raises(ValueError, match="stored cloud size"):
+        jax.jit(trainer.make_process_batch_sampler(3, 5, 97, mesh))(data, key)
+
+
+def test_data_provenance_reads_dataset_and_label_manifests(tmp_path):
+    import hashlib
+    import json
+    assert trainer.data_provenance(None) == {"world_version": None, "data_manifest_sha256": None}
+    assert trainer.data_provenance(tmp_path) == {"world_version": None, "data_manifest_sha256": None}
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    (labels / "manifest.json").write_text(json.dumps({"format": "hgd-jax-label-manifest", "world": "world",
+                                                      "world_version": "1", "shards": []}))
+    got = trainer.data_provenance(labels)
+    assert got == {"world_version": "1",
+                   "data_manifest_sha256": hashlib.sha256((labels / "manifest.json").read_bytes()).hexdigest()}
+    (labels / "manifest.json").write_text("{not json")
+    with pytest.raises(ValueError, match="manifest.json"):
+        trainer.data_provenance(labels)
+
+
 def test_train_cli_runs_and_resumes(tmp_path):
     from experiments import train
     data = str(tmp_path / "data")
-    w = DatasetWriter(data, {"source": "test"})
+    w = DatasetWriter(data, {"source": "test", "world_version": "7"})
     for r in _records():
         w.add(r)
     common = ["--data", data, "--batch-objects", "2", "--grasps-per-object", "4", "--points", "32",
@@ -136,3 +175,8 @@ def test_train_cli_runs_and_resumes(tmp_path):
     assert log["wall_s"][1] > log["wall_s"][0]  # the resumed call's wall time goes on from the first's
     p, cfg, meta = checkpoint.load_params(str(tmp_path / "run" / "params.npz"))
     assert meta["step"] == 4
+    # the parameter file records what it was trained on: the world's version and the manifest's sha256
+    import hashlib
+    assert meta["world_version"] == "7"
+    assert meta["data_manifest_sha256"] == hashlib.sha256(open(os.path.join(data, "manifest.json"), "rb").read()
+                                                          ).hexdigest()
