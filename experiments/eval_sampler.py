@@ -448,6 +448,12 @@ def evaluate_object(item: MeshItem, sample_fn, params, check, points: int, seed:
                 poses=np.round(poses, 7).tolist(), outcomes=outcome.tolist())
 
 
+def _shown(path: str) -> str:
+    """``path`` relative to the working directory when it lies under it (the repository's files)."""
+    rel = os.path.relpath(os.path.abspath(path))
+    return path if rel.startswith("..") else rel
+
+
 def _record_path(work: str, item: MeshItem) -> str:
     safe = re.sub(r"[^A-Za-z0-9._-]", "_", item.key)
     return os.path.join(work, f"{safe}-{item.sha256[:12]}.json")
@@ -560,7 +566,7 @@ def run_meshes(args) -> int:
     if not ordered:
         raise SystemExit(f"error: no mesh of {source} could be evaluated ({len(problems)} skipped)")
     res = {"mode": settings["mode"], "source": source, "date": datetime.date.today().isoformat(), "device": device,
-           "labeller": labeller, "params": params_path, "params_meta": meta, "settings": settings,
+           "labeller": labeller, "params": _shown(params_path), "params_meta": meta, "settings": settings,
            "grasps_per_object": args.grasps, "points": points, "schedule": settings["schedule"],
            "summary": summarise(ordered),
            "objects": [{k: v for k, v in r.items() if k not in ("poses", "outcomes")} for r in ordered],
