@@ -16,7 +16,8 @@
   device gathers only its own rows, gradients are averaged over the whole mesh, and only
   process 0 writes checkpoints and parameter files.
 - The random stream depends only on the step number (``fold_in(base_key, step)``), so
-  training N steps in one go or in resumed pieces of any size gives the same result.
+  training N steps in one go or in resumed pieces of any size gives the same result (over
+  several processes: with the same process count, which decides the batch's parts).
 - Checkpoints (one ``.npz``): params, EMA params, optimiser state, step, base key,
   model / train configs and what the data was (:func:`data_provenance`: the world's version
   and the data manifest's sha256, carried into the exported parameter file); written
