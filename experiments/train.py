@@ -11,7 +11,9 @@ Paper-size model on the GPU (DiT depth 4, width 128, 30 gripper points, 32 objec
     python -m experiments.train --config paper --backbone mlp --data data/grasps_full --out runs/mlp
 
 ``--resume`` continues a run exactly (same batches, same noise) from ``<out>/state.npz``;
-``log.csv``'s wall time goes on from its last row.  A ``--out`` folder that holds a run
+``log.csv`` keeps its rows up to the checkpoint's step and its wall time goes on from there.
+Every file is written atomically, so a run killed at any point resumes to the files an
+uninterrupted run writes (``tests/test_reliability_kill.py``).  A ``--out`` folder that holds a run
 (``state.npz`` or ``log.csv``) is refused unless ``--resume`` or ``--overwrite`` is given.
 Data: a dataset directory made by ``experiments.make_dataset`` (procedural or converted
 ACRONYM), or ``--acronym DIR --mesh-root DIR`` to read ACRONYM .h5 files directly.
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import os
 import sys
 import time
@@ -36,6 +39,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from hgd_jax.atomic import atomic_write, atomic_write_text
 from hgd_jax.nn import score_network as model_lib
 from hgd_jax.train import loop as trainer
 from hgd_jax.train import step as training
@@ -113,12 +117,38 @@ def default_labels() -> str:
     return "plain MuJoCo labels on the CPU" if backend == "cpu" else f"MJX labels on the {backend.upper()}"
 
 
-def write_log(path: str, rows: list[dict], header: bool) -> None:
-    with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["step", "loss", "grad_norm", "wall_s"])
-        if header:
-            w.writeheader()
-        w.writerows(rows)
+LOG_FIELDS = ["step", "loss", "grad_norm", "wall_s"]
+
+
+def read_log(path: str) -> list[dict]:
+    """The rows of a training log (``[]`` when there is none)."""
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_log(path: str, rows: list[dict]) -> None:
+    """Write the whole log (header + ``rows``) atomically: a killed run leaves the previous log
+    or this one, never a half-written row."""
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def log_until(path: str, step: int) -> list[dict]:
+    """The log's rows up to ``step`` (a resumed run drops the rows of calls after its checkpoint,
+    which it runs again)."""
+    keep = []
+    for r in read_log(path):
+        try:
+            if int(r["step"]) <= step:
+                keep.append(r)
+        except (KeyError, TypeError, ValueError):
+            continue
+    return keep
 
 
 def plot_log(log_path: str, png_path: str, title: str) -> None:
@@ -136,18 +166,16 @@ def plot_log(log_path: str, png_path: str, title: str) -> None:
     ax.plot(data["step"], data["loss"], lw=0.8, label="DSM loss (per call mean)")
     ax.set_xlabel("step"); ax.set_ylabel("loss"); ax.set_yscale("log"); ax.grid(alpha=0.3)
     ax.set_title(title); ax.legend()
-    fig.tight_layout(); fig.savefig(png_path, dpi=120); plt.close(fig)
+    fig.tight_layout()
+    atomic_write(png_path, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)
 
 
-def last_wall_s(log_path: str) -> float:
-    """The last row's wall_s of a training log (0 when there is none)."""
-    if not os.path.exists(log_path):
-        return 0.0
-    with open(log_path, newline="") as f:
-        rows = list(csv.DictReader(f))
+def last_wall_s(rows: list[dict]) -> float:
+    """The last row's wall_s of a training log's rows (0 when there is none)."""
     try:
         return float(rows[-1]["wall_s"]) if rows else 0.0
-    except (KeyError, ValueError):
+    except (KeyError, TypeError, ValueError):
         return 0.0
 
 
@@ -215,7 +243,8 @@ def main(argv=None) -> int:
     bar = tqdm(total=total, initial=start, desc=f"train {model_cfg.backbone}", unit="step",
                disable=not trainer.is_main_process())
     t0 = time.perf_counter()
-    wall_before = last_wall_s(log_path)  # seconds the run had taken before this call (resume)
+    log_rows = log_until(log_path, start)  # a resume keeps the rows up to its checkpoint
+    wall_before = last_wall_s(log_rows)  # seconds the run had taken before this call (resume)
     last_ckpt = start
     step = start
     while step < total:
@@ -229,11 +258,10 @@ def main(argv=None) -> int:
         if not np.all(np.isfinite(m["loss"])):
             bar.close()
             raise SystemExit(f"non-finite loss near step {step}; last good checkpoint: {state_path}")
+        log_rows.append({"step": step, "loss": float(np.mean(m["loss"])), "grad_norm": float(np.mean(m["grad_norm"])),
+                         "wall_s": wall_before + time.perf_counter() - t0})
         if trainer.is_main_process():
-            write_log(log_path, [{"step": step, "loss": float(np.mean(m["loss"])),
-                                  "grad_norm": float(np.mean(m["grad_norm"])),
-                                  "wall_s": wall_before + time.perf_counter() - t0}],
-                      header=not os.path.exists(log_path))
+            write_log(log_path, log_rows)
         bar.update(n)
         bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}")
         if step - last_ckpt >= ckpt_every or step >= total:
