@@ -1,6 +1,7 @@
 """The one command to try hgd-jax: a test object, a human demonstration, task-oriented grasps.
 
     python -m experiments.demo [--params P.npz] [--category mug --task use] [--out demo.png]
+    python -m experiments.demo --from-camera [options of experiments.camera_demo]
 
 Loads the shipped checkpoint (``hgd_jax.load_pretrained()`` when it exists, else
 ``--params``, else an untrained model with a loud warning), builds a built-in test
@@ -9,10 +10,16 @@ grasps with guided diffusion (:func:`hgd_jax.api.sample`), checks them in simula
 (MJX on a GPU, plain MuJoCo on a CPU by default), scores task compliance
 (:mod:`hgd_jax.metrics`), prints what happened and writes a PNG.  Defaults finish in about
 a minute on a 2-core CPU (small schedule; ``--sampler paper`` for the paper's).
+
+``--from-camera`` runs the camera-to-robot chain instead (:mod:`experiments.camera_demo`:
+a rendered depth view with a demonstration in the camera frame -> object frame -> sampling
+-> registration of the object in a new pose -> grasps in the robot frame -> simulated check);
+the other options then are those of that module.
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import jax
@@ -29,7 +36,13 @@ from hgd_jax.objects.pointcloud import sample_surface
 
 
 def main(argv=None) -> dict:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if "--from-camera" in args:
+        from experiments import camera_demo
+        return camera_demo.main([x for x in args if x != "--from-camera"])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--from-camera", action="store_true",
+                    help="run the camera-to-robot chain (experiments.camera_demo; its options follow)")
     cli.add_params_arguments(ap, "checkpoint (.npz); default load_pretrained / untrained")
     ap.add_argument("--category", default="knife")
     ap.add_argument("--task", default="use", choices=("use", "hold", "liftup", "handover"))
@@ -40,7 +53,7 @@ def main(argv=None) -> dict:
                     help="auto: MJX on a GPU, plain MuJoCo on a CPU (MJX compiles slowly there)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="demo.png")
-    a = ap.parse_args(argv)
+    a = ap.parse_args(args)
 
     t_all = time.perf_counter()
     if a.sim == "auto":

@@ -258,13 +258,14 @@ def _render_fn(height: int, width: int):
 
 def render_depth(mesh, camera_from_object, intr: PinholeIntrinsics, height: int, width: int,
                  noise: DepthNoise | None = None, key: jax.Array | None = None,
-                 occluders: Sequence = ()) -> DepthImage:
+                 occluders: Sequence = (), min_faces: int = 0) -> DepthImage:
     """A synthetic single-view depth image of ``mesh`` (object frame, metres) at the pose
     ``camera_from_object`` (4, 4), with :class:`DepthNoise` (default none) drawn from ``key``.
 
     ``occluders``: meshes given in the camera frame (trimesh or (vertices, faces)) that block
     the view, e.g. the demonstrating hand; their pixels are not in the mask.  The mask is the
-    object's visible pixels.  Compiles once per image size and face-count bucket (a power of two).
+    object's visible pixels.  Compiles once per image size and face-count bucket (a power of two
+    >= ``min_faces``: give views of one scene the same ``min_faces`` to share one compile).
     """
     if height < 1 or width < 1:
         raise ValueError(f"image size must be positive, got {height} x {width}")
@@ -279,7 +280,7 @@ def render_depth(mesh, camera_from_object, intr: PinholeIntrinsics, height: int,
         tri.append((t.reshape(-1, 3) @ inv[:3, :3].T + inv[:3, 3]).reshape(-1, 3, 3).astype(np.float32))
         labels.append(np.zeros(len(t), bool))
     tri_all, is_obj = np.concatenate(tri), np.concatenate(labels)
-    pad = _face_bucket(len(tri_all)) - len(tri_all)  # degenerate triangles, never hit: fewer compiles
+    pad = _face_bucket(max(len(tri_all), int(min_faces))) - len(tri_all)  # degenerate triangles, never hit: fewer compiles
     tri_all = np.concatenate([tri_all, np.zeros((pad, 3, 3), np.float32)])
     is_obj = np.concatenate([is_obj, np.zeros(pad, bool)])
     noise = depth_noise() if noise is None else noise

@@ -1,0 +1,351 @@
+"""From a camera to the robot: the paper's transfer and inference phases around the sampler.
+
+    python -m experiments.camera_demo [--category power_drill --task use] [--grasps-out camera_grasps.json]
+    python -m experiments.demo --from-camera [the same options]
+    python -m experiments.camera_demo --compare 8     # partial cloud vs full cloud after registration
+
+The chain (every stage prints its error against the ground truth and its time):
+
+1. **Scene.**  Robot base frame z up; a pinhole camera (320 x 240, 50 deg horizontal field
+   of view) 0.6 m from the work area; a built-in test object (:func:`hgd_jax.objects.make_object`)
+   at a demonstration pose A in the base frame.
+2. **Demonstration seen by the camera.**  A synthetic human grasp (:func:`hgd_jax.demos.generate_demo`,
+   generated in the object frame, then moved into the camera frame: what a hand-pose
+   estimator would report) and one depth view of the object with the hand in front of it
+   (the hand occludes the object; 1 mm depth noise, 5 % dropout).
+3. **Object pose in the demonstration view** (:func:`hgd_jax.perception.registration.register`
+   on the object's masked points; the model is the object's 2048-point surface cloud).
+4. **Transfer**: the camera-frame hand into the object frame with the estimated pose
+   (:func:`hgd_jax.perception.frames.demo_to_object_frame`); error of the wrist position and
+   the hand's root rotation against the generated demonstration.
+5. **Sampling** in the object frame: :func:`hgd_jax.sample` with the shipped checkpoint
+   (``hgd_jax.load_pretrained()``), the short schedule, sorted by guidance loss.
+6. **The object in a new pose B**: a second depth view (no hand; noise, dropout and a
+   straight-edged occluder hiding 15 % of the object), registration again.
+7. **Grasps in the robot frame**: ``base_from_camera @ camera_from_object(estimate) @ grasp``;
+   error of the grasp centres and orientations against the grasps placed with the true pose;
+   written as a grasp file (:mod:`hgd_jax.perception.grasp_file`, base frame).
+8. **Simulated check in pose B**: the robot-frame grasps, seen from the object's true pose,
+   checked with plain MuJoCo (:func:`hgd_jax.sim.reference_check`, gravity along the base
+   frame's -z); the same grasps placed with the true pose are checked alongside.
+
+``--compare N`` runs N test demonstrations through two ways of using one partial view of
+the object (after the hand has left): sampling on the partial cloud directly in the camera
+frame, and registering the model and sampling on its full cloud in the object frame; both
+are checked in simulation and scored for task compliance (:mod:`hgd_jax.metrics`), and the
+result goes to ``experiments/results/camera_partial_vs_full.{json,md}``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import cli
+from hgd_jax import api, atomic, metrics, se3
+from hgd_jax.demos import generate_demo, task_part
+from hgd_jax.hand import mano as mano_lib
+from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.objects import make_object, sample_surface, to_trimesh
+from hgd_jax.perception import depth, frames, grasp_file, registration as reg
+
+WIDTH, HEIGHT, FOV_DEG = 320, 240, 50.0
+CAMERA_EYE = (0.95, -0.25, 0.45)  # m, base frame
+WORK_CENTRE = (0.5, 0.0, 0.05)  # m, base frame: where the camera looks
+MODEL_POINTS, OBSERVED_POINTS, CLOUD_POINTS = 2048, 512, 1024
+DEMO_NOISE = dict(depth_std=0.001, dropout=0.05)
+NEW_POSE_NOISE = dict(depth_std=0.001, dropout=0.05, occlusion=0.15)
+COMPARE_CASES = (("mug", "use"), ("knife", "use"), ("hammer", "use"), ("power_drill", "use"), ("teapot", "hold"),
+                 ("stapler", "use"), ("wrench", "use"), ("bottle", "handover"), ("scissors", "use"),
+                 ("screwdriver", "use"), ("fryingpan", "use"), ("flashlight", "hold"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """The scene's camera: intrinsics and ``base_from_camera`` (4, 4)."""
+
+    intr: depth.PinholeIntrinsics
+    height: int
+    width: int
+    base_from_camera: jax.Array
+
+
+def make_camera(width: int = WIDTH, height: int = HEIGHT, fov_deg: float = FOV_DEG) -> Camera:
+    return Camera(depth.intrinsics_from_fov(width, height, fov_deg), height, width,
+                  frames.look_at(CAMERA_EYE, WORK_CENTRE))
+
+
+def object_pose(xy, yaw: float, z: float = WORK_CENTRE[2]) -> jax.Array:
+    """base_from_object: the object upright (its z along the base z), turned by yaw [rad], at (x, y, z) [m]."""
+    return se3.make_pose(se3.so3_exp(jnp.array([0.0, 0.0, yaw])), jnp.array([xy[0], xy[1], z]))
+
+
+def observe(mesh, cam: Camera, camera_from_object, noise: dict, key, occluders=(), min_faces: int = 0):
+    """(observed points (OBSERVED_POINTS, 3) camera frame, DepthImage) of one view."""
+    k1, k2 = jax.random.split(key)
+    img = depth.render_depth(mesh, camera_from_object, cam.intr, cam.height, cam.width, depth.depth_noise(**noise), k1,
+                             occluders=occluders, min_faces=min_faces)
+    pts, valid = depth.depth_to_cloud(img.depth, cam.intr, img.mask)
+    if int(valid.sum()) < 16:
+        raise RuntimeError("the object is (almost) not visible in this view")
+    return depth.resample_points(pts, valid, OBSERVED_POINTS, k2), img
+
+
+def hand_mesh(model: mano_lib.HandModel, mano: mano_lib.ManoParams):
+    """(vertices (V, 3), faces (F, 3)) of the posed hand, in the frame of ``mano``."""
+    return np.asarray(mano_lib.forward(model, mano).vertices), np.asarray(model.faces)
+
+
+def robot_grasps(grasps_obj, cam: Camera, camera_from_object) -> jax.Array:
+    """Grasps gripper -> object frame -> gripper -> robot base frame with the given object pose."""
+    return frames.grasps_to_frame(grasps_obj, frames.SceneFrames(cam.base_from_camera, camera_from_object), "base")
+
+
+def check_in_pose(obj, grasps_base, base_from_object_true, sim_config=None):
+    """Plain-MuJoCo outcomes of robot-frame grasps on ``obj`` at its true pose: the grasps are
+    expressed in the object's true frame and gravity points along the base frame's -z."""
+    from hgd_jax import sim
+    poses = np.asarray(se3.invert(base_from_object_true) @ jnp.asarray(grasps_base), np.float64)
+    down = np.asarray(base_from_object_true, np.float64)[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    cfg = dataclasses.replace(sim_config or sim.default_config(), gravity_dir=tuple(float(v) for v in down))
+    return sim.reference_check(obj, poses, cfg)
+
+
+def grasp_errors(estimated, exact):
+    """Per grasp: distance of the grasp centres [m] and rotation angle [deg] between grasps (N, 4, 4)."""
+    c = jnp.array([0.0, 0.0, 0.1034, 1.0])
+    d = jnp.linalg.norm((estimated @ c)[:, :3] - (exact @ c)[:, :3], axis=-1)
+    return d, jnp.degrees(se3.geodesic_distance(se3.pose_rot(estimated), se3.pose_rot(exact)))
+
+
+class Timer:
+    def __init__(self):
+        self.t0 = time.perf_counter()
+
+    def __call__(self) -> float:
+        t, self.t0 = time.perf_counter() - self.t0, time.perf_counter()
+        return t
+
+
+def _line(stage: str, error: str, seconds: float, note: str = "") -> dict:
+    print(f"{stage:34s} {error:62s} {seconds:7.2f} s{note}")
+    return {"stage": stage, "error": error, "seconds": seconds}
+
+
+def run_chain(category: str, task: str, *, params, model_cfg, sampler: str = "small", num_grasps: int = 8,
+              seed: int = 0, object_seed: int = 2_000_000, reg_config: reg.RegistrationConfig | None = None,
+              check_exact: bool = True, grasps_out: str | None = None, camera: Camera | None = None,
+              mano_object: mano_lib.ManoParams | None = None) -> dict:
+    """The whole chain on one object; prints one line per stage and returns the stages' records
+    (``stages``), the poses, the grasps in every frame and the simulated outcomes.
+
+    ``mano_object``: the demonstrating hand in the object frame (ground truth); default a
+    synthetic demonstration of ``task`` (:func:`hgd_jax.demos.generate_demo`)."""
+    cam = make_camera() if camera is None else camera
+    clock = Timer()
+    stages = []
+    obj = make_object(category, object_seed)
+    mesh = to_trimesh(obj)
+    model = sample_surface(obj, MODEL_POINTS, seed=seed)
+    cloud = sample_surface(obj, CLOUD_POINTS, seed=seed + 1).points
+    hand = builtin_hand()
+    base_from_a = object_pose((0.52, 0.04), 0.6)
+    base_from_b = object_pose((0.45, -0.08), -1.9)
+    cam_from_a = frames.scene_frames(cam.base_from_camera, base_from_object=base_from_a).camera_from_object
+    cam_from_b = frames.scene_frames(cam.base_from_camera, base_from_object=base_from_b).camera_from_object
+    stages.append(_line("scene", f"{obj.name}, camera {np.linalg.norm(np.subtract(CAMERA_EYE, WORK_CENTRE)):.2f} m "
+                        f"away, {cam.width} x {cam.height}", clock()))
+
+    if mano_object is None:
+        demo = generate_demo(obj, task, seed, model=hand)
+        mano_obj_true, what = mano_lib.ManoParams(*(jnp.asarray(x, jnp.float32) for x in demo.params)), "synthetic"
+    else:
+        mano_obj_true, what = mano_lib.ManoParams(*(jnp.asarray(x, jnp.float32) for x in mano_object)), "given"
+    mano_cam = frames.mano_to_frame(mano_obj_true, cam_from_a)  # what a hand-pose estimator reports
+    stages.append(_line("demonstration (camera frame)", f"{what}, task {task} -> {task_part(category, task).part}",
+                        clock()))
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), 4)
+    faces = len(mesh.faces) + len(hand.faces)  # every view pads to this scene's face bucket: one compile
+    obs_a, img_a = observe(mesh, cam, cam_from_a, DEMO_NOISE, keys[0], occluders=[hand_mesh(hand, mano_cam)],
+                           min_faces=faces)
+    clean = depth.render_depth(mesh, cam_from_a, cam.intr, cam.height, cam.width, min_faces=faces)
+    hidden = 1.0 - float(img_a.mask.sum()) / max(float(clean.mask.sum()), 1.0)
+    stages.append(_line("demo view (depth, hand in front)", f"{int(img_a.mask.sum())} object pixels, the hand and "
+                        f"dropout hide {100 * hidden:.0f} %", clock()))
+
+    est_a = reg.register(model.points, model.normals, obs_a, config=reg_config)
+    est_a.camera_from_object.block_until_ready()
+    e = frames.pose_error(est_a.camera_from_object, cam_from_a)
+    adds = reg.symmetric_error(model.points, est_a.camera_from_object, cam_from_a)
+    stages.append(_line("registration, demo view", f"rot {float(e.rotation):.2f} deg, trans {1000 * float(e.translation):.1f}"
+                        f" mm, ADD-S {1000 * float(adds):.1f} mm", clock(), "  (first call: compiles)"))
+
+    mano_obj = frames.demo_to_object_frame(frames.CameraDemo(mano_cam, est_a.camera_from_object))
+    wrist = float(jnp.linalg.norm(mano_obj.trans - mano_obj_true.trans))
+    root = float(jnp.degrees(se3.geodesic_distance(se3.so3_exp(mano_obj.pose[:3]), se3.so3_exp(mano_obj_true.pose[:3]))))
+    stages.append(_line("demo -> object frame", f"wrist {1000 * wrist:.1f} mm, hand rotation {root:.2f} deg", clock()))
+
+    sc = api.SampleConfig(model=model_cfg, sampler=cli.sampler_config(sampler), select="best")
+    res = api.sample(params, cloud, mano_obj, keys[1], num_grasps=num_grasps, config=sc, hand=hand)
+    grasps_obj = res.grasps.block_until_ready()
+    stages.append(_line("sampling (object frame)", f"{num_grasps} grasps, best: {100 * float(res.region_distance[0]):.1f}"
+                        f" cm to P_region, {float(jnp.degrees(res.angle[0])):.1f} deg to D_direct", clock(),
+                        "  (first call: compiles)"))
+
+    obs_b, img_b = observe(mesh, cam, cam_from_b, NEW_POSE_NOISE, keys[2], min_faces=faces)
+    est_b = reg.register(model.points, model.normals, obs_b, config=reg_config)
+    est_b.camera_from_object.block_until_ready()
+    e = frames.pose_error(est_b.camera_from_object, cam_from_b)
+    adds = reg.symmetric_error(model.points, est_b.camera_from_object, cam_from_b)
+    stages.append(_line("registration, new pose", f"rot {float(e.rotation):.2f} deg, trans {1000 * float(e.translation):.1f}"
+                        f" mm, ADD-S {1000 * float(adds):.1f} mm ({int(img_b.mask.sum())} px)", clock()))
+
+    grasps_base = robot_grasps(grasps_obj, cam, est_b.camera_from_object)
+    exact_base = robot_grasps(grasps_obj, cam, cam_from_b)
+    d, ang = grasp_errors(grasps_base, exact_base)
+    stages.append(_line("grasps -> robot base frame", f"grasp centres {1000 * float(jnp.median(d)):.1f} mm (max "
+                        f"{1000 * float(d.max()):.1f}), {float(jnp.median(ang)):.2f} deg from the exact pose", clock()))
+
+    out = check_in_pose(obj, grasps_base, base_from_b)
+    held = np.asarray(out.outcome) == 0
+    exact = check_in_pose(obj, exact_base, base_from_b) if check_exact else None
+    comp = metrics.task_compliance(obj, np.asarray(se3.invert(base_from_b) @ grasps_base),
+                                   task_part(category, task).part, np.asarray(res.target.rot))
+    ok = metrics.task_success(held, comp.compliant)
+    note = "" if exact is None else f"; exact pose {int((np.asarray(exact.outcome) == 0).sum())}/{num_grasps} held"
+    stages.append(_line("simulated check in the new pose", f"{int(held.sum())}/{num_grasps} held, "
+                        f"{int(ok.sum())} task-oriented{note}", clock(), "  (plain MuJoCo)"))
+
+    if grasps_out:
+        gs = grasp_file.grasp_set(np.asarray(grasps_base, np.float64), "base", score=np.asarray(res.loss),
+                                  outcome=np.asarray(out.outcome), object_name=obj.name,
+                                  frame_from_object=np.asarray(frames.frame_from_object(
+                                      frames.SceneFrames(cam.base_from_camera, est_b.camera_from_object), "base")))
+        grasp_file.write_grasps(grasps_out, gs)
+        print(f"grasps (robot base frame): {grasps_out}")
+    return {"stages": stages, "object": obj.name, "camera_from_object_true": (cam_from_a, cam_from_b),
+            "camera_from_object_estimated": (est_a.camera_from_object, est_b.camera_from_object),
+            "mano_object_true": mano_obj_true, "mano_object": mano_obj, "grasps_object": grasps_obj,
+            "grasps_base": grasps_base, "grasps_base_exact": exact_base, "outcome": np.asarray(out.outcome),
+            "outcome_exact": None if exact is None else np.asarray(exact.outcome), "task_success": ok}
+
+
+# --- partial cloud vs full cloud after registration -----------------------------------------
+
+def compare(cases, *, params, model_cfg, sampler: str, num_grasps: int, seed: int, out_json: str, out_md: str):
+    """Each case: one view of the object (no hand), the hand in the camera frame; grasps sampled
+    (a) on the partial cloud in the camera frame and (b) on the full cloud in the object frame
+    after registration; both mapped into the true object frame and checked."""
+    from tqdm import tqdm
+    cam = make_camera()
+    hand = builtin_hand()
+    sc = api.SampleConfig(model=model_cfg, sampler=cli.sampler_config(sampler), select="best")
+    rows = []
+    for k, (category, task) in enumerate(tqdm(cases, desc="demonstrations")):
+        obj = make_object(category, 2_000_000)
+        mesh = to_trimesh(obj)
+        model = sample_surface(obj, MODEL_POINTS, seed=seed)
+        full = sample_surface(obj, CLOUD_POINTS, seed=seed + 1).points
+        demo = generate_demo(obj, task, seed, model=hand)
+        mano_obj = mano_lib.ManoParams(*(jnp.asarray(x, jnp.float32) for x in demo.params))
+        base_from_obj = object_pose((0.5 + 0.03 * np.sin(k), 0.03 * np.cos(k)), 0.7 * k)
+        cam_from_obj = frames.scene_frames(cam.base_from_camera, base_from_object=base_from_obj).camera_from_object
+        mano_cam = frames.mano_to_frame(mano_obj, cam_from_obj)
+        keys = jax.random.split(jax.random.PRNGKey(seed + k), 4)
+        img = depth.render_depth(mesh, cam_from_obj, cam.intr, cam.height, cam.width, depth.depth_noise(**DEMO_NOISE),
+                                 keys[0])
+        pts, valid = depth.depth_to_cloud(img.depth, cam.intr, img.mask)
+        partial = depth.resample_points(pts, valid, CLOUD_POINTS, keys[1])
+        target_true = api.sample(params, full, mano_obj, keys[2], num_grasps=1, config=sc, hand=hand).target
+        part = task_part(category, task).part
+        record = {"object": obj.name, "task": task, "part": part, "visible_pixels": int(valid.sum())}
+        # (a) the partial cloud, camera frame
+        res_a = api.sample(params, partial, mano_cam, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
+        grasps_a = se3.invert(cam_from_obj) @ res_a.grasps
+        # (b) registration, full cloud, object frame
+        est = reg.register(model.points, model.normals, partial[:OBSERVED_POINTS])
+        mano_est = frames.demo_to_object_frame(frames.CameraDemo(mano_cam, est.camera_from_object))
+        res_b = api.sample(params, full, mano_est, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
+        grasps_b = se3.invert(cam_from_obj) @ est.camera_from_object @ res_b.grasps
+        record["registration_adds_mm"] = 1000 * float(reg.symmetric_error(model.points, est.camera_from_object,
+                                                                         cam_from_obj))
+        for name, g in (("partial", grasps_a), ("registered_full", grasps_b)):
+            g = np.asarray(g, np.float64)
+            out = check_in_pose(obj, np.asarray(base_from_obj) @ g, base_from_obj)
+            held = np.asarray(out.outcome) == 0
+            comp = metrics.task_compliance(obj, g, part, np.asarray(target_true.rot))
+            region = metrics.region_criterion(g, np.asarray(target_true.point), np.asarray(target_true.rot))
+            record[name] = {"held_pct": float(100 * held.mean()), "compliant_pct": float(100 * comp.compliant.mean()),
+                            "task_success_pct": float(100 * metrics.task_success(held, comp.compliant).mean()),
+                            "best_task_success": bool(metrics.task_success(held, comp.compliant)[0]),
+                            "authors_criterion_pct": float(100 * np.mean(region))}
+        rows.append(record)
+    summary = {m: {k: float(np.mean([r[m][k] for r in rows])) for k in rows[0][m]}
+               for m in ("partial", "registered_full")}
+    result = {"command": f"python -m experiments.camera_demo --compare {len(cases)} --num-grasps {num_grasps} "
+                         f"--sampler {sampler} --seed {seed}",
+              "date": datetime.date.today().isoformat(), "backend": jax.default_backend(),
+              "num_grasps": num_grasps, "sampler": sampler, "summary": summary, "cases": rows}
+    atomic.atomic_write_text(out_json, json.dumps(result, indent=1) + "\n")
+    lines = [f"# Partial cloud vs full cloud after registration ({len(rows)} test demonstrations)", "",
+             f"`{result['command']}` ({result['date']}, {result['backend']}); {num_grasps} grasps per demonstration,"
+             " sorted by guidance loss; held = plain-MuJoCo check at the object's true pose.", "",
+             "| method | held | task-compliant | task-oriented success | best grasp task-oriented | authors' criterion |",
+             "|---|---|---|---|---|---|"]
+    for m, label in (("partial", "partial cloud, camera frame"), ("registered_full", "registration + full cloud")):
+        s = summary[m]
+        lines.append(f"| {label} | {s['held_pct']:.1f} % | {s['compliant_pct']:.1f} % | {s['task_success_pct']:.1f} % "
+                     f"| {100 * s['best_task_success']:.0f} % | {s['authors_criterion_pct']:.1f} % |")
+    lines += ["", "| object | task | visible px | registration ADD-S | partial: held / task | full: held / task |",
+              "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['object']} | {r['task']} | {r['visible_pixels']} | {r['registration_adds_mm']:.1f} mm | "
+                     f"{r['partial']['held_pct']:.0f} / {r['partial']['task_success_pct']:.0f} % | "
+                     f"{r['registered_full']['held_pct']:.0f} / {r['registered_full']['task_success_pct']:.0f} % |")
+    atomic.atomic_write_text(out_md, "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    cli.add_params_arguments(ap, "checkpoint (.npz); default hgd_jax.load_pretrained()")
+    ap.add_argument("--backbone", default="dit", choices=("dit", "mlp"))
+    ap.add_argument("--category", default="power_drill")
+    ap.add_argument("--task", default="use", choices=("use", "hold", "liftup", "handover"))
+    ap.add_argument("--object-seed", type=int, default=2_000_000, help="test-split instance seed")
+    ap.add_argument("--num-grasps", type=int, default=8)
+    cli.add_sampler_argument(ap, "small", choices=("paper", "small", "tiny"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--grasps-out", default="camera_grasps.json", help="grasp file (.json / .npz), robot base frame")
+    ap.add_argument("--no-exact-check", action="store_true", help="skip checking the exact-pose grasps")
+    ap.add_argument("--compare", type=int, default=0, metavar="N",
+                    help=f"compare partial-cloud and registered full-cloud sampling on N (<= {len(COMPARE_CASES)}) "
+                         "test demonstrations instead")
+    ap.add_argument("--out", default="experiments/results/camera_partial_vs_full", help="--compare: result stem")
+    a = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    params, model_cfg, src = cli.load_model(a.params, a.backbone, small=False, seed=a.seed)
+    print(f"checkpoint: {src}; backend {jax.default_backend()}")
+    if a.compare:
+        if not 1 <= a.compare <= len(COMPARE_CASES):
+            raise SystemExit(f"--compare takes 1..{len(COMPARE_CASES)}")
+        return compare(COMPARE_CASES[:a.compare], params=params, model_cfg=model_cfg, sampler=a.sampler,
+                       num_grasps=a.num_grasps, seed=a.seed, out_json=a.out + ".json", out_md=a.out + ".md")
+    print(f"{'stage':34s} {'error against the ground truth':62s} {'time':>9s}")
+    out = run_chain(a.category, a.task, params=params, model_cfg=model_cfg, sampler=a.sampler,
+                    num_grasps=a.num_grasps, seed=a.seed, object_seed=a.object_seed, check_exact=not a.no_exact_check,
+                    grasps_out=a.grasps_out)
+    print(f"total {time.perf_counter() - t0:.1f} s")
+    return out
+
+
+if __name__ == "__main__":
+    main()
