@@ -399,7 +399,8 @@ def real_val_items(cache_dir: str | None = None) -> list[MeshItem]:
 
 def make_object_check(labeller: str, cfg):
     """(check(obj, poses (G, 4, 4)) -> outcome codes (G,), labeller name): MJX with every object
-    padded to one layout (one compile for all meshes), or the plain-MuJoCo reference."""
+    padded to one layout and every call of one batch shape (one compile for all meshes), or the
+    plain-MuJoCo reference."""
     from hgd_jax import sim
     use_mjx = labeller == "mjx" or (labeller == "auto" and jax.devices()[0].platform != "cpu")
     if not use_mjx:
@@ -408,8 +409,11 @@ def make_object_check(labeller: str, cfg):
     pads = padding_objects((0, 0, 0, 16))  # from_trimesh keeps <= 16 hulls
 
     def check(obj, poses):
+        # no collision prescreen: every object's grasps then run as one chunk of one shape, so the
+        # protocol compiles once for the whole run (the prescreen would pad each object's free
+        # grasps to its own power of two, one compile per size); the outcomes are the same
         checker = sim.make_checker([obj, *pads], cfg)
-        return np.asarray(checker.check(np.zeros(len(poses), np.int64), poses).outcome)
+        return np.asarray(checker.check(np.zeros(len(poses), np.int64), poses, prescreen=False).outcome)
     return check, "mjx"
 
 
