@@ -92,6 +92,16 @@ class SimConfig:
         for k, v in pos.items():
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"SimConfig.{k} must be finite and > 0, got {v!r}")
+        for k in _NON_NEGATIVE:
+            v = getattr(self, k)
+            if v is None and k in ("density", "friction"):
+                continue
+            if not (v >= 0 and (np.isfinite(v) or k in _MAY_BE_INF)):  # NaN fails v >= 0
+                bound = "" if k in _MAY_BE_INF else "finite and "
+                raise ValueError(f"SimConfig.{k} must be {bound}>= 0, got {v!r}")
+        for k in ("contact_solref", "contact_solimp"):
+            if not np.all(np.isfinite(np.asarray(getattr(self, k), float))):
+                raise ValueError(f"SimConfig.{k} must be finite, got {getattr(self, k)!r}")
         for k in ("substeps", "solver_iterations", "ls_iterations", "chunk_size", "max_hull_vertices"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1")
@@ -108,6 +118,13 @@ class SimConfig:
 
     def n_ticks(self, seconds: float) -> int:
         return max(1, int(round(seconds / self.tick)))
+
+
+# fields that must be >= 0 (and not NaN); those in _MAY_BE_INF may be inf ("no limit")
+_NON_NEGATIVE = ("finger_armature", "hand_armature", "density", "min_mass", "friction", "torsional_friction",
+                 "lift_time", "lift_height", "shake_time", "shake_amplitude", "shake_angle", "shake_frequency",
+                 "hold_time", "collision_depth", "slip_distance", "slip_angle", "max_speed")
+_MAY_BE_INF = ("slip_distance", "slip_angle", "max_speed")
 
 
 def default_config(**overrides) -> SimConfig:
