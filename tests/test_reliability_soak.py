@@ -1,0 +1,55 @@
+"""benchmarks.soak at its CPU size: the stages count grasps, trials and non-finite values, write
+their JSON after every call, and a soak stopped after one call and run again ends with the record
+of an uninterrupted one (the calls' inputs depend only on the seed and their index)."""
+import json
+
+import pytest
+
+from benchmarks import soak
+
+TINY = ["--model", "tiny", "--schedule", "small", "--sim", "mujoco", "--grasps", "16", "--trials", "10",
+        "--objects", "3", "--objects-per-call", "2", "--grasps-per-object", "4", "--candidates-per-object", "3",
+        "--points", "64"]
+VOLATILE = ("seconds", "device_bytes", "device_peak_bytes", "host_rss_bytes")
+
+
+def _rows(path, stage):
+    rec = json.loads(path.read_text())
+    return [{k: v for k, v in r.items() if k not in VOLATILE} for r in rec["stages"][stage]["per_call"]], rec
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    out = tmp_path_factory.mktemp("soak") / "whole.json"
+    assert soak.main(TINY + ["--out", str(out)]) == 0
+    return out
+
+
+def test_the_stages_count_everything(whole):
+    rec = json.loads(whole.read_text())
+    s, m = rec["summary"]["sample"], rec["summary"]["sim"]
+    assert s["calls_done"] == s["calls"] == 2 and s["grasps"] == 16 and s["hands"] == 4
+    assert s["nonfinite"] == 0 and s["flag_disagrees"] == 0
+    assert m["calls_done"] == m["calls"] and m["trials"] >= 10 and sum(m["outcomes"].values()) == m["trials"]
+    assert m["nonfinite_other"] == 0 and m["bad_outcome_codes"] == 0
+    for row in rec["stages"]["sample"]["per_call"] + rec["stages"]["sim"]["per_call"]:
+        assert row["host_rss_bytes"] > 0 and "device_bytes" in row  # memory after every call
+
+
+def test_a_stopped_soak_resumes_to_the_uninterrupted_record(whole, tmp_path):
+    out = tmp_path / "part.json"
+    assert soak.main(TINY + ["--stage", "sample", "--max-calls", "1", "--out", str(out)]) == 0
+    first, _ = _rows(out, "sample")
+    assert [r["call"] for r in first] == [0]
+    assert soak.main(TINY + ["--out", str(out)]) == 0
+    for stage in ("sample", "sim"):
+        got, rec = _rows(out, stage)
+        want, ref = _rows(whole, stage)
+        assert got == want, stage
+    assert {k: v for k, v in rec["summary"]["sample"].items() if k not in ("device_bytes", "host_rss")} == \
+        {k: v for k, v in ref["summary"]["sample"].items() if k not in ("device_bytes", "host_rss")}
+
+
+def test_other_settings_are_refused(whole):
+    with pytest.raises(SystemExit, match="other settings"):
+        soak.main([a if a != "16" else "24" for a in TINY] + ["--out", str(whole)])
