@@ -1,6 +1,6 @@
 """From a camera to the robot: frames, depth views, object registration, grasp files.
 
-The paper's transfer and inference phases around the sampler (docs/camera.md):
+The paper's transfer and inference phases around the sampler:
 
 - :mod:`~hgd_jax.perception.frames`: object, camera and robot-base frames (``a_from_b``
   (4, 4) transforms, :class:`SceneFrames`); a demonstration seen in the camera frame moved
