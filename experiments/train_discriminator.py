@@ -8,14 +8,16 @@ every 340th training object and every 64th validation object::
     nice -n 10 python -m experiments.make_dataset --world --split val --labeller mujoco --shard-objects 1 \
         --candidates-per-object 96 --num-processes 64 --process-id 0 --out data_cache/disc_labels
     python -m experiments.make_dataset --merge --out data_cache/disc_labels
-    nice -n 10 python -m experiments.train_discriminator --labels data_cache/disc_labels \
-        --out runs/discriminator-cpu --result experiments/results/discriminator-cpu.json
+    nice -n 10 python -m experiments.train_discriminator --labels data_cache/disc_labels --model small \
+        --steps 3000 --grasps-per-object 16 --out runs/discriminator-cpu --result experiments/results/discriminator-cpu.json
 
 GPU (the world's label shards, docs/labels.md)::
 
-    python -m experiments.train_discriminator --labels data/labels --eval-splits val,real_val --steps 20000 \
-        --batch-objects 64 --grasps-per-object 64 --cloud-workers 14 --out runs/discriminator \
-        --result experiments/results/discriminator-gpu.json
+    python -m experiments.train_discriminator --labels data/labels --eval-splits val,real_val --num-points 512 \
+        --clouds-only --cloud-workers 2             # here: the clouds, once (data_cache/discriminator_clouds_512.npz)
+    python -m experiments.train_discriminator --labels data/labels --eval-splits val,real_val --num-points 512 \
+        --steps 20000 --steps-per-call 500 --batch-objects 64 --grasps-per-object 64 --time-limit 480 \
+        --out runs/discriminator --result experiments/results/discriminator-gpu.json   # add --resume after the first call
 
 Data: ``--labels DIR``, label shards (:func:`hgd_jax.data.label_shards.iter_label_shards`: every
 antipodal candidate with its outcome code, failures included; shards labelled with
@@ -63,8 +65,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-splits", default="val", help="comma-separated held-out splits")
     p.add_argument("--max-objects", type=int, default=None, help="at most this many training objects")
     p.add_argument("--num-points", type=int, default=1024, help="cloud points per object (the benchmark's 1024)")
-    p.add_argument("--cloud-cache", default="data_cache/discriminator_clouds.npz",
-                   help="npz of object clouds, read and extended ('' for none)")
+    p.add_argument("--cloud-cache", default=None,
+                   help="npz of object clouds, read and extended (default data_cache/discriminator_clouds_<N>.npz, "
+                        "N = --num-points; '' for none)")
     p.add_argument("--cloud-workers", type=int, default=1, help="processes rebuilding objects for their clouds")
     p.add_argument("--model", choices=("default", "small"), default="default")
     p.add_argument("--steps", type=int, default=2000)
@@ -84,6 +87,8 @@ def parse_args(argv=None):
     p.add_argument("--clouds-only", action="store_true",
                    help="build --cloud-cache for the splits and exit (e.g. here, before carrying it to a GPU)")
     args = p.parse_args(argv)
+    if args.cloud_cache is None:
+        args.cloud_cache = f"data_cache/discriminator_clouds_{args.num_points}.npz"
     if args.out is None and not args.clouds_only:
         p.error("--out is required (unless --clouds-only)")
     return args
