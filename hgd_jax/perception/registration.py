@@ -9,7 +9,11 @@ Method (fixed sizes, one jitted function, vmappable over objects):
 1. **Global start.**  ``num_rotations`` rotations spread evenly over SO(3) (a
    super-Fibonacci spiral, a NumPy constant) are tried in one batched pass.  Each starts
    with the translation that puts the centroid of the model points facing the camera under
-   that rotation on the observation's centroid, then takes ``global_steps`` ICP steps
+   that rotation on the observation's centroid, moved along the view until the near sides
+   agree (the 5 % quantile of the depths of those model points and of the observed points),
+   takes ``shift_steps`` mean-shift steps up the kernel correlation of the observation with
+   the camera-facing model points (kernel width from ``shift_sigma_start`` to
+   ``shift_sigma_end``), then ``global_steps`` ICP steps
    (below) whose inlier distance shrinks from ``global_gate`` to ``global_trunc``, and is
    scored by a truncated point-to-plane chamfer distance: the mean over observed points of
    ``min(r, trunc)^2``, r the point-to-plane residual to the nearest model point, with the
@@ -232,6 +236,17 @@ def _mean_shift(obs, w, model, normals, rot, t, sigma):
     return t + jnp.where(total > 1e-12, step, 0.0)
 
 
+FRONT_QUANTILE = 0.05  # the near side of a cloud along the view: this quantile of its depths
+
+
+def _low_quantile(x, mask, q: float):
+    """The ``q`` quantile of the entries of x (N,) where mask (N,) is set (x's minimum when none is)."""
+    n = jnp.sum(mask)
+    srt = jnp.sort(jnp.where(mask, x, jnp.inf))
+    k = jnp.clip(jnp.floor(q * n).astype(jnp.int32), 0, x.shape[0] - 1)
+    return jnp.where(n > 0, srt[k], jnp.min(x))
+
+
 def _global_candidates(obs, w, model, normals, rots, shift_steps, icp_steps, knobs):
     """Global starts from the rotations rots (R, 3, 3): scores (R,) and poses (R, 4, 4)
     (camera_from_object) after ``shift_steps`` mean-shift translation steps and ``icp_steps``
@@ -243,14 +258,17 @@ def _global_candidates(obs, w, model, normals, rots, shift_steps, icp_steps, kno
         np.arange(shift_steps, dtype=np.float32) / max(shift_steps - 1, 1))
     gates = knobs.global_gate * (knobs.global_trunc / knobs.global_gate) ** (
         np.arange(icp_steps, dtype=np.float32) / max(icp_steps - 1, 1))  # coarse to fine
+    obs_front = _low_quantile(obs @ view, w > 0, FRONT_QUANTILE)  # depth of the observation's near side
 
     def one(rot):
         facing = (jnp.einsum("ij,mj->mi", rot, normals) @ view) < 0.0  # (M,) model normals toward the camera
         fw = facing.astype(obs.dtype)
         c_vis = jnp.where(jnp.sum(fw) > 0, jnp.sum(fw[:, None] * model, 0) / jnp.maximum(jnp.sum(fw), 1.0),
                           jnp.mean(model, 0))
-        t, _ = jax.lax.scan(lambda t, sig: (_mean_shift(obs, w, model, normals, rot, t, sig), None),
-                            centroid - rot @ c_vis, sigmas)
+        t = centroid - rot @ c_vis
+        # along the view: the model's near side (its facing points) onto the observation's near side
+        t = t + (obs_front - _low_quantile((model @ rot.T + t) @ view, facing, FRONT_QUANTILE)) * view
+        t, _ = jax.lax.scan(lambda t, sig: (_mean_shift(obs, w, model, normals, rot, t, sig), None), t, sigmas)
         pose = _icp(obs, w, model, normals, se3.make_pose(rot, t), knobs, gates)
         _, d2, r = _match(pose, obs, model, normals)
         return _robust_score(d2, r, w, knobs.global_trunc, knobs.global_gate), pose
