@@ -1,6 +1,6 @@
 """From a camera to the robot: the paper's transfer and inference phases around the sampler.
 
-    python -m experiments.camera_demo [--category power_drill --task use] [--grasps-out camera_grasps.json]
+    python -m experiments.camera_demo [--category hammer --task use] [--grasps-out camera_grasps.json]
     python -m experiments.demo --from-camera [the same options]
     python -m experiments.camera_demo --compare 8     # partial cloud vs full cloud after registration
 
@@ -118,10 +118,13 @@ def check_in_pose(obj, grasps_base, base_from_object_true, sim_config=None):
 
 
 def grasp_errors(estimated, exact):
-    """Per grasp: distance of the grasp centres [m] and rotation angle [deg] between grasps (N, 4, 4)."""
-    c = jnp.array([0.0, 0.0, 0.1034, 1.0])
-    d = jnp.linalg.norm((estimated @ c)[:, :3] - (exact @ c)[:, :3], axis=-1)
-    return d, jnp.degrees(se3.geodesic_distance(se3.pose_rot(estimated), se3.pose_rot(exact)))
+    """Per grasp: distance of the grasp centres [m] and rotation angle [deg] between grasps (N, 4, 4)
+    (NumPy, float64)."""
+    a, b = np.asarray(estimated, np.float64), np.asarray(exact, np.float64)
+    c = np.array([0.0, 0.0, 0.1034, 1.0])
+    d = np.linalg.norm((a @ c)[:, :3] - (b @ c)[:, :3], axis=-1)
+    cos = (np.einsum("nij,nij->n", a[:, :3, :3], b[:, :3, :3]) - 1.0) / 2.0
+    return d, np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 class Timer:
@@ -210,8 +213,8 @@ def run_chain(category: str, task: str, *, params, model_cfg, sampler: str = "sm
     grasps_base = robot_grasps(grasps_obj, cam, est_b.camera_from_object)
     exact_base = robot_grasps(grasps_obj, cam, cam_from_b)
     d, ang = grasp_errors(grasps_base, exact_base)
-    stages.append(_line("grasps -> robot base frame", f"grasp centres {1000 * float(jnp.median(d)):.1f} mm (max "
-                        f"{1000 * float(d.max()):.1f}), {float(jnp.median(ang)):.2f} deg from the exact pose", clock()))
+    stages.append(_line("grasps -> robot base frame", f"grasp centres {1000 * float(np.median(d)):.1f} mm (max "
+                        f"{1000 * float(d.max()):.1f}), {float(np.median(ang)):.2f} deg from the exact pose", clock()))
 
     out = check_in_pose(obj, grasps_base, base_from_b)
     held = np.asarray(out.outcome) == 0
@@ -318,7 +321,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     cli.add_params_arguments(ap, "checkpoint (.npz); default hgd_jax.load_pretrained()")
     ap.add_argument("--backbone", default="dit", choices=("dit", "mlp"))
-    ap.add_argument("--category", default="power_drill")
+    ap.add_argument("--category", default="hammer")
     ap.add_argument("--task", default="use", choices=("use", "hold", "liftup", "handover"))
     ap.add_argument("--object-seed", type=int, default=2_000_000, help="test-split instance seed")
     ap.add_argument("--num-grasps", type=int, default=8)
