@@ -52,6 +52,7 @@ from hgd_jax import api, atomic, metrics, se3
 from hgd_jax.demos import generate_demo, task_part
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.hand.targets import demo_to_target
 from hgd_jax.objects import make_object, sample_surface, to_trimesh
 from hgd_jax.perception import depth, frames, grasp_file, registration as reg
 
@@ -266,7 +267,7 @@ def compare(cases, *, params, model_cfg, sampler: str, num_grasps: int, seed: in
                                  keys[0])
         pts, valid = depth.depth_to_cloud(img.depth, cam.intr, img.mask)
         partial = depth.resample_points(pts, valid, CLOUD_POINTS, keys[1])
-        target_true = api.sample(params, full, mano_obj, keys[2], num_grasps=1, config=sc, hand=hand).target
+        target_true = demo_to_target(mano_obj, jnp.asarray(full), model=hand)  # the task metric's target
         part = task_part(category, task).part
         record = {"object": obj.name, "task": task, "part": part, "visible_pixels": int(valid.sum())}
         # (a) the partial cloud, camera frame
