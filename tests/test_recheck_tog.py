@@ -7,7 +7,7 @@ import pytest
 from experiments import benchmark_tog, recheck_tog
 from hgd_jax.demos import scoring
 from hgd_jax import se3
-from hgd_jax.sim import COLLISION, NO_CONTACT
+from hgd_jax.sim import NO_CONTACT, SUCCESS
 
 
 @pytest.fixture(scope="module")
@@ -74,12 +74,17 @@ def test_sim_set_reaches_the_check_and_is_recorded(small_result, tmp_path, capsy
     src, demos = small_result
     res = json.loads(src.read_text())
     assert res["meta"]["sim_config"]["min_mass"] == pytest.approx(0.02)  # the run records its check
-    # every start pose penetrates by more than -1 m: all collisions, if the override is used
+    assert any(c["outcome"] == SUCCESS for r in res["methods"].values() for c in r["cases"])  # something to lose
+    # no grasp may move or turn at all while shaken: no success, if the override is used
     out = recheck_tog.main([str(src), "--sim", "reference", "--demos", str(demos), "--out", str(tmp_path / "re.json"),
-                            "--sim-set", "collision_depth=-1", "min_mass=0"])
-    for r in out["methods"].values():
-        assert [c["outcome"] for c in r["cases"]] == [COLLISION] * r["n"]
-    assert out["meta"]["sim_config"]["min_mass"] == 0.0 and out["meta"]["sim_config"]["collision_depth"] == -1.0
+                            "--sim-set", "slip_distance=0", "slip_angle=0", "min_mass=0"])
+    for m, r in out["methods"].items():
+        assert SUCCESS not in [c["outcome"] for c in r["cases"]] and r["success"] == 0.0
+        was = [c["outcome"] for c in res["methods"][m]["cases"]]
+        now = [c["outcome"] for c in r["cases"]]
+        assert [n for w, n in zip(was, now) if w != SUCCESS] == [w for w in was if w != SUCCESS]  # the rest unchanged
+    cfg = out["meta"]["sim_config"]
+    assert cfg["min_mass"] == 0.0 and cfg["slip_distance"] == 0.0 and cfg["slip_angle"] == 0.0
     capsys.readouterr()
     with pytest.raises(SystemExit):
         recheck_tog.main([str(src), "--demos", str(demos), "--out", str(tmp_path / "x.json"), "--sim-set", "min_mass=x"])
