@@ -430,6 +430,12 @@ def stage_attention(ctx: StageContext) -> None:
             "attention.log")
 
 
+def stage_registration(ctx: StageContext) -> None:
+    ctx.run(_py("benchmarks.registration", "--timing-only", "--batch", ctx.opt("batch"),
+                "--out", ctx.path("registration-gpu.json")),
+            "registration.log")
+
+
 LABEL_MARGIN_S = 25  # the labeller's start (imports, the world's first objects) before its budget counts
 
 
@@ -507,6 +513,8 @@ STAGES: dict = {
                              {"cpus": "0,1", "batches": "64,1024", "child_timeout": "20"}),
     "attention": Stage(stage_attention, 90, "the DiT's attention vs jax.nn.dot_product_attention (xla, cudnn)",
                        {"grasps": "", "reps": "", "inner": "", "dtype": "", "variants": ""}),
+    "registration": Stage(stage_registration, 90, "time per object registration (single view, and vmapped views)",
+                          {"batch": "8"}),
     "label": Stage(stage_label, 480, "world shards MJX-labelled into labels/ to the stage's end (skip: a carried manifest)",
                    {"split": "train", "shard_objects": "16", "candidates": "1024", "labeller": "mjx",
                     "world_source": "auto", "workers": "14", "chunk": "8192", "pad_layout": "5,1,12,16",
