@@ -170,6 +170,10 @@ def time_batch(objects, intr, base_from_camera, batch: int, repeats: int):
 
 
 def time_single(objects, intr, base_from_camera, repeats: int):
+    """Wall / CPU seconds of warm :func:`register` calls on one view.  ``compile_s`` is the wall
+    time of this section's first call: the compile time with ``--timing-only``; after the
+    accuracy section (same config and shapes, already compiled) it is one more warm call, and
+    the compile shows in that section's first run (``runs[0].wall_s``)."""
     _, _, mesh, pts, nrm = objects[0]
     obs, _ = observe(mesh, true_pose(base_from_camera, 0, 0), intr, depth.depth_noise(**BASE), 0)
     t0 = time.perf_counter()
@@ -276,7 +280,7 @@ def main(argv=None) -> dict:
                   f"{o['pose_within_5deg_5mm_pct']:.0f} % | {o['median_adds_mm']:.2f} mm |")
     t = timing["single"]
     print(f"time per registration ({backend}): {t['median_wall_s']:.3f} s wall, {t['median_cpu_s']:.3f} s CPU "
-          f"(compile {t['compile_s']:.1f} s); vmap x{timing['vmap']['batch']}: "
+          f"(first call {t['compile_s']:.1f} s); vmap x{timing['vmap']['batch']}: "
           f"{timing['vmap']['median_wall_s_per_view']:.3f} s per view; load average {load_start} -> {os.getloadavg()}")
     print(f"wrote {out}")
     return result
