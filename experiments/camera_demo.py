@@ -2,7 +2,7 @@
 
     python -m experiments.camera_demo [--category hammer --task use] [--grasps-out camera_grasps.json]
     python -m experiments.demo --from-camera [the same options]
-    python -m experiments.camera_demo --compare 8     # partial cloud vs full cloud after registration
+    python -m experiments.camera_demo --compare 12    # partial cloud vs full cloud after registration
 
 The chain (every stage prints its error against the ground truth and its time):
 
@@ -33,7 +33,8 @@ The chain (every stage prints its error against the ground truth and its time):
 the object (after the hand has left): sampling on the partial cloud directly in the camera
 frame, and registering the model and sampling on its full cloud in the object frame; both
 are checked in simulation and scored for task compliance (:mod:`hgd_jax.metrics`), and the
-result goes to ``experiments/results/camera_partial_vs_full.{json,md}``.
+result goes to ``experiments/results/camera_partial_vs_full.{json,md}``.  ``docs/camera.md`` shows the
+chain's output, the comparison and the frames and grasp-file conventions.
 """
 from __future__ import annotations
 
