@@ -24,7 +24,7 @@ schedule.
 A schedule is a name with optional ``key=value`` overrides after a colon:
 ``paper`` (:class:`SamplerConfig`, 70 x 2 + 50), ``langevin:num_levels=7,refine_steps=1``
 (a shorter Langevin schedule), ``flow`` (:func:`hgd_jax.diffusion.probability_flow.default_config`),
-``flow:num_steps=6,rho=5,churn=0.3`` (a :class:`FlowConfig`).  Keys of
+``flow:num_steps=6,rho=5,churn=0.3`` or ``flow:solver=euler,num_steps=11`` (a :class:`FlowConfig`).  Keys of
 :class:`SamplerKnobs` (``step_size``, ``noise_scale``, ``guidance_scale``,
 ``refine_guidance``) set that schedule's knobs instead.  Tune on ``val``; report on ``test``.
 """
@@ -58,10 +58,12 @@ KNOB_FIELDS = sampler_lib.SamplerKnobs._fields
 def _number(text: str):
     if text.lower() in ("true", "false"):
         return text.lower() == "true"
-    try:
-        return int(text)
-    except ValueError:
-        return float(text)
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text  # a name, e.g. solver=euler
 
 
 def parse_schedule(spec: str):
@@ -161,7 +163,8 @@ def main(argv=None) -> int:
                "outcome_pct": {n: float((outcome == k).mean() * 100) for k, n in enumerate(sim.OUTCOME_NAMES)},
                "minus_first_pct": float(diff.mean()),
                "minus_first_se_pct": float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan"),
-               "per_category_success_pct": per_cat, "sampling_s_per_object": secs / len(objs)}
+               "per_category_success_pct": per_cat, "per_object_success_pct": [float(x) for x in per_object],
+               "sampling_s_per_object": secs / len(objs)}
         res["schedules"][spec] = row
         print(f"{spec}: {row['network_calls']} calls, success {row['success_pct']:.1f}% "
               f"({row['minus_first_pct']:+.1f} +- {row['minus_first_se_pct']:.1f} vs first), "

@@ -1,5 +1,6 @@
-"""Probability-flow sampler: modes of a known distribution in few steps, guidance alone,
-determinism, no retrace, network-call count, and the paper schedule left as it is."""
+"""Probability-flow sampler: modes of a known distribution in few steps, a Langevin corrector
+step as the paper's Langevin step, the drift gain, guidance
+alone, determinism, no retrace, network-call count, and the paper schedule left as it is."""
 import dataclasses
 
 import chex
@@ -74,7 +75,9 @@ def test_few_steps_land_on_the_known_poses(toy_samples):
 
 def test_counted_network_calls_match_num_calls():
     calls = []
-    for cfg in (FLOW, pf.FlowConfig(num_steps=4, denoise=False, refine_steps=3), pf.FlowConfig(num_steps=1)):
+    for cfg in (FLOW, pf.FlowConfig(num_steps=4, denoise=False, refine_steps=3), pf.FlowConfig(num_steps=1),
+                pf.FlowConfig(num_steps=4, solver="euler", corrector_steps=2, corrector_from=1, corrector_to=3,
+                              refine_steps=1)):
         n = [0]
 
         def counting(rot, trans, level):
@@ -85,6 +88,41 @@ def test_counted_network_calls_match_num_calls():
         jax.block_until_ready(out)
         calls.append((n[0], cfg.num_calls))
     assert all(a == b for a, b in calls), calls
+
+
+def test_a_corrector_step_is_the_paper_langevin_step_at_its_level():
+    """One corrector (gain 1) at sigma_max then the denoising step equals the paper's annealed
+    step at t = 1 (same key use, same noise) followed by the Tweedie move H + sigma^2 s."""
+    rot0, trans0 = sampler.prior_init(jax.random.PRNGKey(3), 4, 0.5)
+    key, knobs = jax.random.PRNGKey(4), sampler.default_knobs()
+    cfg = pf.FlowConfig(num_steps=1, corrector_steps=1)
+    assert cfg.num_calls == 2
+    paper = sampler.make_langevin_sampler(sampler.SamplerConfig(num_levels=1, steps_per_level=1, refine_steps=0))
+
+    @jax.jit
+    def both():
+        rot_p, trans_p = paper(mixture_score, rot0, trans0, key, knobs)
+        s = mixture_score(rot_p, trans_p, diffusion.NoiseLevel(jnp.float32(1.0), jnp.int32(0))) * FLOW.sigma_max ** 2
+        return pf.make_flow_sampler(cfg)(mixture_score, rot0, trans0, key, knobs), rot_p, trans_p, s
+    (rot, trans), rot_p, trans_p, s = both()
+    np.testing.assert_allclose(np.asarray(trans), np.asarray(trans_p + s[:, :3]), atol=2e-4)
+    np.testing.assert_allclose(np.asarray(rot), np.asarray(se3.so3_exp(s[:, 3:]) @ rot_p), atol=2e-4)
+    with pytest.raises(ValueError, match="solver"):
+        pf.FlowConfig(solver="rk4")
+    with pytest.raises(ValueError, match="corrector_gain"):
+        pf.FlowConfig(corrector_gain=0.0)
+
+
+def test_drift_gain_scales_the_flow_move():
+    """One denoising step moves H by lambda sigma^2 s: lambda times the probability-flow move."""
+    rot0, trans0 = sampler.prior_init(jax.random.PRNGKey(5), 4, 0.5)
+    key, knobs = jax.random.PRNGKey(6), sampler.default_knobs()
+    one, hot = jax.jit(lambda: [pf.make_flow_sampler(pf.FlowConfig(num_steps=1, drift_gain=g))(
+        mixture_score, rot0, trans0, key, knobs)[1] for g in (1.0, 1.5)])()
+    np.testing.assert_allclose(np.asarray(hot - trans0), 1.5 * np.asarray(one - trans0), rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(one - trans0))) > 0.1
+    with pytest.raises(ValueError, match="drift_gain"):
+        pf.FlowConfig(drift_gain=0.0)
 
 
 def _guided_zero_score(cfg, num):
@@ -248,7 +286,9 @@ def test_sample_config_schedule_names():
 
 
 @pytest.mark.parametrize("kw", [dict(num_steps=0), dict(sigma_min=1e-4), dict(sigma_max=0.9), dict(rho=0.0),
-                                dict(churn=-0.1), dict(sigma_min=0.5, sigma_max=0.4), dict(num_steps=1, denoise=False)])
+                                dict(churn=-0.1), dict(sigma_min=0.5, sigma_max=0.4), dict(num_steps=1, denoise=False),
+                                dict(corrector_steps=-1), dict(num_steps=4, corrector_from=4),
+                                dict(num_steps=4, corrector_from=2, corrector_to=2), dict(num_steps=4, corrector_to=5)])
 def test_bad_flow_configs_raise(kw):
     with pytest.raises(ValueError):
         pf.FlowConfig(**kw)

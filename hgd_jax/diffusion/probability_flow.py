@@ -56,14 +56,33 @@ over the flow's refine steps (rows ``num_steps ..`` of the table, scaled by
 ``refine_guidance`` instead of ``guidance_gain``; with no refine steps they join the last
 flow step).  In this mode the refine steps' score carries no guidance of its own.
 
+Solver: ``solver="heun"`` (above; 2 network calls per step) or ``"euler"`` (the Euler
+proposal alone, 1 call per step: twice the levels for the same calls).
+
+Drift gain (``drift_gain`` = lambda, static): the flow and denoising steps move by lambda
+times the probability-flow drift, ``dH/dsigma = -lambda sigma s``: for a Gaussian mode of
+width w the spread left at sigma = 0 is ``w (w^2 / (w^2 + sigma_max^2))^((lambda - 1) / 2)``,
+so lambda > 1 samples colder (narrow modes shrink most), as the paper's Langevin noise at
+``noise_scale`` = 0.5 does; 1: the probability flow.
+
+Langevin correctors (optional, the paper's step): before flow step i (before its churn),
+for ``corrector_from`` <= i < ``corrector_to``, ``corrector_steps`` Langevin steps at the level sigma_i,
+``v = c_i/2 s(H, sigma_i) + noise_scale sqrt(c_i) z`` with ``c_i = corrector_gain *
+step_size * (sigma_i / sigma_paper_min)^2`` (sigma_paper_min = sigma(t_min) of the paper's
+schedule, 0.0316): at gain 1 exactly the paper's annealed step at that level (it moves a
+grasp half way to the denoiser's estimate and adds noise of std ``noise_scale`` sigma_i),
+one network call each.  With guidance sub-steps their score carries no guidance (the
+sub-steps already push by the paper's whole guidance); in the drift mode it carries
+``alpha guidance_gain``.
+
 Refinement (optional, the paper's last phase): ``refine_steps`` noise-free guided steps at
 sigma_min, ``v = c/2 (s - alpha * refine_guidance * grad L)`` with c = ``step_size`` x
 ``refine_step_gain`` (1: exactly :mod:`hgd_jax.diffusion.langevin`'s refine step; with
 guidance sub-steps the guidance part is taken by those).  They sharpen samples towards a
 mode of the sigma_min density.
 
-Network calls per grasp: ``num_calls`` = 2 per Heun step, 1 for the final denoising step,
-1 per refine step.  Static sizes and levels live in :class:`FlowConfig`; the knobs are
+Network calls per grasp: ``num_calls`` = 2 per Heun step (1 per Euler step), 1 for the
+final denoising step, 1 per corrector and per refine step.  Static sizes and levels live in :class:`FlowConfig`; the knobs are
 :class:`hgd_jax.diffusion.langevin.SamplerKnobs` (traced: changing them never
 recompiles): ``guidance_scale`` (alpha), ``noise_scale`` (churn noise), ``refine_guidance``
 and ``step_size`` (refine steps).
@@ -84,6 +103,8 @@ from hgd_jax.diffusion.langevin import SamplerKnobs, ScoreFn
 
 SIGMA_T_MAX = diffusion.sigma_static(1.0)  # 0.736: the largest trained noise level (t = 1)
 SIGMA_T_MIN = diffusion.sigma_static(diffusion.T_MIN_TRAIN)  # 0.00316: the smallest trained level
+SIGMA_PAPER_MIN = diffusion.sigma_static(diffusion.T_MIN_SAMPLE)  # 0.0316: the paper schedule's last level
+SOLVERS = ("heun", "euler")
 
 
 def time_of_sigma(sig) -> np.ndarray:
@@ -98,7 +119,7 @@ def time_of_sigma(sig) -> np.ndarray:
 class FlowConfig:
     """Static settings of the probability-flow sampler (hashable; each value compiles once).
 
-    num_steps: noise-level intervals (Heun steps; the last is an Euler step when ``denoise``).
+    num_steps: noise-level intervals (solver steps; the last is an Euler step when ``denoise``).
     sigma_max / sigma_min: first / last positive noise level (dimensionless: rad and network
       units), within the trained range [SIGMA_T_MIN, SIGMA_T_MAX].
     rho: Karras exponent (1: levels evenly spaced in sigma; larger: denser at low noise).
@@ -109,6 +130,13 @@ class FlowConfig:
     guidance_substeps: 0: guidance in the drift of the flow steps; M > 0: M guidance-only
       gradient steps before each flow and refine step's network move, pushing as the paper's Langevin steps of that
       band (:func:`guidance_pushes`; no extra network calls).
+    solver: "heun" (2 network calls per step) or "euler" (1 call per step).
+    drift_gain: multiplies the drift of the flow and denoising steps (1: the probability flow; > 1: colder).
+    corrector_steps: Langevin steps (the paper's noisy step, 1 network call each) at the level
+      sigma_i before each flow step i in [corrector_from, corrector_to).
+    corrector_from / corrector_to: the flow steps (0 = the step from sigma_max) preceded by
+      corrector steps; corrector_to None: through the last step.
+    corrector_gain: multiplies the corrector step ``c_i = step_size (sigma_i / 0.0316)^2`` (1: the paper's step).
     refine_steps: noise-free guided Langevin steps at sigma_min after the flow (the paper's last phase).
     refine_step_gain: multiplies the knob ``step_size`` in the refine steps' score move (a few
       refine steps stand for the paper's 50; the guidance sub-steps keep the paper's push).
@@ -126,11 +154,22 @@ class FlowConfig:
     guidance_substeps: int = 0
     refine_steps: int = 0
     refine_step_gain: float = 1.0
+    solver: str = "heun"
+    drift_gain: float = 1.0
+    corrector_steps: int = 0
+    corrector_from: int = 0
+    corrector_to: int | None = None
+    corrector_gain: float = 1.0
     unroll: int = 1
 
     def __post_init__(self):
-        if self.num_steps < 1 or self.refine_steps < 0 or self.unroll < 1 or self.guidance_substeps < 0:
-            raise ValueError(f"bad flow sampler sizes: {self}")
+        if (self.num_steps < 1 or self.refine_steps < 0 or self.unroll < 1 or self.guidance_substeps < 0
+                or self.corrector_steps < 0 or not 0 <= self.corrector_from < self.corrector_end <= self.num_steps):
+            raise ValueError(f"bad flow sampler sizes (need 0 <= corrector_from < corrector_to <= num_steps): {self}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        if not self.corrector_gain > 0 or not self.drift_gain > 0:
+            raise ValueError(f"need corrector_gain > 0 and drift_gain > 0, got {self.corrector_gain}, {self.drift_gain}")
         if not SIGMA_T_MIN * (1 - 1e-6) <= self.sigma_min < self.sigma_max <= SIGMA_T_MAX * (1 + 1e-6):
             raise ValueError(f"need {SIGMA_T_MIN:.5f} <= sigma_min < sigma_max <= {SIGMA_T_MAX:.5f} "
                              f"(the trained noise levels), got {self.sigma_min}, {self.sigma_max}")
@@ -143,10 +182,17 @@ class FlowConfig:
             raise ValueError("one step without denoise has no second noise level; use num_steps >= 2")
 
     @property
+    def corrector_end(self) -> int:
+        """One past the last flow step preceded by corrector steps."""
+        return self.num_steps if self.corrector_to is None else self.corrector_to
+
+    @property
     def num_calls(self) -> int:
         """Score-network calls per grasp."""
-        heun = self.num_steps - 1 if self.denoise else self.num_steps
-        return 2 * heun + int(self.denoise) + self.refine_steps
+        solver_steps = self.num_steps - 1 if self.denoise else self.num_steps
+        per_step = 2 if self.solver == "heun" else 1
+        correctors = self.corrector_steps * (self.corrector_end - self.corrector_from)
+        return per_step * solver_steps + int(self.denoise) + correctors + self.refine_steps
 
 
 def default_config() -> FlowConfig:
@@ -180,25 +226,27 @@ def level_times(cfg: FlowConfig) -> np.ndarray:
     :func:`hgd_jax.diffusion.score_matching.make_score_fn`: (2 num_steps + 1,) float32.
 
     Row 2i: step i's start (after churn); row 2i + 1: its end (the Heun correction; t_min
-    for a step to 0, never evaluated); row 2 num_steps: sigma_min (refine steps).  NumPy,
-    a function of the static config only."""
+    for a step to 0, or an Euler step: never evaluated); row 2 num_steps: sigma_min (refine
+    steps); with ``corrector_steps``, rows 2 num_steps + 1 + i: sigma_i (step i's correctors),
+    (3 num_steps + 1,) then.  NumPy, a function of the static config only."""
     sig = noise_levels(cfg)
     start, end = raised_levels(cfg), np.maximum(sig[1:], cfg.sigma_min)
     rows = np.stack([start, end], -1).reshape(-1)
-    return time_of_sigma(np.concatenate([rows, [cfg.sigma_min]])).astype(np.float32)
+    corrector = sig[:cfg.num_steps] if cfg.corrector_steps else np.zeros((0,))
+    return time_of_sigma(np.concatenate([rows, [cfg.sigma_min], corrector])).astype(np.float32)
 
 
 def guidance_schedule(cfg: FlowConfig, knobs: SamplerKnobs):
     """``scale(level) -> ()`` for :func:`hgd_jax.diffusion.langevin.guided_score`:
     ``alpha * guidance_gain`` at the flow's levels (0 with ``guidance_substeps``: the
     guidance then acts in the sub-steps), ``alpha * refine_guidance`` in the refine steps
-    (row ``2 num_steps`` of :func:`level_times`)."""
+    (row ``2 num_steps`` of :func:`level_times`; the corrector rows after it take the flow's)."""
     refine_row = 2 * cfg.num_steps
 
     def scale(level):
         if cfg.guidance_substeps:
             return jnp.zeros((), jnp.float32)
-        return knobs.guidance_scale * jnp.where(level.index >= refine_row, knobs.refine_guidance,
+        return knobs.guidance_scale * jnp.where(level.index == refine_row, knobs.refine_guidance,
                                                 cfg.guidance_gain)
     return scale
 
@@ -264,9 +312,10 @@ def make_flow_sampler(cfg: FlowConfig):
     start = raised_levels(cfg).astype(np.float32)  # (n,)
     nxt = sig[1:].astype(np.float32)  # (n,)
     extra = np.sqrt(np.maximum(np.square(raised_levels(cfg)) - np.square(sig[:-1]), 0.0)).astype(np.float32)
+    corrector_c = (cfg.corrector_gain * np.square(sig[:cfg.num_steps] / SIGMA_PAPER_MIN)).astype(np.float32)  # (n,)
     times = level_times(cfg)
     n = cfg.num_steps
-    heun_steps = n - 1 if cfg.denoise else n
+    solver_steps = n - 1 if cfg.denoise else n
 
     def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs, guide=None):
         def guided(state: FlowState, i, gain=cfg.guidance_gain):
@@ -281,7 +330,7 @@ def make_flow_sampler(cfg: FlowConfig):
 
         def drift(state_rot, state_trans, s_level, row):
             level = diffusion.NoiseLevel(jnp.asarray(times)[row], jnp.asarray(row, jnp.int32))
-            return -s_level * score_fn(state_rot, state_trans, level)  # (B, 6) dH/dsigma
+            return -cfg.drift_gain * s_level * score_fn(state_rot, state_trans, level)  # (B, 6) dH/dsigma
 
         def churned(state: FlowState, i):
             if cfg.churn <= 0:
@@ -291,21 +340,46 @@ def make_flow_sampler(cfg: FlowConfig):
             rot, trans = _move(state.rot, state.trans, cfg.churn_noise * knobs.noise_scale * jnp.asarray(extra)[i] * z)
             return FlowState(rot, trans, key)
 
-        def heun(state: FlowState, i):
-            state = guided(churned(state, i), i)
-            s0, s1 = jnp.asarray(start)[i], jnp.asarray(nxt)[i]
-            h = s1 - s0
-            d0 = drift(state.rot, state.trans, s0, 2 * i)
-            rot_p, trans_p = _move(state.rot, state.trans, h * d0)
-            d1 = drift(rot_p, trans_p, s1, 2 * i + 1)
-            rot, trans = _move(state.rot, state.trans, 0.5 * h * (d0 + d1))
-            return FlowState(rot, trans, state.key), None
+        def corrected(state: FlowState, i):
+            """``corrector_steps`` paper Langevin steps at sigma_i (row 2n + 1 + i)."""
+            level = diffusion.NoiseLevel(jnp.asarray(times)[2 * n + 1 + i], jnp.asarray(2 * n + 1 + i, jnp.int32))
+            c = knobs.step_size * jnp.asarray(corrector_c)[i]
+
+            def langevin(s: FlowState, _):
+                key, sub = jax.random.split(s.key)
+                score = score_fn(s.rot, s.trans, level)  # (B, 6)
+                v = 0.5 * c * score + knobs.noise_scale * jnp.sqrt(c) * jax.random.normal(sub, score.shape, score.dtype)
+                return FlowState(*_move(s.rot, s.trans, v), key), None
+            state, _ = jax.lax.scan(langevin, state, None, length=cfg.corrector_steps)
+            return state
+
+        def solver_step(with_corrector):
+            def step(state: FlowState, i):
+                if with_corrector:
+                    state = corrected(state, i)
+                state = guided(churned(state, i), i)
+                s0, s1 = jnp.asarray(start)[i], jnp.asarray(nxt)[i]
+                h = s1 - s0
+                d0 = drift(state.rot, state.trans, s0, 2 * i)
+                if cfg.solver == "euler":
+                    return FlowState(*_move(state.rot, state.trans, h * d0), state.key), None
+                rot_p, trans_p = _move(state.rot, state.trans, h * d0)
+                d1 = drift(rot_p, trans_p, s1, 2 * i + 1)
+                rot, trans = _move(state.rot, state.trans, 0.5 * h * (d0 + d1))
+                return FlowState(rot, trans, state.key), None
+            return step
 
         state = FlowState(rot0, trans0, key)
-        if heun_steps:
-            state, _ = jax.lax.scan(heun, state, jnp.arange(heun_steps, dtype=jnp.int32), unroll=cfg.unroll)
+        lo_c, hi_c = (cfg.corrector_from, cfg.corrector_end) if cfg.corrector_steps else (0, 0)
+        for lo, hi, with_corrector in ((0, lo_c, False), (lo_c, hi_c, True), (hi_c, n, False)):
+            lo, hi = min(lo, solver_steps), min(hi, solver_steps)  # the denoising step comes after the loop
+            if hi > lo:
+                state, _ = jax.lax.scan(solver_step(with_corrector), state, jnp.arange(lo, hi, dtype=jnp.int32),
+                                        unroll=cfg.unroll)
         if cfg.denoise:  # Euler to sigma = 0: H + sigma^2 s
             i = n - 1
+            if cfg.corrector_steps and cfg.corrector_from <= i < cfg.corrector_end:
+                state = corrected(state, i)
             state = guided(churned(state, i), i)
             d0 = drift(state.rot, state.trans, float(start[i]), 2 * i)
             rot, trans = _move(state.rot, state.trans, (0.0 - float(start[i])) * d0)
