@@ -23,10 +23,12 @@ Poses are (K, 4, 4) gripper-to-object transforms (object frame, metres).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
 from hgd_jax import gripper
+from hgd_jax.objects.batched_sdf import GEMM_BUDGET, BatchedSDF
 from hgd_jax.objects.geometry import ObjectSDF
 from hgd_jax.objects.pointcloud import _as_rng, _Surface
 from hgd_jax.shapes import CompoundObject
@@ -100,30 +102,48 @@ def exit_points(sdf: ObjectSDF, points, directions, max_dist: float, min_step: f
     """Where rays from surface points along inward `directions` leave the object.
 
     Returns (distance (N,), ok (N,)): ok is False when the ray is still inside after
-    `max_dist` metres.  Inside the object the ray advances by the depth |sdf| (a lower
-    bound of the distance to the surface), at least `min_step`; the exit is bisected.
+    `max_dist` metres (its distance is then where the marching stopped).  Inside the object
+    the ray advances by the depth |sdf| (a lower bound of the distance to the surface), at
+    least `min_step`; the exit is bisected.
     """
+    return _exit_points(BatchedSDF(sdf), points, directions, max_dist, min_step, bisect)
+
+
+def _exit_points(solid: BatchedSDF, points, directions, max_dist: float, min_step: float = 2e-4,
+                 bisect: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`exit_points` on the object's :class:`BatchedSDF` (the same numbers)."""
     p, d = np.asarray(points, float), np.asarray(directions, float)
     n = len(p)
     t = np.full(n, 1e-5)
     lo = np.zeros(n)
     ok = np.zeros(n, bool)
-    active = np.arange(n)
-    while len(active):
-        s = sdf(p[active] + t[active, None] * d[active])
+    # the rays still inside, compacted: index, origin, direction, distance, last inside distance
+    ids, pa, da, ta, la = np.arange(n), p, d, t.copy(), lo.copy()
+    while len(ids):
+        s = solid.depth(pa + ta[:, None] * da, single=len(ids) == 1)
         out = s >= 0
-        ok[active[out]] = True
-        step = np.maximum(-s, min_step)
-        lo[active[~out]] = t[active[~out]]
-        t[active[~out]] += step[~out]
-        active = active[~out]
-        active = active[t[active] <= max_dist + min_step]
+        if out.any():
+            ok[ids[out]] = True
+            t[ids[out]], lo[ids[out]] = ta[out], la[out]
+            keep = ~out
+            ids, pa, da, ta, la, s = ids[keep], pa[keep], da[keep], ta[keep], la[keep], s[keep]
+        la = ta.copy()
+        ta = ta + np.maximum(-s, min_step)
+        gone = ta > max_dist + min_step
+        if gone.any():
+            t[ids[gone]], lo[ids[gone]] = ta[gone], la[gone]
+            keep = ~gone
+            ids, pa, da, ta, la = ids[keep], pa[keep], da[keep], ta[keep], la[keep]
     hi = t.copy()
-    for _ in range(bisect):
-        mid = 0.5 * (lo + hi)
-        inside = sdf(p + mid[:, None] * d) < 0
-        lo = np.where(inside, mid, lo)
-        hi = np.where(inside, hi, mid)
+    left = np.flatnonzero(ok)  # rays that left: bisect their exits
+    if len(left):
+        pl, dl, lo_l, hi_l = p[left], d[left], lo[left], hi[left]
+        for _ in range(bisect):
+            mid = 0.5 * (lo_l + hi_l)
+            inside = solid.inside(pl + mid[:, None] * dl, single=n == 1)
+            lo_l = np.where(inside, mid, lo_l)
+            hi_l = np.where(inside, hi_l, mid)
+        hi[left] = hi_l
     return hi, ok & (hi <= max_dist)
 
 
@@ -161,24 +181,59 @@ def _random_frames(p, q, rng: np.random.Generator, cfg: AntipodalConfig) -> tupl
     return grasp_poses(p, q, angle, depth, flip), depth
 
 
+# The open hand's outline in hand_contains (gripper frame, metres): centre and half extents of a
+# box around all of GRIPPER_BOXES (its z half extent grows by the margin).
+_HAND_HULL = (np.array([0.0, 0.0, 0.06]), np.array([0.11, 0.035, 0.06]))
+
+
+@functools.lru_cache(maxsize=16)
+def _folded_boxes(margin: float, slack: float = 1e-9) -> np.ndarray:
+    """Boxes (B, 2, 3) that hold every point of GRIPPER_BOXES (grown by `margin` + `slack`)
+    once x and y are replaced by |x| and |y| (mirror images in x or y give one box)."""
+    boxes = np.stack([np.abs(GRIPPER_BOXES[:, 0]) * [1, 1, 0] + GRIPPER_BOXES[:, 0] * [0, 0, 1],
+                      GRIPPER_BOXES[:, 1] + margin + slack], 1)
+    return np.unique(boxes, axis=0)
+
+
 def hand_contains(poses, points, margin: float = 0.0) -> np.ndarray:
     """(K,) bool: some of `points` (M, 3, object frame) lie inside the open hand's boxes
-    (:data:`GRIPPER_BOXES` grown by `margin` metres) at each pose (K, 4, 4)."""
+    (:data:`GRIPPER_BOXES` grown by `margin` metres) at each pose (K, 4, 4).
+
+    All (pose, point) pairs are screened with matrix products (gripper-frame coordinates to
+    within 1e-15 m) against the boxes grown by 1e-9 m; the few pairs that pass are decided on
+    the coordinates R^T (x - t), each pose's as one product of all its points would give."""
     poses = np.asarray(poses, float)
-    pts = np.asarray(points, float)
+    pts = np.asarray(points, float).reshape(-1, 3)
     hit = np.zeros(len(poses), bool)
-    for s in range(0, len(poses), 256):
-        P = poses[s:s + 256]
-        local = np.matmul(pts[None] - P[:, None, :3, 3], P[:, :3, :3])  # rows: R^T (x - t)
-        near = np.all(np.abs(local - [0.0, 0.0, 0.06]) < [0.11, 0.035, 0.06 + margin], -1)  # hull of all boxes
-        k, m = np.nonzero(near)
-        if len(k) == 0:
+    if not len(pts):
+        return hit
+    folded = _folded_boxes(margin)
+    hc, hh = _HAND_HULL
+    hh = hh + [0.0, 0.0, margin]
+    step = max(1, GEMM_BUDGET // (9 * len(pts)))  # poses per screening product
+    for s in range(0, len(poses), step):
+        P = poses[s:s + step]
+        R, t = P[:, :3, :3], P[:, :3, 3]
+        approx = pts @ R.transpose(1, 2, 0).reshape(3, -1) - np.einsum("ki,kij->jk", t, R).reshape(-1)
+        approx = approx.reshape(len(pts), 3, len(P))  # (M, axis, K) gripper-frame coordinates
+        ax, ay, z = np.abs(approx[:, 0]), np.abs(approx[:, 1]), approx[:, 2]
+        screen = np.zeros((len(pts), len(P)), bool)
+        for c, h in folded:
+            screen |= (np.abs(z - c[2]) < h[2]) & (np.abs(ay - c[1]) < h[1]) & (np.abs(ax - c[0]) < h[0])
+        kk, mm = np.nonzero(screen.T)
+        if not len(kk):
             continue
-        x = local[k, m]
-        inside = np.zeros(len(k), bool)
+        ks, g = np.unique(kk, return_inverse=True)  # the screened poses; each pair's among them
+        rel = np.empty((len(ks), len(pts), 3))
+        for j in range(3):
+            rel[..., j] = pts[None, :, j] - t[ks, None, j]
+        x = np.matmul(rel, R[ks])[g, mm]  # rows: R^T (x - t)
+        near = (np.abs(x[:, 0] - hc[0]) < hh[0]) & (np.abs(x[:, 1] - hc[1]) < hh[1]) & (np.abs(x[:, 2] - hc[2]) < hh[2])
+        inside = np.zeros(len(x), bool)
         for c, h in GRIPPER_BOXES:
-            inside |= np.all(np.abs(x - c) < h + margin, axis=-1)
-        hit[s + np.unique(k[inside])] = True
+            inside |= ((np.abs(x[:, 0] - c[0]) < h[0] + margin) & (np.abs(x[:, 1] - c[1]) < h[1] + margin)
+                       & (np.abs(x[:, 2] - c[2]) < h[2] + margin))
+        hit[s + np.unique(kk[near & inside])] = True
     return hit
 
 
@@ -200,30 +255,57 @@ def hand_surface_points(spacing: float = 0.005) -> np.ndarray:
 
 
 _HAND_POINTS = hand_surface_points()
+_HAND_POINTS_SQ = np.einsum("mi,mi->m", _HAND_POINTS, _HAND_POINTS)
 
 
 def hand_penetrates(sdf: ObjectSDF, poses, bounds_margin: float = 0.0) -> np.ndarray:
     """(K,) bool: some point of :func:`hand_surface_points` lies inside the object at each pose."""
+    return _hand_penetrates(BatchedSDF(sdf), poses, bounds_margin)
+
+
+def _hand_penetrates(solid: BatchedSDF, poses, bounds_margin: float = 0.0) -> np.ndarray:
+    """:func:`hand_penetrates` on the object's :class:`BatchedSDF` (the same answers).
+
+    Hand points farther than the object's bounding ball (screened with matrix products) are
+    outside; the others are placed by each pose as one product of all its points would place
+    them, then tested."""
     poses = np.asarray(poses, float)
-    x = np.matmul(_HAND_POINTS, np.swapaxes(poses[:, :3, :3], 1, 2)) + poses[:, None, :3, 3]  # (K, M, 3)
-    flat = x.reshape(-1, 3)
-    near = np.all((flat > sdf.bounds[0] - bounds_margin) & (flat < sdf.bounds[1] + bounds_margin), -1)
-    inside = np.zeros(len(flat), bool)
-    if near.any():
-        inside[near] = sdf(flat[near]) < 0
-    return inside.reshape(len(poses), -1).any(-1)
+    hit = np.zeros(len(poses), bool)
+    lo, hi = solid.sdf.bounds[0] - bounds_margin, solid.sdf.bounds[1] + bounds_margin
+    step = max(1, GEMM_BUDGET // (3 * len(_HAND_POINTS)))  # poses per screening product
+    for s in range(0, len(poses), step):
+        R, t = poses[s:s + step, :3, :3], poses[s:s + step, :3, 3]
+        centre = np.einsum("kij,ki->kj", R, solid.centre - t)  # the ball's centre, gripper frame
+        dist2 = _HAND_POINTS_SQ[:, None] - 2 * (_HAND_POINTS @ centre.T) + np.einsum("ki,ki->k", centre, centre)
+        kk, mm = np.nonzero((dist2 < (solid.radius + 1e-6) ** 2).T)
+        if not len(kk):
+            continue
+        ks, g = np.unique(kk, return_inverse=True)  # the screened poses; each pair's among them
+        x = np.matmul(_HAND_POINTS, np.swapaxes(R[ks], 1, 2))[g, mm]
+        x += t[kk]
+        near = ((x[:, 0] > lo[0]) & (x[:, 0] < hi[0]) & (x[:, 1] > lo[1]) & (x[:, 1] < hi[1])
+                & (x[:, 2] > lo[2]) & (x[:, 2] < hi[2]))
+        kk = kk[near]
+        hit[s + np.unique(kk[solid.inside(x[near])])] = True
+    return hit
 
 
 def sample_antipodal(obj: CompoundObject, num_grasps: int = 2000, seed=0,
                      config: AntipodalConfig | None = None) -> GraspCandidates:
     """Up to `num_grasps` antipodal candidates on `obj` (fewer if the object has few
-    graspable places within `config.max_rounds` rounds)."""
+    graspable places within `config.max_rounds` rounds).
+
+    Each round draws ``config.batch`` surface points, marches their rays, then the random
+    frames of all antipodal pairs; the collision tests run 256 candidates at a time and stop
+    once the round has given what is still missing (the candidates past `num_grasps` are
+    never returned, so they are not tested)."""
     cfg = config or default_config()
     if num_grasps < 1:
         raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
     rng = _as_rng(seed)
     surf = _Surface(obj)
     sdf = surf.sdf
+    solid = BatchedSDF(sdf)
     coll_pts = surf.sample(cfg.collision_points, rng)[0] if cfg.reject_collisions else None
     cos_cone = np.cos(cfg.cone_angle)
     out = {k: [] for k in ("poses", "contacts", "normals", "widths", "depth", "parts")}
@@ -234,36 +316,59 @@ def sample_antipodal(obj: CompoundObject, num_grasps: int = 2000, seed=0,
         p, n, idx = surf.sample(cfg.batch, rng)
         if len(p) == 0:
             continue
-        dist, ok = exit_points(sdf, p, -n, cfg.max_width, cfg.min_step)
+        one = len(p) == 1  # a one-point round: ObjectSDF's one-row calls
+        dist, ok = _exit_points(solid, p, -n, cfg.max_width, cfg.min_step)
+        ok &= dist >= cfg.min_width
+        p, n, idx, dist = p[ok], n[ok], idx[ok], dist[ok]
+        if not len(p):
+            continue
         q = p - dist[:, None] * n
-        nq = sdf.normal(q)
-        ok &= (dist >= cfg.min_width) & (np.einsum("ij,ij->i", nq, -n) >= cos_cone)
+        nq = solid.normal(q, single=one)
+        ok = np.einsum("ij,ij->i", nq, -n) >= cos_cone
         if not ok.any():
             continue
         p, q, n, nq, idx = p[ok], q[ok], n[ok], nq[ok], idx[ok]
         poses, depth = _random_frames(p, q, rng, cfg)
-        keep = np.ones(len(p), bool)
         if cfg.reject_collisions:
-            keep = ~hand_contains(poses, coll_pts, cfg.collision_margin)
-            if keep.any():
-                keep[keep] = ~hand_penetrates(sdf, poses[keep])
-        if not keep.any():
+            keep, complete = _collision_free(solid, poses, coll_pts, cfg.collision_margin, num_grasps - have)
+        else:
+            keep, complete = np.arange(len(p)), True
+        if not len(keep):
             continue
         # part of the exit point: the primitive whose surface it lies on
-        q_part = sdf.part_of_primitive[np.abs(sdf.per_primitive(q[keep])).argmin(-1)]
+        per = solid.per_primitive(q[keep], single=complete and len(keep) == 1)
+        q_part = sdf.part_of_primitive[np.abs(per).argmin(-1)]
         out["poses"].append(poses[keep])
         out["contacts"].append(np.stack([p[keep], q[keep]], 1))
         out["normals"].append(np.stack([n[keep], nq[keep]], 1))
         out["widths"].append(np.linalg.norm(q[keep] - p[keep], axis=-1))
         out["depth"].append(depth[keep])
         out["parts"].append(np.stack([sdf.part_of_primitive[idx[keep]], q_part], 1))
-        have += int(keep.sum())
+        have += len(keep)
     if have == 0:
         return GraspCandidates(np.zeros((0, 4, 4)), np.zeros((0, 2, 3)), np.zeros((0, 2, 3)), np.zeros(0),
                                np.zeros(0), np.zeros((0, 2), np.int32), obj.parts)
     cat = {k: np.concatenate(v)[:num_grasps] for k, v in out.items()}
     return GraspCandidates(cat["poses"], cat["contacts"], cat["normals"], cat["widths"], cat["depth"],
                            cat["parts"].astype(np.int32), obj.parts)
+
+
+def _collision_free(solid: BatchedSDF, poses, points, margin: float, wanted: int,
+                    chunk: int = 256) -> tuple[np.ndarray, bool]:
+    """Indices, in order, of the poses (K, 4, 4) whose open hand holds none of `points` and
+    whose hand surface lies outside the object, tested `chunk` poses at a time until at
+    least `wanted` (and two) are found -> (indices, whether every pose was tested)."""
+    found, count = [], 0
+    for s in range(0, len(poses), chunk):
+        c = np.arange(s, min(s + chunk, len(poses)))
+        c = c[~hand_contains(poses[c], points, margin)]
+        if len(c):
+            c = c[~_hand_penetrates(solid, poses[c])]
+        found.append(c)
+        count += len(c)
+        if count >= max(wanted, 2) and s + chunk < len(poses):
+            return np.concatenate(found), False
+    return (np.concatenate(found) if found else np.zeros(0, int)), True
 
 
 def cloud_exits(points, normals, p, n, cfg: AntipodalConfig) -> tuple[np.ndarray, np.ndarray]:
