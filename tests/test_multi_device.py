@@ -58,10 +58,12 @@ def test_multi_gpu_benchmark_runs_on_4_cpu_devices_and_loss_curves_agree(tmp_pat
         import sys, json
         sys.path.insert(0, %r)
         from benchmarks import multi_gpu
-        assert multi_gpu.main(["--small", "--devices", "1,4", "--repeats", "1", "--out", sys.argv[1]]) == 0
+        # one device count keeps the compiles few; the loss curve still runs on 1 and on 4 devices
+        assert multi_gpu.main(["--small", "--devices", "4", "--repeats", "1", "--out", sys.argv[1]]) == 0
         d = json.load(open(sys.argv[1]))
-        assert [r["devices"] for r in d["train"]] == [1, 4] and [r["devices"] for r in d["sample"]] == [1, 4]
-        assert d["train"][1]["global_objects"] == 4 * d["train"][0]["global_objects"]
+        assert [r["devices"] for r in d["train"]] == [4] and [r["devices"] for r in d["sample"]] == [4]
+        assert d["train"][0]["global_objects"] == 4 * 2 and d["loss_curve"]["devices"] == 4  # 2 objects per device
+        assert len(d["loss_curve"]["loss_1"]) == len(d["loss_curve"]["loss_n"]) == d["loss_curve"]["steps"]
         assert d["loss_curve"]["max_abs_diff"] < 1e-4, d["loss_curve"]
         print("OK")
     """.replace('sys.argv[1]', repr(out)))
