@@ -126,6 +126,16 @@ class LangevinState(NamedTuple):
     key: jax.Array
 
 
+def langevin_move(score_fn: ScoreFn, rot, trans, level: diffusion.NoiseLevel, c, noise, key):
+    """One Langevin step on SE(3): ``v = c/2 s(H, level) + noise sqrt(c) z``, z ~ N(0, I_6) drawn
+    with ``key``; the rotation moves by Exp(v_rot) from the left, the translation by v_trans
+    (network units).  Returns (rot (B, 3, 3), trans (B, 3))."""
+    s = score_fn(rot, trans, level)  # (B, 6)
+    z = jax.random.normal(key, s.shape, s.dtype)  # (B, 6)
+    v = 0.5 * c * s + noise * jnp.sqrt(c) * z  # (B, 6)
+    return se3.so3_exp(v[:, 3:]) @ rot, trans + v[:, :3]
+
+
 def make_langevin_sampler(cfg: SamplerConfig):
     """Factory: returns ``run(score_fn, rot0, trans0, key, knobs) -> (rot, trans)``.
 
@@ -138,10 +148,8 @@ def make_langevin_sampler(cfg: SamplerConfig):
         def step(state: LangevinState, level: diffusion.NoiseLevel, noise):
             key, sub = jax.random.split(state.key)
             c = knobs.step_size * jnp.square(diffusion.sigma(level.t) / sig_min)
-            s = score_fn(state.rot, state.trans, level)  # (B, 6)
-            z = jax.random.normal(sub, s.shape, s.dtype)  # (B, 6)
-            v = 0.5 * c * s + noise * knobs.noise_scale * jnp.sqrt(c) * z  # (B, 6)
-            return LangevinState(se3.so3_exp(v[:, 3:]) @ state.rot, state.trans + v[:, :3], key)
+            return LangevinState(*langevin_move(score_fn, state.rot, state.trans, level, c, noise * knobs.noise_scale,
+                                                sub), key)
 
         def level(state, xs):
             lv = diffusion.NoiseLevel(*xs)

@@ -99,7 +99,7 @@ import numpy as np
 
 from hgd_jax import se3
 from hgd_jax.diffusion import score_matching as diffusion
-from hgd_jax.diffusion.langevin import SamplerKnobs, ScoreFn
+from hgd_jax.diffusion.langevin import SamplerKnobs, ScoreFn, langevin_move
 
 SIGMA_T_MAX = diffusion.sigma_static(1.0)  # 0.736: the largest trained noise level (t = 1)
 SIGMA_T_MIN = diffusion.sigma_static(diffusion.T_MIN_TRAIN)  # 0.00316: the smallest trained level
@@ -347,9 +347,7 @@ def make_flow_sampler(cfg: FlowConfig):
 
             def langevin(s: FlowState, _):
                 key, sub = jax.random.split(s.key)
-                score = score_fn(s.rot, s.trans, level)  # (B, 6)
-                v = 0.5 * c * score + knobs.noise_scale * jnp.sqrt(c) * jax.random.normal(sub, score.shape, score.dtype)
-                return FlowState(*_move(s.rot, s.trans, v), key), None
+                return FlowState(*langevin_move(score_fn, s.rot, s.trans, level, c, knobs.noise_scale, sub), key), None
             state, _ = jax.lax.scan(langevin, state, None, length=cfg.corrector_steps)
             return state
 
