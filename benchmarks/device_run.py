@@ -370,24 +370,50 @@ def stage_benchmark_tog(ctx: StageContext) -> None:
                 "--plots", ctx.path("plots/")), "benchmark_tog.log", env=_jax_cache_env())
 
 
-TRAIN_MARGIN_S = 45  # compile before the first step + the last checkpoint and the parameter export
+TRAIN_MARGIN_S = 45  # default train.margin: the compile before the first step + the last checkpoint and the export
+
+
+def _carried(path: str) -> Path:
+    """A carried path as given (absolute or relative to the working directory) or under the repository."""
+    p = Path(path)
+    return p if p.is_absolute() or p.exists() else REPO / p
+
+
+def train_data_args(ctx: StageContext) -> list:
+    """The data flags of the experiments.train commands: ``--labels`` (a carried label folder, with
+    validation on ``val_labels`` when given) or ``--data`` (a carried dataset folder)."""
+    labels = ctx.opt("labels")
+    if not labels:
+        data = ctx.opt("data")
+        if not (REPO / data).is_dir() and not Path(data).is_dir():
+            raise StageError(f"train.data: no dataset folder {data!r} (carry it, e.g. data_cache/grasps_cpu8)")
+        return ["--data", data]
+    for key in ("labels", "val_labels"):
+        folder = ctx.opt(key)
+        if folder and not (_carried(folder) / "manifest.json").is_file():
+            raise StageError(f"train.{key}: no {folder}/manifest.json (carry the label folder: manifest.json and "
+                             f"shards/, docs/labels.md)")
+    args = ["--labels", labels, *_given(split=ctx.opt("split"), cloud_cache=ctx.opt("cloud_cache"))]
+    if ctx.opt("val_labels"):
+        args += ["--val-labels", ctx.opt("val_labels"),
+                 *_given(val_split=ctx.opt("val_split"), val_every=ctx.opt("val_every"),
+                         val_sim_every=ctx.opt("val_sim_every"), val_sim_grasps=ctx.opt("val_sim_grasps"))]
+    return args
 
 
 def train_jobs(ctx: StageContext, time_limit: float) -> list:
     """The experiments.train commands, one per backbone; copies a resume folder's
     <backbone>/{state.npz,log.csv} into the run folder train/<backbone> first."""
-    data = ctx.opt("data")
-    if not (REPO / data).is_dir() and not Path(data).is_dir():
-        raise StageError(f"train.data: no dataset folder {data!r} (carry it, e.g. data_cache/grasps_cpu8)")
+    data_args = train_data_args(ctx)
     backbones = ctx.opt_list("backbones")
     if not backbones or any(b not in ("dit", "mlp") for b in backbones):
         raise StageError(f"train.backbones must be from dit,mlp, got {ctx.opt('backbones')!r}")
     jobs = []
     for bb in backbones:
         run_dir = Path(ctx.path(f"train/{bb}/"))
-        args = ["--config", "paper", "--backbone", bb, "--data", data, "--steps", ctx.opt("steps"),
+        args = ["--config", "paper", "--backbone", bb, *data_args, "--steps", ctx.opt("steps"),
                 "--steps-per-call", ctx.opt("steps_per_call"), "--lr", ctx.opt("lr"),
-                "--time-limit", f"{time_limit:.0f}", "--out", str(run_dir)]
+                *shlex.split(ctx.opt("args")), "--time-limit", f"{time_limit:.0f}", "--out", str(run_dir)]
         if ctx.opt("resume"):
             src = Path(ctx.opt("resume")) / bb
             if not src.is_absolute():
@@ -403,9 +429,10 @@ def train_jobs(ctx: StageContext, time_limit: float) -> list:
 
 
 def stage_train(ctx: StageContext) -> None:
-    time_limit = ctx.remaining() - TRAIN_MARGIN_S
+    margin = ctx.opt_int("margin")
+    time_limit = ctx.remaining() - margin
     if time_limit < 10:
-        raise StageError(f"train: {ctx.remaining():.0f} s is too little (needs more than {TRAIN_MARGIN_S + 10} s)")
+        raise StageError(f"train: {ctx.remaining():.0f} s is too little (needs more than {margin + 10} s)")
     jobs = train_jobs(ctx, time_limit)
     env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": ctx.opt("mem_fraction")} if len(jobs) > 1 else {}
     ctx.run_parallel(jobs, env=env)
@@ -504,9 +531,12 @@ STAGES: dict = {
     "benchmark_tog": Stage(stage_benchmark_tog, 420, "the task-oriented benchmark, every method (needs the demo set)",
                            {"ckpt": "shipped", "demos": "data_cache/demos_test_1", "sim": "reference",
                             "objects_per_category": "1", "args": ""}),
-    "train": Stage(stage_train, 240, "paper-size training, backbones in parallel, to the stage's end (resume: a folder)",
+    "train": Stage(stage_train, 240, "paper-size training, backbones in parallel, to the stage's end (resume: a folder; "
+                   "labels: a label folder, val_labels: validation)",
                    {"backbones": "dit,mlp", "data": "data_cache/grasps_cpu8", "steps": "200000",
-                    "steps_per_call": "250", "lr": "3e-4", "resume": "", "mem_fraction": "0.45"}),
+                    "steps_per_call": "250", "lr": "3e-4", "resume": "", "mem_fraction": "0.45", "labels": "",
+                    "split": "", "cloud_cache": "", "val_labels": "", "val_split": "", "val_every": "",
+                    "val_sim_every": "", "val_sim_grasps": "", "args": "", "margin": str(TRAIN_MARGIN_S)}),
     "multi_gpu": Stage(stage_multi_gpu, 480, "data-parallel training and sharded sampling on 1, 2, 4, 8 GPUs",
                        {"devices": ""}),
     "lapack_deadlock": Stage(stage_lapack_deadlock, 80, "does this jaxlib's CPU LAPACK deadlock (2 pinned cores)",

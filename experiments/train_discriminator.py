@@ -24,7 +24,8 @@ antipodal candidate with its outcome code, failures included; shards labelled wi
 ``--labeller geometric`` read the same way, success vs failure), or ``--dataset DIR``, an
 object-record dataset of ``experiments.make_dataset`` (clouds stored).  Label shards carry no
 clouds: each object is rebuilt from its world spec and sampled (``--num-points`` surface
-points, seeded by the object id), cached in ``--cloud-cache`` (float16, 0.12 mm).  Training
+points, seeded by the object id, rounded to float16: 0.12 mm), cached in ``--cloud-cache``
+(:mod:`hgd_jax.data.label_records`, which ``experiments.train --labels`` shares).  Training
 objects come from ``--train-split``, evaluation objects from ``--eval-splits`` (other
 objects).  Label: ``outcome == success``; every failure code is a negative.
 
@@ -37,21 +38,19 @@ oracle), per split, and the data and settings.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import csv
 import dataclasses
 import json
-import multiprocessing
 import os
 import sys
 import time
-import zlib
 
 import jax
 import numpy as np
 from tqdm import tqdm
 
 from hgd_jax.atomic import atomic_write_text
+from hgd_jax.data import label_records
 from hgd_jax.nn import discriminator as disc_lib
 from hgd_jax.train import discriminator as train_lib
 
@@ -115,90 +114,17 @@ class Labelled:
         return len(self.outcome)
 
 
-def cloud_seed(object_id: str) -> list:
-    return [17, zlib.crc32(object_id.encode())]
-
-
-def object_cloud(world_name: str, spec, num_points: int) -> np.ndarray:
-    """The (num_points, 3) surface cloud of one world object (picklable, for workers)."""
-    from hgd_jax.data.label_shards import resolve_world
-    from hgd_jax.objects.pointcloud import sample_surface
-
-    obj = resolve_world(world_name).make(spec)
-    return sample_surface(obj, num_points, seed=cloud_seed(spec.object_id)).points.astype(np.float32)
-
-
-def read_cloud_cache(path: str, num_points: int) -> dict:
-    if not path or not os.path.isfile(path):
-        return {}
-    from hgd_jax import files
-
-    arrays = files.read_npz(path, "discriminator cloud cache")
-    return {k: v.astype(np.float32) for k, v in arrays.items() if v.shape == (num_points, 3)}
-
-
-def write_cloud_cache(path: str, clouds: dict) -> None:
-    if not path:
-        return
-    import io
-
-    from hgd_jax.atomic import atomic_write_bytes
-
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **{k: v.astype(np.float16) for k, v in clouds.items()})
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def clouds_for(specs: list, world_name: str, num_points: int, cache: dict, workers: int) -> list:
-    """Clouds of world specs, from ``cache`` (keys ``world|object_id``) or rebuilt (then added)."""
-    key = lambda s: f"{world_name}|{s.object_id}".replace("/", ":")  # noqa: E731 - npz keys hold no '/'
-    todo = [s for s in specs if key(s) not in cache]
-    if todo:
-        bar = tqdm(total=len(todo), desc="object clouds", unit="obj")
-        if workers > 1:
-            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-                futs = {ex.submit(object_cloud, world_name, s, num_points): s for s in todo}
-                for f in concurrent.futures.as_completed(futs):
-                    cache[key(futs[f])] = f.result()
-                    bar.update(1)
-        else:
-            for s in todo:
-                cache[key(s)] = object_cloud(world_name, s, num_points)
-                bar.update(1)
-        bar.close()
-    return [cache[key(s)] for s in specs]
-
-
 def load_label_split(root: str, split: str, num_points: int, cache: dict, workers: int,
                      max_objects: int | None = None) -> Labelled | None:
-    """Every labelled grasp of ``split`` in the label shards of ``root`` (None when it has none)."""
-    from hgd_jax.data.label_shards import iter_label_shards
-    from hgd_jax.objects.world import ObjectSpec
-
-    specs, fams, obj, poses, outcome, names, code, world = [], [], [], [], [], None, None, None
-    for sh in iter_label_shards(root, split=split, verify=True):
-        if names is None:
-            names, code, world = sh.outcome_names, sh.success_code, sh.world
-        elif (tuple(sh.outcome_names), sh.success_code, sh.world) != (tuple(names), code, world):
-            raise SystemExit(f"{root}: shards of {split} disagree on outcome codes or world")
-        base = len(specs)
-        for i, oid in enumerate(sh.object_ids):
-            specs.append(ObjectSpec(oid, sh.object_families[i], split, int(sh.object_seeds[i])))
-            fams.append(sh.object_families[i])
-        obj.append(base + sh.grasp_object.astype(np.int64))
-        poses.append(sh.poses().astype(np.float32))
-        outcome.append(sh.outcome.astype(np.int64))
-        if max_objects and len(specs) >= max_objects:
-            break
-    if not specs:
+    """Every labelled grasp of ``split`` in the label shards of ``root`` (None when it has none);
+    clouds from ``cache`` or rebuilt (:mod:`hgd_jax.data.label_records`)."""
+    entries = label_records.label_entries(root, split, missing_ok=True)
+    if not entries:
         return None
-    obj, poses, outcome = np.concatenate(obj), np.concatenate(poses), np.concatenate(outcome)
-    if max_objects and len(specs) > max_objects:
-        keep = obj < max_objects
-        specs, fams, obj, poses, outcome = specs[:max_objects], fams[:max_objects], obj[keep], poses[keep], outcome[keep]
-    clouds = clouds_for(specs, world, num_points, cache, workers)
-    return Labelled([s.object_id for s in specs], fams, np.stack(clouds), obj, poses, outcome, names, code)
+    d = label_records.read_label_split(root, split, entries, max_objects=max_objects, verify=True)
+    clouds = label_records.clouds_for(d.specs, d.world, num_points, cache, workers)
+    return Labelled([s.object_id for s in d.specs], [s.family for s in d.specs], np.stack(clouds), d.grasp_object,
+                    d.poses, d.outcome, d.outcome_names, d.success_code)
 
 
 def load_dataset_split(root: str, split: str, num_points: int, max_objects: int | None = None) -> Labelled | None:
@@ -298,7 +224,7 @@ def train(args, data: Labelled, model_cfg, cfg) -> tuple[dict, dict]:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    cache = read_cloud_cache(args.cloud_cache, args.num_points) if args.labels else {}
+    cache = label_records.read_cloud_cache(args.cloud_cache, args.num_points) if args.labels else {}
     n_cache = len(cache)
 
     def load(split, max_objects=None):
@@ -310,7 +236,7 @@ def main(argv=None) -> dict:
     tr = load(args.train_split, args.max_objects)
     evals = {s: load(s) for s in args.eval_splits.split(",") if s}
     if len(cache) > n_cache:
-        write_cloud_cache(args.cloud_cache, cache)
+        label_records.write_cloud_cache(args.cloud_cache, cache)
     t_data = time.perf_counter() - t0
     if args.clouds_only:
         print(f"{args.cloud_cache}: {len(cache)} clouds of {args.num_points} points", file=sys.stderr)

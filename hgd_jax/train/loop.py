@@ -201,6 +201,26 @@ def load_process_records(root, split: str | None = None, process_index: int | No
             for e in process_share(entries, process_index, process_count)]
 
 
+def load_process_label_records(root, split: str, *, num_points: int, cache_path: str | None = None,
+                                min_successes: int = 1, workers: int = 1, process_index: int | None = None,
+                                process_count: int | None = None, progress: bool = True):
+    """This process's objects of a folder of labelled world shards (``experiments.make_dataset
+    --world``): the shards of ``split`` in manifest order, shared by :func:`process_share` (shard i
+    goes to process i mod P, so a process reads only its shards); each object's successful grasps
+    and its surface cloud (:func:`hgd_jax.data.label_records.load_success_records`).  ValueError
+    when the split has fewer shards than there are processes."""
+    from hgd_jax.data import label_records
+
+    every = label_records.label_entries(root, split)
+    mine = process_share(every, process_index, process_count)
+    if not mine:
+        n = jax.process_count() if process_count is None else int(process_count)
+        raise ValueError(f"{root}: split {split!r} has {len(every)} shards for {n} processes: one process would "
+                         "train on nothing (label more shards, or make them smaller)")
+    return label_records.load_success_records(root, split, mine, num_points=num_points, cache_path=cache_path,
+                                              min_successes=min_successes, workers=workers, progress=progress)
+
+
 def process_mesh(devices=None) -> Mesh:
     """2-d mesh ("hosts", "local"): row p holds process p's devices (every process must have
     the same number).  One process: one row of all its devices."""
@@ -318,6 +338,78 @@ def host_values(tree):
             return np.asarray(x.addressable_data(0))
         return np.asarray(x)
     return jax.tree_util.tree_map(one, tree)
+
+
+# --- validation ------------------------------------------------------------------------
+
+VAL_STREAM = 0x7A1  # folded into the run's seed for the validation batch and its noise
+
+
+class ValBatch(NamedTuple):
+    """A fixed validation batch in chunks of ``C`` objects (host or device arrays)."""
+
+    cloud: np.ndarray  # (B, C, N, 3) float32 metres, object frame
+    grasps: np.ndarray  # (B, C, K, 4, 4) float32 successful grasps
+    mask: np.ndarray  # (B, C, K) bool: real grasps (False: padding, and every grasp of a padding object)
+
+
+def fixed_val_batch(records: Sequence, num_objects: int, grasps_per_object: int, points: int, chunk_objects: int,
+                    seed: int = 0) -> ValBatch:
+    """The validation batch of held-out ``records`` (with ``cloud`` and ``successes()``): every
+    object, or ``num_objects`` of them evenly spaced over the list (the label shards are ordered
+    by family, so the pick spans the families); per object ``min(grasps_per_object, successes)``
+    distinct successful grasps and ``points`` distinct cloud points, all drawn from
+    ``[seed, VAL_STREAM]``; padded to whole chunks of ``chunk_objects`` objects."""
+    recs = [r for r in records if len(r.successes())]
+    if not recs:
+        raise ValueError("no validation object with a successful grasp")
+    if num_objects < 1 or grasps_per_object < 1 or chunk_objects < 1:
+        raise ValueError("num_objects, grasps_per_object and chunk_objects must be >= 1")
+    if len(recs) > num_objects:
+        recs = [recs[i] for i in np.unique(np.round(np.linspace(0, len(recs) - 1, num_objects)).astype(int))]
+    rng = np.random.default_rng([int(seed), VAL_STREAM])
+    n = -(-len(recs) // chunk_objects) * chunk_objects
+    cloud = np.zeros((n, points, 3), np.float32)
+    grasps = np.broadcast_to(np.eye(4, dtype=np.float32), (n, grasps_per_object, 4, 4)).copy()
+    mask = np.zeros((n, grasps_per_object), bool)
+    for i, r in enumerate(recs):
+        c, g = np.asarray(r.cloud, np.float32), np.asarray(r.successes(), np.float32)
+        if len(c) < points:
+            raise ValueError(f"validation object {getattr(r, 'name', i)!r} has {len(c)} cloud points, fewer than {points}")
+        cloud[i] = c[rng.choice(len(c), points, replace=False)]
+        k = min(grasps_per_object, len(g))
+        grasps[i, :k] = g[rng.choice(len(g), k, replace=False)]
+        mask[i, :k] = True
+    for i in range(len(recs), n):  # padding objects: a real cloud, no grasp counted
+        cloud[i] = cloud[0]
+    shape = lambda x: x.reshape(n // chunk_objects, chunk_objects, *x.shape[1:])  # noqa: E731
+    return ValBatch(shape(cloud), shape(grasps), shape(mask))
+
+
+def val_key(seed: int) -> jax.Array:
+    """The validation noise key of a run seeded ``seed`` (the same at every step and on resume)."""
+    return jax.random.fold_in(jax.random.PRNGKey(int(seed)), VAL_STREAM)
+
+
+def make_val_loss(model_cfg: model_lib.ModelConfig):
+    """Jitted ``val_loss(params, batch: ValBatch, key) -> ()``: the DSM loss of
+    :func:`hgd_jax.diffusion.score_matching.dsm_loss` over every real grasp of ``batch``, one
+    chunk at a time (``lax.map``; chunk b draws its noise levels and noise from
+    ``split(key, B)[b]``), so fixed params, batch and key give one number."""
+    from hgd_jax.diffusion import score_matching as diffusion
+
+    def val_loss(params, batch: ValBatch, key):
+        keys = jax.random.split(key, batch.cloud.shape[0])
+
+        def chunk(args):
+            cloud, grasps, mask, k = args
+            loss, _ = diffusion.dsm_loss(params, {"cloud": cloud, "grasps": grasps, "mask": mask}, k, model_cfg)
+            return loss * jnp.sum(mask)  # the chunk's error sum (/ 6)
+
+        sums = jax.lax.map(chunk, (batch.cloud, batch.grasps, batch.mask, keys))
+        return jnp.sum(sums) / jnp.maximum(jnp.sum(batch.mask), 1)
+
+    return jax.jit(val_loss)
 
 
 # --- what the data was ------------------------------------------------------------------
