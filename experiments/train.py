@@ -80,9 +80,15 @@ def parse_args(argv=None):
                      help="npz of the objects' clouds, read and extended (default data_cache/label_clouds/"
                           "<world>-<version>-<points>.npz, -p<i>of<P> added over several processes; '' for none)")
     lab.add_argument("--cloud-workers", type=int, default=1, help="processes rebuilding objects for their clouds")
+    lab.add_argument("--max-shards", type=int, default=None,
+                     help="train on at most N of the split's shards, evenly spaced over the manifest (default all)")
+    lab.add_argument("--clouds-only", action="store_true",
+                     help="build the cloud cache of the training (and validation) shards, print their files and exit")
     val = p.add_argument_group("validation on held-out labelled objects")
     val.add_argument("--val-labels", default=None, help="label-shard folder of the validation objects")
     val.add_argument("--val-split", default="val")
+    val.add_argument("--val-max-shards", type=int, default=None,
+                     help="at most N of the validation split's shards, evenly spaced (default all)")
     val.add_argument("--val-every", type=int, default=1000, help="steps between val_loss rows (0: the last step only)")
     val.add_argument("--val-objects", type=int, default=64, help="held-out objects in the val_loss batch")
     val.add_argument("--val-grasps", type=int, default=32, help="successful grasps per object in the val_loss batch")
@@ -129,6 +135,11 @@ def parse_args(argv=None):
             p.error(f"--{flag.replace('_', '-')} must be >= 0")
     if args.val_sim_every and not args.val_labels:
         p.error("--val-sim-every needs --val-labels")
+    if args.clouds_only and not args.labels:
+        p.error("--clouds-only needs --labels")
+    for flag in ("max_shards", "val_max_shards"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            p.error(f"--{flag.replace('_', '-')} must be >= 1")
     return args
 
 
@@ -280,7 +291,8 @@ def cloud_cache_path(args, world: str, version: str, num_points: int) -> str:
 
 
 def load_label_data(args, num_points: int):
-    """(LabelTrainingData of this process's shards, data hash of the split's shards, cache path)."""
+    """(LabelTrainingData of this process's shards, data hash of the shards trained on (every
+    process's), the shard files trained on, cache path)."""
     from hgd_jax.data import label_records
 
     try:
@@ -288,14 +300,15 @@ def load_label_data(args, num_points: int):
         cache = cloud_cache_path(args, str(m.get("world")), str(m.get("world_version")), num_points)
         data = trainer.load_process_label_records(args.labels, args.split, num_points=num_points, cache_path=cache,
                                                   min_successes=args.min_successes, workers=args.cloud_workers,
-                                                  progress=trainer.is_main_process())
-        data_hash = label_records.entries_hash(label_records.label_entries(args.labels, args.split))
+                                                  max_shards=args.max_shards, progress=trainer.is_main_process())
+        used = label_records.spread_entries(label_records.label_entries(args.labels, args.split), args.max_shards)
+        data_hash = label_records.entries_hash(used)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"--labels: {e}") from None
     if not data.records:
         raise SystemExit(f"--labels {args.labels}: none of the {data.objects} objects of split {args.split!r} "
                          f"(this process's shards) has {args.min_successes} successful grasps")
-    return data, data_hash, cache
+    return data, data_hash, [e["file"] for e in used], cache
 
 
 def run_totals(values) -> list[int]:
@@ -335,9 +348,11 @@ class Validation:
         try:
             m = label_records.label_manifest(args.val_labels)
             cache = cloud_cache_path(args, str(m.get("world")), str(m.get("world_version")), sz["cloud_points"])
-            val = label_records.load_success_records(args.val_labels, args.val_split, num_points=sz["cloud_points"],
-                                                     cache_path=cache, min_successes=args.min_successes,
-                                                     workers=args.cloud_workers)
+            entries = label_records.spread_entries(label_records.label_entries(args.val_labels, args.val_split),
+                                                   args.val_max_shards)
+            val = label_records.load_success_records(args.val_labels, args.val_split, entries,
+                                                     num_points=sz["cloud_points"], cache_path=cache,
+                                                     min_successes=args.min_successes, workers=args.cloud_workers)
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"--val-labels: {e}") from None
         if world is not None and (val.world, val.world_version) != tuple(world):
@@ -352,9 +367,11 @@ class Validation:
         batch = trainer.fixed_val_batch(val.records, args.val_objects, args.val_grasps, sz["points"],
                                         sz["batch_objects"], seed=args.seed)
         self.args, self.sz, self.data, self.manifest, self.batch = args, sz, val, m, batch
+        self.files = [e["file"] for e in entries]
         self.key = trainer.val_key(args.seed)
         self._sim = None
-        self.info = {"labels": args.val_labels, "split": args.val_split, "every": args.val_every,
+        self.info = {"labels": args.val_labels, "split": args.val_split, "shards": len(entries),
+                     "every": args.val_every,
                      "objects": int(batch.mask.any(-1).sum()), "grasps": int(batch.mask.sum()),
                      "skipped": len(val.skipped), **{f"data_{k}": v for k, v in
                                                     trainer.data_provenance(args.val_labels).items()}}
@@ -471,7 +488,7 @@ def main(argv=None) -> int:
                                      warmup_steps=sz["warmup"])
     labels = None
     if args.labels:
-        labels, data_hash, cache = load_label_data(args, sz["cloud_points"])
+        labels, data_hash, label_files, cache = load_label_data(args, sz["cloud_points"])
         records = labels.records
         totals = run_totals([labels.objects, len(labels.records), len(labels.skipped), labels.grasps,
                              labels.successes, labels.clouds_built])
@@ -488,6 +505,15 @@ def main(argv=None) -> int:
     validation = None
     if args.val_labels and trainer.is_main_process():
         validation = Validation(args, sz, None if labels is None else (labels.world, labels.world_version))
+    if args.clouds_only:
+        if trainer.is_main_process():
+            for f in label_files:
+                print(os.path.join(args.labels, f))
+            for f in validation.files if validation is not None else []:
+                print(os.path.join(args.val_labels, f))
+            print(f"clouds in {cache or '(no cache)'}; the shard files above are the ones this run reads",
+                  file=sys.stderr)
+        return 0
     n_dev = jax.device_count()
     if sz["batch_objects"] % n_dev:
         raise SystemExit(f"--batch-objects {sz['batch_objects']} must be divisible by the {n_dev} devices")
@@ -539,7 +565,8 @@ def main(argv=None) -> int:
     extra = {"data_hash": data_hash, "data": args.labels or args.acronym or args.data, "sizes": sz,
              **trainer.data_provenance(None if args.acronym else (args.labels or args.data))}
     if labels is not None:
-        extra["labels"] = {"split": args.split, "objects": totals[0], "trained_objects": totals[1],
+        extra["labels"] = {"split": args.split, "shards": len(label_files), "max_shards": args.max_shards,
+                           "objects": totals[0], "trained_objects": totals[1],
                            "skipped_objects": totals[2], "min_successes": args.min_successes, "grasps": totals[3],
                            "successes": totals[4], "world": labels.world, "settings_hash": labels.settings_hash,
                            "processes": jax.process_count()}

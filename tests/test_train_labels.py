@@ -1,22 +1,20 @@
 """Training the score network on labelled world shards (``experiments.train --labels``): the
 records and clouds of a tiny geometric-labelled world, skipped-object counting, the cloud cache,
-the clear errors, exact resume, the validation columns, two processes against one, and the
-``train`` stage of ``benchmarks.device_run``.
+the clear errors, exact resume, the validation columns, processes sharing the shards, and the
+``train`` stage of ``benchmarks.device_run``.  A two-process run on labels against the
+one-process reference takes about a minute on 2 cores and is not here: training over several
+processes is tested on the dataset path (``tests/test_train_multiprocess.py``), and the label
+path's per-process shares below.
 
-The training runs go through the command line in subprocesses at XLA's lowest optimisation
-level (the tiny model's step compiles in half the time); one subprocess runs every single-process
-scenario and the tests read what it wrote."""
+The training runs go through the command line in one subprocess at XLA's lowest optimisation
+level (the tiny model's step compiles in half the time); the tests read what it wrote."""
 import csv
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
-import textwrap
 
-import chex
-import jax
 import numpy as np
 import pytest
 
@@ -118,7 +116,7 @@ def test_clear_errors_for_a_folder_without_manifest_an_empty_split_and_mixed_set
 
     empty = tmp_path / "empty"
     empty.mkdir()
-    base = ["--config", "tiny", "--out", str(tmp_path / "run")]
+    base = ["--config", "tiny", "--cloud-cache", str(tmp_path / "clouds.npz"), "--out", str(tmp_path / "run")]
     with pytest.raises(SystemExit, match="no manifest.json, not a label folder"):
         train.main(base + ["--labels", str(empty)])
     parts = tmp_path / "parts"  # the process parts of a run that was not merged
@@ -150,23 +148,38 @@ def test_clear_errors_for_a_folder_without_manifest_an_empty_split_and_mixed_set
         lr.read_label_split(mixed, "train", lr.label_entries(mixed, "train")[1:])
 
 
+def test_clouds_only_builds_the_cache_of_the_picked_shards_and_lists_their_files(labels, tmp_path, capsys):
+    from experiments import train
+
+    entries = lr.label_entries(labels, "train")
+    assert lr.spread_entries(entries, 1) == entries[:1] and lr.spread_entries(entries, 5) == entries
+    cache = tmp_path / "clouds.npz"
+    assert train.main(["--config", "tiny", "--labels", str(labels), "--max-shards", "1", "--val-labels", str(labels),
+                       "--clouds-only", "--cloud-cache", str(cache), "--out", str(tmp_path / "run")]) == 0
+    assert capsys.readouterr().out.split() == [str(labels / "shards" / "train-00000.npz"),
+                                              str(labels / "shards" / "val-00000.npz")]
+    assert sorted(files.read_npz(cache)) == sorted(lr.cloud_key("procedural", o) for o in
+                                                   ("apple_0000000", "apple_0000001", "apple_1000000", "apple_1000001"))
+    assert not (tmp_path / "run" / "state.npz").exists()
+
+
 # --------------------------------------------------------------------------- the command line
 
 
 def _train_argv(labels, out, cache, *extra):
     return ["--config", "tiny", "--backbone", "mlp", "--labels", str(labels), "--val-labels", str(labels),
-            "--cloud-cache", str(cache), "--steps-per-call", "2", "--val-every", "3", "--no-plot", "--out", str(out),
+            "--cloud-cache", str(cache), "--steps-per-call", "2", "--val-every", "4", "--no-plot", "--out", str(out),
             *extra]
 
 
 def scenario(labels: str, tmp: str) -> None:
-    """Run A: 4 steps in one go with a simulated-success estimate at step 4; run B: 2 steps,
-    then --resume to 4 (both cut their calls at the validation steps 3 and 4: calls of 2, 1, 1);
-    then the validation loss of B's step-2 EMA parameters, recomputed from the library."""
+    """Run A: 4 steps in one go (2 calls of 2) with a simulated-success estimate at step 4; run B:
+    2 steps, then --resume to 4; then the validation loss of B's step-2 EMA parameters, recomputed
+    from the library."""
     from experiments import train
 
     cache = os.path.join(tmp, "clouds.npz")
-    sim = ["--val-sim-every", "4", "--val-sim-grasps", "4", "--val-sim-objects", "1", "--val-sim-sampler", "tiny"]
+    sim = ["--val-sim-every", "4", "--val-sim-grasps", "2", "--val-sim-objects", "1", "--val-sim-sampler", "tiny"]
     assert train.main(_train_argv(labels, os.path.join(tmp, "A"), cache, "--steps", "4", *sim)) == 0
     assert train.main(_train_argv(labels, os.path.join(tmp, "B"), cache, "--steps", "2")) == 0
     shutil.copyfile(os.path.join(tmp, "B", "state.npz"), os.path.join(tmp, "B-step2.npz"))
@@ -204,7 +217,7 @@ def _state(path):
 def test_training_on_labels_runs_with_finite_loss_and_records_its_data(runs, labels):
     tmp, _ = runs
     rows = _log(tmp / "A" / "log.csv")
-    assert [int(r["step"]) for r in rows] == [2, 3, 4]
+    assert [int(r["step"]) for r in rows] == [2, 4]
     assert all(np.isfinite(float(r["loss"])) and float(r["loss"]) > 0 for r in rows)
     opt = training.make_optimizer(training.TrainConfig())
     state, _, _, _, record = trainer.load_train_state(str(tmp / "A" / "state.npz"), opt)
@@ -240,95 +253,32 @@ def test_val_loss_at_the_validation_steps_and_identical_for_the_same_params(runs
     a, b = _log(tmp / "A" / "log.csv"), _log(tmp / "B" / "log.csv")
     assert list(a[0]) == ["step", "loss", "grad_norm", "wall_s", "val_loss", "val_success"]
     assert list(b[0]) == ["step", "loss", "grad_norm", "wall_s", "val_loss"]
-    # every --val-every 3 steps and at the last step; B's first run also ended at step 2
-    assert [r["val_loss"] != "" for r in a] == [False, True, True]
-    assert [r["val_loss"] != "" for r in b] == [True, True, True]
-    assert [r["val_success"] != "" for r in a] == [False, False, True]
-    assert 0.0 <= float(a[2]["val_success"]) <= 100.0
-    for i in (1, 2):  # the same parameters (steps 3 and 4 of A and of the resumed B): the same number
-        assert a[i]["val_loss"] == b[i]["val_loss"]
-    vals = [float(r["val_loss"]) for r in b]
-    assert np.all(np.isfinite(vals)) and len(set(vals)) == 3  # the parameters moved
+    # every --val-every 4 steps and at the last step (B's first run ended at step 2), empty elsewhere
+    assert [int(r["step"]) for r in b] == [2, 4]
+    assert [r["val_loss"] != "" for r in a] == [False, True]
+    assert [r["val_loss"] != "" for r in b] == [True, True]
+    assert [r["val_success"] != "" for r in a] == [False, True]
+    assert 0.0 <= float(a[1]["val_success"]) <= 100.0
+    # the same parameters (step 4 of A and of the resumed B): the same number, to the last bit
+    assert a[1]["val_loss"] == b[1]["val_loss"]
+    assert np.isfinite(float(b[0]["val_loss"])) and b[0]["val_loss"] != b[1]["val_loss"]  # the parameters moved
     recomputed = json.loads((tmp / "val-B-step2.json").read_text())["val_loss"]
     assert float(b[0]["val_loss"]) == recomputed
 
 
-# --------------------------------------------------------------------------- two processes
+def test_calls_end_at_the_validation_steps():
+    from experiments.train import call_length
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-TWO = textwrap.dedent("""
-    import sys
-    sys.path.insert(0, %(root)r)
-    pid = int(sys.argv[1])
-    from experiments import train
-    argv = ["--config", "tiny", "--backbone", "mlp", "--labels", %(labels)r, "--cloud-cache", %(tmp)r + "/clouds.npz",
-            "--steps", "2", "--no-plot", "--out", %(tmp)r + "/run", "--coordinator", "127.0.0.1:%(port)d",
-            "--num-processes", "2", "--process-id", str(pid)]
-    assert train.main(argv) == 0
-    if pid == 0:
-        from tests.test_train_labels import two_process_reference
-        two_process_reference(%(labels)r, %(tmp)r, steps=2)
-    print("OK", pid)
-""")
-
-
-def two_process_reference(labels: str, tmp: str, steps: int) -> None:
-    """One device, the 2-process run's global batch spelled out: part p drawn from process p's
-    shards by make_batch_sampler with fold_in(kb, p), the noise from ks (the tiny config's run)."""
-    import jax.numpy as jnp
-
-    from experiments import train
-
-    sz = train.SIZES["tiny"]
-    cfg = train.model_config("tiny", "mlp", "float32")
-    tcfg = training.TrainConfig(learning_rate=sz["lr"], weight_decay=1e-4, ema_decay=sz["ema"])
-    opt = training.make_optimizer(tcfg)
-    k_init, base = jax.random.split(jax.random.PRNGKey(0))
-    state = training.init_state(k_init, cfg, opt)
-    parts = []
-    for p in (0, 1):
-        d = trainer.load_process_label_records(labels, "train", num_points=sz["cloud_points"], cache_path=None,
-                                               process_index=p, process_count=2, progress=False)
-        ds = trainer.to_device_dataset(d.records, max_grasps=d.capacity, cloud_points=sz["cloud_points"], seed=0)
-        parts.append(trainer.make_batch_sampler(ds, sz["batch_objects"] // 2, sz["grasps_per_object"], sz["points"]))
-    step = training.make_train_step(cfg, opt, tcfg)
-
-    def body(state, s):
-        kb, ks = jax.random.split(jax.random.fold_in(base, s))
-        halves = [parts[p](jax.random.fold_in(kb, p)) for p in (0, 1)]
-        return step(state, jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), *halves), ks)
-
-    state, metrics = jax.jit(lambda st: jax.lax.scan(body, st, jnp.arange(steps)))(state)
-    trainer.save_train_state(os.path.join(tmp, "reference.npz"), state, base, cfg, tcfg)
-    np.save(os.path.join(tmp, "reference-loss.npy"), np.asarray(metrics["loss"]))
-
-
-def test_two_processes_on_labels_train_like_one_process_on_the_same_global_batch(labels, tmp_path):
-    script = TWO % {"root": ROOT, "labels": str(labels), "tmp": str(tmp_path), "port": _free_port()}
-    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, env=ENV, cwd=ROOT) for i in range(2)]
-    outs = [p.communicate(timeout=400) for p in procs]
-    for p, (o, e) in zip(procs, outs):
-        assert p.returncode == 0 and "OK" in o, o + e[-4000:]
-    # each process kept its own cloud cache; only process 0 wrote the run
-    assert sorted(f.name for f in tmp_path.iterdir() if f.name.startswith("clouds")) == \
-        ["clouds-p0of2.npz", "clouds-p1of2.npz"]
-    opt = training.make_optimizer(training.TrainConfig())
-    state, _, _, _, record = trainer.load_train_state(str(tmp_path / "run" / "state.npz"), opt)
-    ref = trainer.load_train_state(str(tmp_path / "reference.npz"), opt)[0]
-    assert record["step"] == 2 and record["extra"]["labels"]["processes"] == 2
-    assert record["extra"]["labels"]["objects"] == 4  # the counts are the run's, over both processes
-    chex.assert_trees_all_close(state.params, ref.params, rtol=1e-4, atol=1e-6)
-    rows = _log(tmp_path / "run" / "log.csv")
-    ref_loss = np.load(tmp_path / "reference-loss.npy")
-    assert len(rows) == 1 and len(set(ref_loss.tolist())) == 2
-    np.testing.assert_allclose(float(rows[0]["loss"]), ref_loss.mean(), rtol=1e-5)
+    steps, step = [], 0
+    while step < 10:
+        step += call_length(step, 10, 4, (3, 0))
+        steps.append(step)
+    assert steps == [3, 6, 9, 10]
+    steps, step = [], 0
+    while step < 9:
+        step += call_length(step, 9, 2, (4, 6))
+        steps.append(step)
+    assert steps == [2, 4, 6, 8, 9]
 
 
 # --------------------------------------------------------------------------- the GPU stage

@@ -9,7 +9,8 @@ read back from the cache equals a fresh one bit for bit).  The world is determin
 seeds, so the clouds are a function of (world, world version, object id, num_points).
 
 - :func:`label_entries`: the manifest entries of one split, in order (clear errors for a folder
-  without ``manifest.json`` and for a split without shards).
+  without ``manifest.json`` and for a split without shards); :func:`spread_entries` picks some
+  of them evenly spaced (so that a folder carrying only those shards trains the same).
 - :func:`read_label_split`: the grasps of those shards as one :class:`LabelSplit` (object
   specs, poses, outcome codes); every shard must carry the manifest's settings hash, and the
   world's code must build the version the labels were made from (else the rebuilt clouds are
@@ -19,7 +20,8 @@ seeds, so the clouds are a function of (world, world version, object id, num_poi
   :func:`clouds_for` (cached clouds, the missing ones rebuilt, optionally in worker processes).
 - :func:`success_records`: every object with its successful grasps (``outcome ==
   success_code``) as a :class:`LabelRecord` (what :func:`hgd_jax.train.loop.to_device_dataset`
-  packs); objects with fewer than ``min_successes`` are left out and named.
+  packs); objects with fewer than ``min_successes`` are left out and named;
+  :func:`load_success_records` does all of it for some shards of a split (the trainer's entry).
 
 Used by ``experiments.train --labels`` (the score network: successes only) and
 ``experiments.train_discriminator --labels`` (every grasp with its code).
@@ -153,6 +155,18 @@ def label_entries(root, split: str, missing_ok: bool = False) -> list:
         listed = ", ".join(f"{s} ({n} shards)" for s, n in sorted(have.items())) or "none"
         raise ValueError(f"{os.fspath(root)}: no shards of split {split!r} in manifest.json (splits there: {listed})")
     return sorted(entries, key=lambda e: int(e["index"]))
+
+
+def spread_entries(entries: Sequence[dict], max_shards: int | None) -> list:
+    """At most ``max_shards`` of ``entries``, evenly spaced over their order (all when None or
+    enough): a split's shards are ordered by family, so the pick spans the families."""
+    entries = list(entries)
+    if max_shards is None or len(entries) <= int(max_shards):
+        return entries
+    if int(max_shards) < 1:
+        raise ValueError(f"max_shards must be >= 1, got {max_shards}")
+    keep = np.unique(np.round(np.linspace(0, len(entries) - 1, int(max_shards))).astype(int))
+    return [entries[i] for i in keep]
 
 
 class LabelSplit(NamedTuple):

@@ -18,6 +18,12 @@
 - The random stream depends only on the step number (``fold_in(base_key, step)``), so
   training N steps in one go or in resumed pieces of any size gives the same result (over
   several processes: with the same process count, which decides the batch's parts).
+- Labelled world shards: :func:`load_process_label_records` gives a process its shards of a
+  split (shard i to process i mod P) as records of successful grasps and rebuilt clouds
+  (:mod:`hgd_jax.data.label_records`).
+- Validation: :func:`fixed_val_batch` (held-out objects, drawn once from a seed) and
+  :func:`make_val_loss` (its own jitted DSM loss with the fixed key :func:`val_key`), so the
+  same parameters give the same number at every step and after a resume.
 - Checkpoints (one ``.npz``): params, EMA params, optimiser state, step, base key,
   model / train configs and what the data was (:func:`data_provenance`: the world's version
   and the data manifest's sha256, carried into the exported parameter file); written
@@ -202,16 +208,18 @@ def load_process_records(root, split: str | None = None, process_index: int | No
 
 
 def load_process_label_records(root, split: str, *, num_points: int, cache_path: str | None = None,
-                                min_successes: int = 1, workers: int = 1, process_index: int | None = None,
-                                process_count: int | None = None, progress: bool = True):
+                                min_successes: int = 1, workers: int = 1, max_shards: int | None = None,
+                                process_index: int | None = None, process_count: int | None = None,
+                                progress: bool = True):
     """This process's objects of a folder of labelled world shards (``experiments.make_dataset
-    --world``): the shards of ``split`` in manifest order, shared by :func:`process_share` (shard i
-    goes to process i mod P, so a process reads only its shards); each object's successful grasps
-    and its surface cloud (:func:`hgd_jax.data.label_records.load_success_records`).  ValueError
-    when the split has fewer shards than there are processes."""
+    --world``): the shards of ``split`` in manifest order (``max_shards`` of them evenly spaced,
+    :func:`hgd_jax.data.label_records.spread_entries`), shared by :func:`process_share` (shard i
+    of those goes to process i mod P, so a process reads only its shards); each object's
+    successful grasps and its surface cloud (:func:`hgd_jax.data.label_records.load_success_records`).
+    ValueError when there are fewer shards than processes."""
     from hgd_jax.data import label_records
 
-    every = label_records.label_entries(root, split)
+    every = label_records.spread_entries(label_records.label_entries(root, split), max_shards)
     mine = process_share(every, process_index, process_count)
     if not mine:
         n = jax.process_count() if process_count is None else int(process_count)
@@ -375,7 +383,8 @@ def fixed_val_batch(records: Sequence, num_objects: int, grasps_per_object: int,
     for i, r in enumerate(recs):
         c, g = np.asarray(r.cloud, np.float32), np.asarray(r.successes(), np.float32)
         if len(c) < points:
-            raise ValueError(f"validation object {getattr(r, 'name', i)!r} has {len(c)} cloud points, fewer than {points}")
+            raise ValueError(f"validation object {getattr(r, 'name', i)!r} has {len(c)} cloud points, "
+                             f"fewer than {points}")
         cloud[i] = c[rng.choice(len(c), points, replace=False)]
         k = min(grasps_per_object, len(g))
         grasps[i, :k] = g[rng.choice(len(g), k, replace=False)]
