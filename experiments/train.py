@@ -20,7 +20,7 @@ ACRONYM), ``--acronym DIR --mesh-root DIR`` to read ACRONYM .h5 files directly, 
 DIR`` (labelled world shards of ``experiments.make_dataset --world``, docs/labels.md): each
 object's successful grasps of ``--split``, its cloud rebuilt from the world
 (:mod:`hgd_jax.data.label_records`, cached in ``--cloud-cache``), objects with fewer than
-``--min-successes`` successes skipped and counted::
+``--min-successes`` successes skipped and counted (docs/training.md)::
 
     python -m experiments.train --labels data/labels --val-labels data/labels --val-split val \
         --val-every 1000 --val-sim-every 5000 --out runs/dit-labels
