@@ -149,13 +149,19 @@ def _target(seed):
     return guidance.GraspTarget(_cloud()[0] + 0.01 * jax.random.normal(k1, (3,)), se3.random_rotation(k2))
 
 
+# the guidance in the drift needs refine steps to land: a Heun schedule with 4 of them
+DRIFT_GUIDED = pf.FlowConfig(num_steps=6, churn=1.0, churn_noise=0.2, refine_steps=4, guidance_substeps=0)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
-def test_guidance_alone_pulls_grasps_towards_region_and_orientation(seed):
+@pytest.mark.parametrize("mode", ["substeps", "drift"])
+def test_guidance_alone_pulls_grasps_towards_region_and_orientation(seed, mode):
     """Half the grasps or more end inside the region band and near the orientation band
-    (in 15 calls the rotation of the rest is not yet there: a few-step limit); without
+    (in 15 calls the rotation of the rest is not yet there: a few-step limit), with the
+    default schedule (guidance sub-steps) and with the guidance in the drift; without
     guidance the same chains stay spread out."""
     target, gk = _target(seed), guidance.default_knobs()
-    run = _guided_zero_score(dataclasses.replace(FLOW, guidance_substeps=0), 32)  # guidance in the drift
+    run = _guided_zero_score(FLOW if mode == "substeps" else DRIFT_GUIDED, 32)
     poses = run(_cloud(), jax.random.PRNGKey(seed), sampler.default_knobs(refine_guidance=10.0), target, gk)
     chex.assert_tree_all_finite(poses)
     v = guidance.constraint_values(poses, target)
@@ -174,15 +180,16 @@ def test_guidance_pushes_split_the_paper_guidance_over_the_flow_bands():
     sig = np.array([float(diffusion.sigma_static(float(t))) for t in sampler.level_times(paper)[:-1]])
     annealed = paper.steps_per_level * 0.5 * np.sum(np.square(sig / diffusion.sigma_static(paper.t_min)))
     refine = 0.5 * paper.refine_steps
-    n, r = FLOW.num_steps, FLOW.refine_steps
-    tables = {m: pf.guidance_pushes(dataclasses.replace(FLOW, guidance_substeps=m)) for m in (1, 3, 8)}
+    base = dataclasses.replace(FLOW, refine_steps=4)  # the default has none: their push joins the last step
+    n, r = base.num_steps, base.refine_steps
+    tables = {m: pf.guidance_pushes(dataclasses.replace(base, guidance_substeps=m)) for m in (1, 3, 8)}
     for m, t in tables.items():
         assert t.shape == (n + r, m) and np.all(t >= 0)
         np.testing.assert_allclose([t[:n].sum(), t[n:].sum()], [annealed, refine], rtol=1e-9)
         np.testing.assert_allclose(t.sum(1), tables[1][:, 0], rtol=1e-9)  # same bands
     band = tables[1][:n, 0]
     assert np.all(np.diff(band[band > 0]) < 0)  # later (lower-noise) bands push less
-    no_refine = pf.guidance_pushes(dataclasses.replace(FLOW, guidance_substeps=2, refine_steps=0))
+    no_refine = pf.guidance_pushes(dataclasses.replace(base, guidance_substeps=2, refine_steps=0))
     np.testing.assert_allclose(no_refine.sum(), annealed + refine, rtol=1e-9)
     with pytest.raises(ValueError, match="guidance_substeps"):
         pf.guidance_pushes(dataclasses.replace(FLOW, guidance_substeps=0))

@@ -1,4 +1,4 @@
-"""A few-step probability-flow sampler on SE(3): Heun steps over a Karras noise schedule.
+"""A few-step probability-flow sampler on SE(3): Heun or Euler steps over a Karras noise schedule.
 
 The noise of :mod:`hgd_jax.diffusion.score_matching` is variance exploding in the Lie
 algebra (``R~ = Exp(sigma eps_rot) R``, ``t~' = t' + sigma eps_trans``), so the
@@ -196,11 +196,14 @@ class FlowConfig:
 
 
 def default_config() -> FlowConfig:
-    """The tuned few-step schedule: 6 levels (5 Heun steps + the denoising step), churn 1
-    with churn noise 0.2 x noise_scale (0.1 at the default knobs), 4 refine steps: 15
-    network calls; the guidance as 8 sub-steps per step, pushing as the paper's Langevin
-    steps do.  Tuned on the validation split (docs/results.md, ``experiments/eval_fewstep.py``)."""
-    return FlowConfig(num_steps=6, churn=1.0, churn_noise=0.2, refine_steps=4, guidance_substeps=8)
+    """The tuned few-step schedule: 15 levels (14 Euler steps + the denoising step), drift
+    gain 1.5, churn 1 with churn noise 0.2 x noise_scale (0.1 at the default knobs), no
+    refine steps: 15 network calls; the guidance as 8 sub-steps per step, pushing as the
+    paper's Langevin steps do.  Tuned on the validation split, reported on the test split
+    (docs/results.md, ``experiments/eval_fewstep.py``): within 2 points of the paper's
+    190-call sampler in unguided and in task-oriented success."""
+    return FlowConfig(num_steps=15, churn=1.0, churn_noise=0.2, refine_steps=0, guidance_substeps=8,
+                      solver="euler", drift_gain=1.5)
 
 
 def noise_levels(cfg: FlowConfig) -> np.ndarray:
