@@ -3,6 +3,8 @@
     python -m experiments.camera_demo [--category hammer --task use] [--grasps-out camera_grasps.json]
     python -m experiments.demo --from-camera [the same options]
     python -m experiments.camera_demo --compare 12    # partial cloud vs full cloud after registration
+    python -m experiments.camera_demo --compare 12 --params-list shipped,partial-ft=runs/partial/params.npz
+    python -m experiments.camera_demo --view-fidelity  # the partial-view augmentation vs rendered views
 
 The chain (every stage prints its error against the ground truth and its time):
 
@@ -33,8 +35,12 @@ The chain (every stage prints its error against the ground truth and its time):
 the object (after the hand has left): sampling on the partial cloud directly in the camera
 frame, and registering the model and sampling on its full cloud in the object frame; both
 are checked in simulation and scored for task compliance (:mod:`hgd_jax.metrics`), and the
-result goes to ``experiments/results/camera_partial_vs_full.{json,md}``.  ``docs/camera.md`` shows the
-chain's output, the comparison and the frames and grasp-file conventions.
+result goes to ``experiments/results/camera_partial_vs_full.{json,md}``.  ``--params-list`` compares
+several parameter files on the same views, registrations and keys (one table, a row pair per
+file: e.g. the shipped DiT and one fine-tuned with ``experiments.train --partial-views``).
+``--view-fidelity`` measures how close the training augmentation's partial views
+(:mod:`hgd_jax.perception.partial_views`) come to rendered depth views of the same objects.
+``docs/camera.md`` shows the chain's output, the comparison and the frames and grasp-file conventions.
 """
 from __future__ import annotations
 
@@ -43,6 +49,7 @@ import dataclasses
 import datetime
 import json
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -244,14 +251,71 @@ def run_chain(category: str, task: str, *, params, model_cfg, sampler: str = "sm
 
 # --- partial cloud vs full cloud after registration -----------------------------------------
 
-def compare(cases, *, params, model_cfg, sampler: str, num_grasps: int, seed: int, out_json: str, out_md: str):
-    """Each case: one view of the object (no hand), the hand in the camera frame; grasps sampled
-    (a) on the partial cloud in the camera frame and (b) on the full cloud in the object frame
-    after registration; both mapped into the true object frame and checked."""
+class Model(NamedTuple):
+    """A score network of the comparison: its label, parameters, config and what the file records."""
+
+    name: str
+    params: dict
+    config: object
+    record: dict
+
+
+def load_models(spec: str) -> list[Model]:
+    """``--params-list``: comma-separated entries ``shipped`` (``hgd_jax.load_pretrained()``),
+    ``PATH`` or ``NAME=PATH`` (a parameter file labelled NAME; default label: the path)."""
+    import hashlib
+
+    from hgd_jax.train import checkpoint, pretrained
+    models = []
+    for entry in (e.strip() for e in spec.split(",")):
+        if not entry:
+            continue
+        name, _, path = entry.rpartition("=") if "=" in entry else (entry, "", entry)
+        file = pretrained.pretrained_path("dit") if path == "shipped" else path
+        params, cfg, meta = checkpoint.load_params(file)
+        with open(file, "rb") as f:
+            digest = hashlib.sha256(f.read()).hexdigest()
+        record = {"params": "hgd_jax.load_pretrained()" if path == "shipped" else path, "sha256": digest,
+                  "step": meta.get("step"), "data": meta.get("data"),
+                  "partial_views": (meta.get("partial_views") or {}).get("prob", 0.0),
+                  "init_params": (meta.get("init_params") or {}).get("file")}
+        models.append(Model(name or path, params, cfg, record))
+    if not models or len({m.name for m in models}) != len(models):
+        raise SystemExit(f"--params-list {spec!r}: give one or more entries with distinct names")
+    return models
+
+
+def _scores(obj, grasps_obj, base_from_obj, part, target) -> dict:
+    """Held, task-compliant, task-oriented, authors' criterion and outcome shares (%) of grasps
+    (N, 4, 4) in the true object frame."""
+    from hgd_jax import sim
+    g = np.asarray(grasps_obj, np.float64)
+    out = check_in_pose(obj, np.asarray(base_from_obj) @ g, base_from_obj)
+    code = np.asarray(out.outcome)
+    held = code == sim.SUCCESS
+    comp = metrics.task_compliance(obj, g, part, np.asarray(target.rot))
+    region = metrics.region_criterion(g, np.asarray(target.point), np.asarray(target.rot))
+    ok = metrics.task_success(held, comp.compliant)
+    return {"held_pct": float(100 * held.mean()), "compliant_pct": float(100 * comp.compliant.mean()),
+            "task_success_pct": float(100 * ok.mean()), "best_task_success": bool(ok[0]),
+            "authors_criterion_pct": float(100 * np.mean(region)),
+            "outcome_pct": {n: float(100 * np.mean(code == i)) for i, n in enumerate(sim.OUTCOME_NAMES)}}
+
+
+METHODS = (("partial", "partial cloud, camera frame"), ("registered_full", "registration + full cloud"))
+
+
+def compare(cases, *, models: list[Model], sampler: str, num_grasps: int, seed: int, out_json: str, out_md: str,
+            command: str):
+    """Each case: one view of the object (no hand), the hand in the camera frame; for every model,
+    grasps sampled (a) on the partial cloud in the camera frame and (b) on the full cloud in the
+    object frame after registration (one registration per case, the same keys for every model);
+    both mapped into the true object frame and checked."""
     from tqdm import tqdm
     cam = make_camera()
     hand = builtin_hand()
-    sc = api.SampleConfig(model=model_cfg, sampler=cli.sampler_config(sampler), select="best")
+    configs = {m.name: api.SampleConfig(model=m.config, sampler=cli.sampler_config(sampler), select="best")
+               for m in models}
     rows = []
     for k, (category, task) in enumerate(tqdm(cases, desc="demonstrations")):
         obj = make_object(category, 2_000_000)
@@ -270,53 +334,124 @@ def compare(cases, *, params, model_cfg, sampler: str, num_grasps: int, seed: in
         partial = depth.resample_points(pts, valid, CLOUD_POINTS, keys[1])
         target_true = demo_to_target(mano_obj, jnp.asarray(full), model=hand)  # the task metric's target
         part = task_part(category, task).part
-        record = {"object": obj.name, "task": task, "part": part, "visible_pixels": int(valid.sum())}
-        # (a) the partial cloud, camera frame
-        res_a = api.sample(params, partial, mano_cam, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
-        grasps_a = se3.invert(cam_from_obj) @ res_a.grasps
-        # (b) registration, full cloud, object frame
         est = reg.register(model.points, model.normals, partial[:OBSERVED_POINTS])
         mano_est = frames.demo_to_object_frame(frames.CameraDemo(mano_cam, est.camera_from_object))
-        res_b = api.sample(params, full, mano_est, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
-        grasps_b = se3.invert(cam_from_obj) @ est.camera_from_object @ res_b.grasps
-        record["registration_adds_mm"] = 1000 * float(reg.symmetric_error(model.points, est.camera_from_object,
-                                                                         cam_from_obj))
-        for name, g in (("partial", grasps_a), ("registered_full", grasps_b)):
-            g = np.asarray(g, np.float64)
-            out = check_in_pose(obj, np.asarray(base_from_obj) @ g, base_from_obj)
-            held = np.asarray(out.outcome) == 0
-            comp = metrics.task_compliance(obj, g, part, np.asarray(target_true.rot))
-            region = metrics.region_criterion(g, np.asarray(target_true.point), np.asarray(target_true.rot))
-            record[name] = {"held_pct": float(100 * held.mean()), "compliant_pct": float(100 * comp.compliant.mean()),
-                            "task_success_pct": float(100 * metrics.task_success(held, comp.compliant).mean()),
-                            "best_task_success": bool(metrics.task_success(held, comp.compliant)[0]),
-                            "authors_criterion_pct": float(100 * np.mean(region))}
+        record = {"object": obj.name, "task": task, "part": part, "visible_pixels": int(valid.sum()),
+                  "registration_adds_mm": 1000 * float(reg.symmetric_error(model.points, est.camera_from_object,
+                                                                           cam_from_obj)), "results": {}}
+        for m in models:
+            sc = configs[m.name]
+            # (a) the partial cloud, camera frame
+            res_a = api.sample(m.params, partial, mano_cam, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
+            # (b) registration, full cloud, object frame
+            res_b = api.sample(m.params, full, mano_est, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
+            grasps = {"partial": se3.invert(cam_from_obj) @ res_a.grasps,
+                      "registered_full": se3.invert(cam_from_obj) @ est.camera_from_object @ res_b.grasps}
+            record["results"][m.name] = {name: _scores(obj, g, base_from_obj, part, target_true)
+                                         for name, g in grasps.items()}
         rows.append(record)
-    summary = {m: {k: float(np.mean([r[m][k] for r in rows])) for k in rows[0][m]}
-               for m in ("partial", "registered_full")}
-    result = {"command": f"python -m experiments.camera_demo --compare {len(cases)} --num-grasps {num_grasps} "
-                         f"--sampler {sampler} --seed {seed}",
-              "date": datetime.date.today().isoformat(), "backend": jax.default_backend(),
-              "num_grasps": num_grasps, "sampler": sampler, "summary": summary, "cases": rows}
+
+    def mean(name, method, key):
+        return float(np.mean([r["results"][name][method][key] for r in rows]))
+
+    summary = {}
+    for m in models:
+        summary[m.name] = {}
+        for method, _ in METHODS:
+            s = {k: mean(m.name, method, k) for k in ("held_pct", "compliant_pct", "task_success_pct",
+                                                     "best_task_success", "authors_criterion_pct")}
+            s["outcome_pct"] = {n: float(np.mean([r["results"][m.name][method]["outcome_pct"][n] for r in rows]))
+                                for n in rows[0]["results"][m.name][method]["outcome_pct"]}
+            summary[m.name][method] = s
+    result = {"command": command, "date": datetime.date.today().isoformat(), "backend": jax.default_backend(),
+              "num_grasps": num_grasps, "sampler": sampler,
+              "models": [{"name": m.name, **m.record} for m in models], "summary": summary, "cases": rows}
     atomic.atomic_write_text(out_json, json.dumps(result, indent=1) + "\n")
     lines = [f"# Partial cloud vs full cloud after registration ({len(rows)} test demonstrations)", "",
-             f"`{result['command']}` ({result['date']}, {result['backend']}); {num_grasps} grasps per demonstration,"
-             " sorted by guidance loss; held = plain-MuJoCo check at the object's true pose.", "",
-             "| method | held | task-compliant | task-oriented success | best grasp task-oriented | authors' criterion |",
-             "|---|---|---|---|---|---|"]
-    for m, label in (("partial", "partial cloud, camera frame"), ("registered_full", "registration + full cloud")):
-        s = summary[m]
-        lines.append(f"| {label} | {s['held_pct']:.1f} % | {s['compliant_pct']:.1f} % | {s['task_success_pct']:.1f} % "
-                     f"| {100 * s['best_task_success']:.0f} % | {s['authors_criterion_pct']:.1f} % |")
-    lines += ["", "| object | task | visible px | registration ADD-S | partial: held / task | full: held / task |",
-              "|---|---|---|---|---|---|"]
+             f"`{command}` ({result['date']}, {result['backend']}); {num_grasps} grasps per demonstration and "
+             "method, sorted by guidance loss; held = plain-MuJoCo check at the object's true pose.", "",
+             "| parameters | file | steps | partial views in training | initial parameters |", "|---|---|---|---|---|"]
+    for m in result["models"]:
+        lines.append(f"| {m['name']} | `{m['params']}` (sha256 {m['sha256'][:12]}) | {m['step']} | "
+                     f"{m['partial_views']} | {m['init_params'] or '-'} |")
+    lines += ["", "| parameters | method | held | task-compliant | task-oriented success | best grasp task-oriented "
+              "| authors' criterion | collision | no contact |", "|---|---|---|---|---|---|---|---|---|"]
+    for m in models:
+        for method, label in METHODS:
+            s = summary[m.name][method]
+            lines.append(f"| {m.name} | {label} | {s['held_pct']:.1f} % | {s['compliant_pct']:.1f} % | "
+                         f"{s['task_success_pct']:.1f} % | {100 * s['best_task_success']:.0f} % "
+                         f"({round(s['best_task_success'] * len(rows))} / {len(rows)}) | "
+                         f"{s['authors_criterion_pct']:.1f} % | {s['outcome_pct']['collision']:.1f} % | "
+                         f"{s['outcome_pct']['no_contact']:.1f} % |")
+    head = " | ".join(f"{m.name}: {w} held / task" for m in models for w in ("partial", "full"))
+    lines += ["", f"| object | task | visible px | registration ADD-S | {head} |",
+              "|---|---|---|---|" + "---|" * (2 * len(models))]
     for r in rows:
+        cells = " | ".join(f"{r['results'][m.name][method]['held_pct']:.0f} / "
+                           f"{r['results'][m.name][method]['task_success_pct']:.0f} %"
+                           for m in models for method, _ in METHODS)
         lines.append(f"| {r['object']} | {r['task']} | {r['visible_pixels']} | {r['registration_adds_mm']:.1f} mm | "
-                     f"{r['partial']['held_pct']:.0f} / {r['partial']['task_success_pct']:.0f} % | "
-                     f"{r['registered_full']['held_pct']:.0f} / {r['registered_full']['task_success_pct']:.0f} % |")
+                     f"{cells} |")
     atomic.atomic_write_text(out_md, "\n".join(lines) + "\n")
     print("\n".join(lines))
     return result
+
+
+# --- the partial-view augmentation against rendered views ------------------------------------
+
+def view_fidelity(cases, *, seed: int = 0, views: int = 3, cloud_points: int = 2048) -> dict:
+    """How close the training augmentation's partial views (:mod:`hgd_jax.perception.partial_views`,
+    default knobs) come to rendered depth views: per object of ``cases``, ``views`` random cameras;
+    from each, the object's ``cloud_points``-point surface cloud cut by the augmentation's rule
+    (with its normals, and with the depth buffer only) and the same camera's rendered view
+    (320 x 240, 50 deg, no noise) back-projected into the object frame.  Per rule, over all views
+    (NumPy, the clouds' points):
+
+    - ``kept_unseen_pct``: kept points farther than 4 mm from every rendered point;
+    - ``seen_dropped_pct``: cloud points within 1 mm of a rendered point that the rule drops;
+    - ``uncovered_pct``: rendered points farther than 8 mm from every kept point.
+    """
+    from scipy.spatial import cKDTree
+
+    from hgd_jax.perception import partial_views as pv
+    intr = depth.intrinsics_from_fov(WIDTH, HEIGHT, FOV_DEG)
+    knobs = pv.default_knobs()
+    rules = {"normals + depth buffer": True, "depth buffer only": False}
+    stats = {r: [] for r in rules}
+    for i, (category, _) in enumerate(cases):
+        obj = make_object(category, 2_000_000)
+        mesh = to_trimesh(obj)
+        s = sample_surface(obj, cloud_points, seed=seed)
+        pts, nrm = jnp.asarray(s.points), jnp.asarray(s.normals)
+        for v in range(views):
+            eye = pv.random_eye(jax.random.fold_in(jax.random.PRNGKey(seed), i * views + v), pts, knobs)
+            centre = jnp.mean(pts, axis=0)
+            up = (0.0, 0.0, 1.0) if abs(float((centre - eye)[2]) / float(jnp.linalg.norm(centre - eye))) < 0.9 \
+                else (1.0, 0.0, 0.0)
+            obj_from_cam = frames.look_at(eye, centre, up)
+            img = depth.render_depth(mesh, se3.invert(obj_from_cam), intr, HEIGHT, WIDTH)
+            seen = np.asarray(se3.transform_points(obj_from_cam, jnp.asarray(depth.cloud_points(img.depth, intr,
+                                                                                               img.mask))))
+            tree = cKDTree(seen)
+            near = tree.query(np.asarray(pts))[0] < 0.001
+            for rule, with_normals in rules.items():
+                vis = np.asarray(pv.visible_mask(pts, eye, centre, nrm if with_normals else None, knobs))
+                kept = np.asarray(pts)[vis]
+                gap = cKDTree(kept).query(seen)[0] if len(kept) else np.full(len(seen), np.inf)
+                stats[rule].append((float(np.mean(tree.query(kept)[0] > 0.004)) if len(kept) else 0.0,
+                                    float(np.mean(~vis[near])), float(np.mean(gap > 0.008)), float(vis.mean())))
+    out = {rule: {"kept_unseen_pct": 100 * float(np.mean([x[0] for x in st])),
+                  "seen_dropped_pct": 100 * float(np.mean([x[1] for x in st])),
+                  "uncovered_pct": 100 * float(np.mean([x[2] for x in st])),
+                  "kept_pct": 100 * float(np.mean([x[3] for x in st]))} for rule, st in stats.items()}
+    print(f"{len(cases)} objects x {views} views, {cloud_points}-point clouds, knobs {tuple(float(k) for k in knobs)}")
+    print("| rule | points kept | kept, not in the rendered view | in the rendered view, dropped | "
+          "rendered view not covered |\n|---|---|---|---|---|")
+    for rule, r in out.items():
+        print(f"| {rule} | {r['kept_pct']:.1f} % | {r['kept_unseen_pct']:.1f} % | {r['seen_dropped_pct']:.1f} % | "
+              f"{r['uncovered_pct']:.1f} % |")
+    return out
 
 
 def main(argv=None) -> dict:
@@ -334,16 +469,30 @@ def main(argv=None) -> dict:
     ap.add_argument("--compare", type=int, default=0, metavar="N",
                     help=f"compare partial-cloud and registered full-cloud sampling on N (<= {len(COMPARE_CASES)}) "
                          "test demonstrations instead")
+    ap.add_argument("--params-list", default=None, metavar="A,B,...",
+                    help="--compare: the parameter files compared, each 'shipped', PATH or NAME=PATH "
+                         "(default: --params, or the shipped checkpoint)")
     ap.add_argument("--out", default="experiments/results/camera_partial_vs_full", help="--compare: result stem")
+    ap.add_argument("--view-fidelity", action="store_true",
+                    help="compare the partial-view training augmentation with rendered views of the --compare "
+                         "objects (all 12) and print the table")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
-    params, model_cfg, src = cli.load_model(a.params, a.backbone, small=False, seed=a.seed)
-    print(f"checkpoint: {src}; backend {jax.default_backend()}")
+    if a.view_fidelity:
+        return view_fidelity(COMPARE_CASES, seed=a.seed)
     if a.compare:
         if not 1 <= a.compare <= len(COMPARE_CASES):
             raise SystemExit(f"--compare takes 1..{len(COMPARE_CASES)}")
-        return compare(COMPARE_CASES[:a.compare], params=params, model_cfg=model_cfg, sampler=a.sampler,
-                       num_grasps=a.num_grasps, seed=a.seed, out_json=a.out + ".json", out_md=a.out + ".md")
+        spec = a.params_list or a.params or "shipped"
+        models = load_models(spec)
+        names = ", ".join(f"{m.name} ({m.record['params']})" for m in models)
+        print(f"models: {names}; backend {jax.default_backend()}")
+        command = (f"python -m experiments.camera_demo --compare {a.compare} --params-list {spec} --num-grasps "
+                   f"{a.num_grasps} --sampler {a.sampler} --seed {a.seed}")
+        return compare(COMPARE_CASES[:a.compare], models=models, sampler=a.sampler, num_grasps=a.num_grasps,
+                       seed=a.seed, out_json=a.out + ".json", out_md=a.out + ".md", command=command)
+    params, model_cfg, src = cli.load_model(a.params, a.backbone, small=False, seed=a.seed)
+    print(f"checkpoint: {src}; backend {jax.default_backend()}")
     print(f"{'stage':34s} {'error against the ground truth':62s} {'time':>9s}")
     out = run_chain(a.category, a.task, params=params, model_cfg=model_cfg, sampler=a.sampler,
                     num_grasps=a.num_grasps, seed=a.seed, object_seed=a.object_seed, check_exact=not a.no_exact_check,

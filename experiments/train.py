@@ -25,6 +25,16 @@ object's successful grasps of ``--split``, its cloud rebuilt from the world
     python -m experiments.train --labels data/labels --val-labels data/labels --val-split val \
         --val-every 1000 --val-sim-every 5000 --out runs/dit-labels
 
+Fine-tuning: ``--init-params FILE`` (or ``shipped``, the ``--backbone``'s shipped checkpoint) starts
+from a parameter file of the run's architecture (the optimiser and the EMA start from it afresh;
+file, sha256 and the file's own step and data go into the run's ``init_params`` record).
+``--partial-views P``: each batch object's cloud is, with probability P, the points a random
+camera sees (``hgd_jax.perception.partial_views``, back faces culled with the data's normals where
+it has them; recorded as ``TrainConfig.partial_views`` and in ``partial_views``); docs/camera.md::
+
+    python -m experiments.train --config paper --data data_cache/grasps_cpu8 --init-params shipped \
+        --partial-views 0.5 --out runs/partial
+
 Validation (``--val-labels DIR --val-split S``): every ``--val-every`` steps and at the last
 step, the DSM loss of the EMA parameters on a fixed batch of held-out objects with fixed noise
 (``val_loss``: the same number for the same parameters, across steps and resumes); every
@@ -52,6 +62,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -112,6 +123,12 @@ def parse_args(argv=None):
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--partial-views", type=float, default=0.0, metavar="P",
+                   help="probability per batch object of the single-view partial cloud a random camera sees "
+                        "instead of the full cloud (hgd_jax.perception.partial_views; 0: off)")
+    p.add_argument("--init-params", default=None, metavar="FILE",
+                   help="start from this parameter file (its architecture must be the run's; 'shipped': "
+                        "hgd_jax.load_pretrained(--backbone)); the optimiser starts afresh; recorded in the run")
     p.add_argument("--out", default=None, help="run directory (default runs/<backbone>-<config>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
     p.add_argument("--overwrite", action="store_true", help="start afresh in an --out that holds a run (deletes its log)")
@@ -140,7 +157,29 @@ def parse_args(argv=None):
     for flag in ("max_shards", "val_max_shards"):
         if getattr(args, flag) is not None and getattr(args, flag) < 1:
             p.error(f"--{flag.replace('_', '-')} must be >= 1")
+    if not 0.0 <= args.partial_views <= 1.0:
+        p.error("--partial-views must be a probability in [0, 1]")
     return args
+
+
+def init_params(path: str, backbone: str, model_cfg: model_lib.ModelConfig):
+    """(params, provenance) of ``--init-params``: a parameter file, or ``shipped`` for
+    ``hgd_jax.load_pretrained(backbone)``'s file; SystemExit when its architecture is not the
+    run's (the compute dtype may differ)."""
+    import dataclasses
+    import hashlib
+
+    from hgd_jax.train import checkpoint, pretrained
+
+    file = pretrained.pretrained_path(backbone) if path == "shipped" else path
+    params, cfg, meta = checkpoint.load_params(file)
+    if dataclasses.replace(cfg, compute_dtype=model_cfg.compute_dtype) != model_cfg:
+        raise SystemExit(f"--init-params {file}: its model {cfg} is not this run's {model_cfg} (pick --config / "
+                         f"--backbone to match)")
+    with open(file, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()
+    return params, {"file": file, "sha256": digest, "step": meta.get("step"), "data": meta.get("data"),
+                    "data_hash": meta.get("data_hash")}
 
 
 SIZES = {
@@ -485,7 +524,7 @@ def main(argv=None) -> int:
 
     model_cfg = model_config(args.config, args.backbone, args.dtype)
     train_cfg = training.TrainConfig(learning_rate=sz["lr"], weight_decay=args.weight_decay, ema_decay=sz["ema"],
-                                     warmup_steps=sz["warmup"])
+                                     warmup_steps=sz["warmup"], partial_views=args.partial_views)
     labels = None
     if args.labels:
         labels, data_hash, label_files, cache = load_label_data(args, sz["cloud_points"])
@@ -517,27 +556,49 @@ def main(argv=None) -> int:
     n_dev = jax.device_count()
     if sz["batch_objects"] % n_dev:
         raise SystemExit(f"--batch-objects {sz['batch_objects']} must be divisible by the {n_dev} devices")
+    views = args.partial_views > 0  # the partial views use the clouds' normals where the data has them
     if labels is not None:
         ds = trainer.to_device_dataset(records, max_grasps=labels.capacity, cloud_points=sz["cloud_points"],
-                                       seed=args.seed)
+                                       seed=args.seed, with_normals=views)
     else:
-        ds = trainer.to_device_dataset(records, cloud_points=sz["cloud_points"], seed=args.seed)
+        ds = trainer.to_device_dataset(records, cloud_points=sz["cloud_points"], seed=args.seed, with_normals=views)
+    if views:
+        how = "back faces culled by the clouds' normals" if ds.normals is not None else \
+            "no normals in the data: depth buffer only"
+        print(f"partial views: p = {args.partial_views}, {how}", file=sys.stderr)
     print(f"{len(records)} objects ({int(ds.counts.shape[0])} with successful grasps, "
           f"{int(ds.counts.sum())} grasps); {n_dev} device(s): {jax.devices()[0].device_kind}", file=sys.stderr)
 
     optimizer = training.make_optimizer(train_cfg)
+    init_record = None
     if args.resume and os.path.exists(state_path):
         state, base_key, model_cfg, train_cfg, record = trainer.load_train_state(state_path, optimizer)
         optimizer = training.make_optimizer(train_cfg)
         if record["extra"].get("data_hash") not in (None, data_hash):
             print("warning: the data manifest hash differs from the checkpoint's", file=sys.stderr)
+        if train_cfg.partial_views != args.partial_views:
+            raise SystemExit(f"{state_path} trains with --partial-views {train_cfg.partial_views}: pass the same to "
+                             f"--resume it")
+        init_record = record["extra"].get("init_params")
         print(f"resuming {state_path} at step {int(state.step)}", file=sys.stderr)
     else:
         if args.resume:
             print(f"--resume: no checkpoint at {state_path}, starting fresh", file=sys.stderr)
         key = jax.random.PRNGKey(args.seed)
         k_init, base_key = jax.random.split(key)
-        state = training.init_state(k_init, model_cfg, optimizer)
+        if args.init_params:
+            params, init_record = init_params(args.init_params, args.backbone, model_cfg)
+            fresh = jax.eval_shape(lambda: model_lib.init(k_init, model_cfg))
+            if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(fresh) or any(
+                    np.shape(a) != b.shape for a, b in zip(jax.tree_util.tree_leaves(params),
+                                                           jax.tree_util.tree_leaves(fresh))):
+                raise SystemExit(f"--init-params {init_record['file']}: its parameters do not fit this run's model")
+            params = jax.tree_util.tree_map(lambda a, b: np.asarray(a, b.dtype), params, fresh)
+            state = training.TrainState(params, jax.tree_util.tree_map(np.copy, params), optimizer.init(params),
+                                        jnp.zeros((), jnp.int32))
+            print(f"initial parameters: {init_record['file']} (step {init_record['step']})", file=sys.stderr)
+        else:
+            state = training.init_state(k_init, model_cfg, optimizer)
         if os.path.exists(log_path) and trainer.is_main_process():
             os.remove(log_path)
     print(f"model: {model_cfg.backbone}, {model_lib.num_params(state.params):,} parameters", file=sys.stderr)
@@ -564,6 +625,10 @@ def main(argv=None) -> int:
     ckpt_every = args.ckpt_every or spc
     extra = {"data_hash": data_hash, "data": args.labels or args.acronym or args.data, "sizes": sz,
              **trainer.data_provenance(None if args.acronym else (args.labels or args.data))}
+    if train_cfg.partial_views:
+        extra["partial_views"] = {"prob": train_cfg.partial_views, "normals": ds.normals is not None}
+    if init_record is not None:
+        extra["init_params"] = init_record
     if labels is not None:
         extra["labels"] = {"split": args.split, "shards": len(label_files), "max_shards": args.max_shards,
                            "objects": totals[0], "trained_objects": totals[1],

@@ -55,17 +55,29 @@ class DeviceDataset(NamedTuple):
     clouds: jax.Array  # (O, M, 3) float32 metres, object frame
     grasps: jax.Array  # (O, Kmax, 4, 4) float32 successful grasps, padded
     counts: jax.Array  # (O,) int32 number of real grasps per object (>= 1)
+    normals: jax.Array | None = None  # (O, M, 3) float32 outward unit normals of the cloud points, or None
+
+
+def _record_normals(r) -> np.ndarray | None:
+    """A record's cloud normals (M, 3) float32 when it has finite ones, else None."""
+    n = getattr(r, "cloud_normals", None)
+    if n is None:
+        return None
+    n = np.asarray(n, np.float32)
+    return n if n.shape == np.shape(r.cloud) and np.all(np.isfinite(n)) else None
 
 
 def to_device_dataset(records: Sequence, max_grasps: int = 2048, cloud_points: int = 2048,
-                      seed: int = 0) -> DeviceDataset:
+                      seed: int = 0, with_normals: bool = False) -> DeviceDataset:
     """Pack records (objects with ``cloud`` (M, 3) and ``successes()`` (K, 4, 4)) as arrays.
 
     Objects without a successful grasp are dropped; clouds are resampled to
     ``cloud_points`` points; at most ``max_grasps`` successes per object are kept.
+    ``with_normals``: keep the clouds' normals (``cloud_normals``, the same rows; for the
+    partial-view augmentation) when every kept record has finite ones, else ``normals`` is None.
     """
     rng = np.random.default_rng(seed)
-    clouds, grasps, counts = [], [], []
+    clouds, grasps, counts, normals = [], [], [], []
     for r in records:
         good = np.asarray(r.successes(), np.float32)
         if len(good) == 0:
@@ -73,36 +85,64 @@ def to_device_dataset(records: Sequence, max_grasps: int = 2048, cloud_points: i
         if len(good) > max_grasps:
             good = good[rng.choice(len(good), max_grasps, replace=False)]
         c = np.asarray(r.cloud, np.float32)
-        c = c[rng.choice(len(c), cloud_points, replace=len(c) < cloud_points)]
+        rows = rng.choice(len(c), cloud_points, replace=len(c) < cloud_points)
         pad = np.broadcast_to(np.eye(4, dtype=np.float32), (max_grasps - len(good), 4, 4))
-        clouds.append(c)
+        clouds.append(c[rows])
+        n = _record_normals(r) if with_normals else None
+        normals.append(None if n is None else n[rows])
         grasps.append(np.concatenate([good, pad]))
         counts.append(len(good))
     if not clouds:
         raise ValueError("no object with a successful grasp: nothing to train on")
+    keep_normals = with_normals and all(n is not None for n in normals)
     return DeviceDataset(jnp.asarray(np.stack(clouds)), jnp.asarray(np.stack(grasps)),
-                         jnp.asarray(np.array(counts, np.int32)))
+                         jnp.asarray(np.array(counts, np.int32)),
+                         jnp.asarray(np.stack(normals)) if keep_normals else None)
 
 
-def make_batch_sampler(ds: DeviceDataset, batch_objects: int, grasps_per_object: int, points: int):
+def make_batch_sampler(ds: DeviceDataset, batch_objects: int, grasps_per_object: int, points: int,
+                       partial_views: float = 0.0):
     """``sample(key) -> batch`` drawn on device: objects uniformly, their grasps uniformly
-    among the real ones, ``points`` cloud points without replacement."""
+    among the real ones, ``points`` cloud points without replacement.  ``partial_views`` > 0:
+    each object's cloud is, with that probability, the ``points`` points of its stored cloud a
+    random camera sees (:func:`hgd_jax.perception.partial_views.partial_views`, with
+    ``ds.normals`` when present)."""
     num_obj, m = ds.clouds.shape[:2]
     if points > m:
         raise ValueError(f"points={points} > stored cloud size {m}")
 
     def sample(key):
-        ko, kg, kp = jax.random.split(key, 3)
+        if partial_views:
+            ko, kg, kp, kv = jax.random.split(key, 4)
+        else:
+            ko, kg, kp = jax.random.split(key, 3)
         obj = jax.random.randint(ko, (batch_objects,), 0, num_obj)  # (O,)
         u = jax.random.uniform(kg, (batch_objects, grasps_per_object))
         gi = jnp.minimum((u * ds.counts[obj][:, None]).astype(jnp.int32), ds.counts[obj][:, None] - 1)
         grasps = ds.grasps[obj[:, None], gi]  # (O, K, 4, 4)
         pk = jax.random.split(kp, batch_objects)
+        if partial_views:
+            vk = jax.random.split(kv, batch_objects)
+            return {"cloud": _viewed_clouds(ds.clouds[obj], None if ds.normals is None else ds.normals[obj], pk, vk,
+                                            points, partial_views), "grasps": grasps}
         pi = jax.vmap(lambda k: jax.random.permutation(k, m)[:points])(pk)  # (O, N)
         cloud = jnp.take_along_axis(ds.clouds[obj], pi[..., None], axis=1)  # (O, N, 3)
         return {"cloud": cloud, "grasps": grasps}
 
     return sample
+
+
+def _viewed_clouds(clouds, normals, perm_keys, view_keys, points: int, prob: float):
+    """(O, points, 3): each object's stored cloud (O, M, 3) permuted by its ``perm_keys`` row (the
+    first ``points`` rows are what a batch without views draws), then, with probability ``prob``,
+    replaced by the points a random camera sees (``view_keys``)."""
+    from hgd_jax.perception import partial_views as views
+
+    m = clouds.shape[1]
+    pi = jax.vmap(lambda k: jax.random.permutation(k, m))(perm_keys)  # (O, M)
+    cloud = jnp.take_along_axis(clouds, pi[..., None], axis=1)
+    nrm = None if normals is None else jnp.take_along_axis(normals, pi[..., None], axis=1)
+    return views.partial_views(cloud, view_keys, prob, points, nrm)
 
 
 def data_mesh(devices=None) -> Mesh:
@@ -249,6 +289,7 @@ class ProcessDataset(NamedTuple):
     grasps: jax.Array  # (P, O, Kmax, 4, 4) float32 successful grasps, padded
     counts: jax.Array  # (P, O) int32 real grasps per object (>= 1; 1 for padding objects)
     num_objects: jax.Array  # (P,) int32
+    normals: jax.Array | None = None  # (P, O, M, 3) float32 outward unit normals, or None
 
 
 def process_dataset(local: DeviceDataset, mesh: Mesh) -> ProcessDataset:
@@ -277,18 +318,21 @@ def process_dataset(local: DeviceDataset, mesh: Mesh) -> ProcessDataset:
         return np.concatenate([x, np.broadcast_to(fill, (pad, *x.shape[1:]))])[None] if pad else x[None]
 
     rows = ProcessDataset(padded(local.clouds, np.float32(0)), padded(local.grasps, np.eye(4, dtype=np.float32)),
-                          padded(local.counts, np.int32(1)), np.array([n], np.int32))
+                          padded(local.counts, np.int32(1)), np.array([n], np.int32),
+                          None if local.normals is None else padded(local.normals, np.float32(0)))
     sharding = NamedSharding(mesh, P(HOSTS))
     return jax.tree_util.tree_map(
         lambda x: jax.make_array_from_process_local_data(sharding, x, (n_proc, *x.shape[1:])), rows)
 
 
-def make_process_batch_sampler(batch_objects: int, grasps_per_object: int, points: int, mesh: Mesh):
+def make_process_batch_sampler(batch_objects: int, grasps_per_object: int, points: int, mesh: Mesh,
+                               partial_views: float = 0.0):
     """``sample(data: ProcessDataset, key) -> batch`` (object axis sharded over the whole mesh).
 
     Part p of the batch (``batch_objects / P`` objects) is drawn from process p's objects with
     ``fold_in(key, p)`` (``key`` itself when P = 1) exactly as :func:`make_batch_sampler` draws
-    a batch; each device gathers only its own rows of its process's part."""
+    a batch (with the same ``partial_views`` probability); each device gathers only its own rows
+    of its process's part."""
     n_proc, n_local = mesh.shape[HOSTS], mesh.shape[LOCAL]
     if batch_objects % (n_proc * n_local):
         raise ValueError(f"batch_objects={batch_objects} must be a multiple of the {n_proc * n_local} devices")
@@ -301,12 +345,19 @@ def make_process_batch_sampler(batch_objects: int, grasps_per_object: int, point
             raise ValueError(f"points={points} > stored cloud size {m}")
         p, l = jax.lax.axis_index(HOSTS), jax.lax.axis_index(LOCAL)
         key = key if n_proc == 1 else jax.random.fold_in(key, p)
-        ko, kg, kp = jax.random.split(key, 3)
+        if partial_views:
+            ko, kg, kp, kv = jax.random.split(key, 4)
+        else:
+            ko, kg, kp = jax.random.split(key, 3)
         mine = lambda x: jax.lax.dynamic_slice_in_dim(x, l * rows, rows)  # noqa: E731 - this device's rows
         obj = mine(jax.random.randint(ko, (part,), 0, data.num_objects[0]))
         u = mine(jax.random.uniform(kg, (part, grasps_per_object)))
         pk = mine(jax.random.split(kp, part))
         gi = jnp.minimum((u * counts[obj][:, None]).astype(jnp.int32), counts[obj][:, None] - 1)
+        if partial_views:
+            normals = None if data.normals is None else data.normals[0][obj]
+            cloud = _viewed_clouds(clouds[obj], normals, pk, mine(jax.random.split(kv, part)), points, partial_views)
+            return {"cloud": cloud, "grasps": grasps[obj[:, None], gi]}
         pi = jax.vmap(lambda k: jax.random.permutation(k, m)[:points])(pk)  # (rows, N)
         cloud = jnp.take_along_axis(clouds[obj], pi[..., None], axis=1)
         return {"cloud": cloud, "grasps": grasps[obj[:, None], gi]}
@@ -319,9 +370,11 @@ def make_process_train(model_cfg: model_lib.ModelConfig, train_cfg: training.Tra
     """Jitted ``run(state, data: ProcessDataset, base_key) -> (state, metrics (steps_per_call,))``
     over a :func:`process_mesh`: step s draws its batch (:func:`make_process_batch_sampler`) and
     its noise from ``fold_in(base_key, s)``, the loss is the mean over the global batch, so the
-    gradient is averaged over every device of every process; state and metrics are replicated."""
+    gradient is averaged over every device of every process; state and metrics are replicated.
+    ``train_cfg.partial_views`` > 0 turns the partial-view augmentation on (``data.normals`` used
+    when present)."""
     step_fn = training.make_train_step(model_cfg, optimizer, train_cfg)
-    sample = make_process_batch_sampler(batch_objects, grasps_per_object, points, mesh)
+    sample = make_process_batch_sampler(batch_objects, grasps_per_object, points, mesh, train_cfg.partial_views)
     replicated = NamedSharding(mesh, P())
     rows = NamedSharding(mesh, P(HOSTS))
 

@@ -25,6 +25,13 @@ class TrainConfig:
     grad_clip: float = 1.0  # global-norm clip (0: off)
     ema_decay: float = 0.999
     warmup_steps: int = 0
+    # probability per batch object of a single-view partial cloud instead of the full one
+    # (hgd_jax.perception.partial_views; drawn by hgd_jax.train.loop's batch samplers; 0: off)
+    partial_views: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.partial_views <= 1.0:
+            raise ValueError(f"partial_views must be a probability in [0, 1], got {self.partial_views}")
 
 
 class TrainState(NamedTuple):
