@@ -235,17 +235,18 @@ def test_light_objects_are_simulated_at_min_mass(min_mass):
 
 
 
-def test_checkers_of_one_layout_share_one_compiled_function():
-    # two boxes of other sizes than BOX: new models, same layout -> no second compilation,
-    # and each checker still simulates its own object
-    cfg = sim.default_config(chunk_size=2)
+def test_checkers_of_one_layout_share_one_compiled_function(checker, result):
+    # boxes of other sizes than BOX, each with BAR: new models, the layout and config of the
+    # module's checker -> its compiled functions serve them (no compilation at all), and each
+    # checker still simulates its own object
+    cfg = checker.config
     small = CompoundObject("b1", "box", (Primitive("box", (0.02, 0.025, 0.04)),))
     wide = CompoundObject("b2", "box", (Primitive("box", (0.06, 0.025, 0.04)),))  # 12 cm: wider than the hand opens
     poses = np.stack([grasp(TOP_DOWN_X, [0, 0, 0])] * 2)
-    r_small = sim.make_checker([small], cfg).check(np.zeros(2, np.int64), poses)
-    n = protocol._chunk._cache_size()
-    r_wide = sim.make_checker([wide], cfg).check(np.zeros(2, np.int64), poses)
-    assert protocol._chunk._cache_size() == n
+    sizes = protocol._start_penetration._cache_size(), protocol._chunk._cache_size()
+    r_small = sim.make_checker([small, BAR], cfg).check(np.zeros(2, np.int64), poses)
+    r_wide = sim.make_checker([wide, BAR], cfg).check(np.zeros(2, np.int64), poses)
+    assert (protocol._start_penetration._cache_size(), protocol._chunk._cache_size()) == sizes
     assert list(r_small.outcome) == [sim.SUCCESS] * 2
     assert list(r_wide.outcome) == [sim.COLLISION] * 2
 
