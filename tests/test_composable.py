@@ -26,7 +26,7 @@ import pytest
 
 import hgd_jax
 from hgd_jax import api
-from hgd_jax.diffusion.langevin import SamplerConfig
+from hgd_jax.diffusion.langevin import SamplerConfig, small_sampler_config
 from hgd_jax.hand import builtin, mano as mano_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -154,8 +154,8 @@ def test_factories_do_no_array_work_inside_a_trace(small):
     assert isinstance(__import__("hgd_jax.diffusion.langevin", fromlist=["x"]).level_times(TINY), np.ndarray)
 
 
-def _objective(params, model_cfg, guided, out):
-    cfg = api.SampleConfig(model=model_cfg, sampler=TINY, guided=guided)
+def _objective(params, model_cfg, guided, out, sampler=TINY):
+    cfg = api.SampleConfig(model=model_cfg, sampler=sampler, guided=guided)
 
     def f(cloud, pose, trans):
         mano = mano_lib.ManoParams(pose, jnp.zeros(10), trans)
@@ -193,8 +193,10 @@ def test_gradient_wrt_hand_rotation_matches_finite_differences_unguided(small):
     smoothly: d mean(angle) / d pose[:3] equals a central finite difference."""
     params, model_cfg = small
     cloud, p = demo(3)
-    f = _objective(params, model_cfg, False, lambda r: jnp.mean(r.angle))
-    g = jax.grad(f, argnums=1)(jnp.asarray(cloud), p.pose, p.trans)[:3]
+    # the gradient of docs/composing.md's grad block (unguided, the short schedule, 4 grasps, w.r.t.
+    # cloud, rotation and translation, a 128-point cloud): the page's block reuses this compiled gradient
+    f = _objective(params, model_cfg, False, lambda r: jnp.mean(r.angle), small_sampler_config())
+    g = jax.grad(f, argnums=(0, 1, 2))(jnp.asarray(cloud), p.pose, p.trans)[1][:3]
     h = 1e-2
     fd = []
     for i in range(3):
