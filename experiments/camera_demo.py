@@ -5,6 +5,7 @@
     python -m experiments.camera_demo --compare 12    # partial cloud vs full cloud after registration
     python -m experiments.camera_demo --compare 12 --params-list shipped,partial-ft=runs/partial/params.npz
     python -m experiments.camera_demo --view-fidelity  # the partial-view augmentation vs rendered views
+    python -m experiments.camera_demo --dsm-check data_cache/grasps_cpu8 --params-list shipped,runs/partial/params.npz
 
 The chain (every stage prints its error against the ground truth and its time):
 
@@ -39,7 +40,9 @@ result goes to ``experiments/results/camera_partial_vs_full.{json,md}``.  ``--pa
 several parameter files on the same views, registrations and keys (one table, a row pair per
 file: e.g. the shipped DiT and one fine-tuned with ``experiments.train --partial-views``).
 ``--view-fidelity`` measures how close the training augmentation's partial views
-(:mod:`hgd_jax.perception.partial_views`) come to rendered depth views of the same objects.
+(:mod:`hgd_jax.perception.partial_views`) come to rendered depth views of the same objects;
+``--dsm-check DATA`` prints the models' denoising loss on full and partial clouds of a dataset, in
+the objects' frame and turned.
 ``docs/camera.md`` shows the chain's output, the comparison and the frames and grasp-file conventions.
 """
 from __future__ import annotations
@@ -48,6 +51,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import os
 import time
 from typing import NamedTuple
 
@@ -275,10 +279,12 @@ def load_models(spec: str) -> list[Model]:
         params, cfg, meta = checkpoint.load_params(file)
         with open(file, "rb") as f:
             digest = hashlib.sha256(f.read()).hexdigest()
+        init = (meta.get("init_params") or {}).get("file")
+        if init and os.path.isabs(init) and os.path.abspath(init).startswith(os.getcwd() + os.sep):
+            init = os.path.relpath(init)  # paths inside the working folder are shown relative to it
         record = {"params": "hgd_jax.load_pretrained()" if path == "shipped" else path, "sha256": digest,
                   "step": meta.get("step"), "data": meta.get("data"),
-                  "partial_views": (meta.get("partial_views") or {}).get("prob", 0.0),
-                  "init_params": (meta.get("init_params") or {}).get("file")}
+                  "partial_views": (meta.get("partial_views") or {}).get("prob", 0.0), "init_params": init}
         models.append(Model(name or path, params, cfg, record))
     if not models or len({m.name for m in models}) != len(models):
         raise SystemExit(f"--params-list {spec!r}: give one or more entries with distinct names")
@@ -302,15 +308,18 @@ def _scores(obj, grasps_obj, base_from_obj, part, target) -> dict:
             "outcome_pct": {n: float(100 * np.mean(code == i)) for i, n in enumerate(sim.OUTCOME_NAMES)}}
 
 
-METHODS = (("partial", "partial cloud, camera frame"), ("registered_full", "registration + full cloud"))
+METHODS = (("partial", "partial cloud, camera frame"), ("partial_base", "partial cloud, robot base frame"),
+           ("registered_full", "registration + full cloud"))
 
 
 def compare(cases, *, models: list[Model], sampler: str, num_grasps: int, seed: int, out_json: str, out_md: str,
-            command: str):
+            command: str, full_check: bool = True):
     """Each case: one view of the object (no hand), the hand in the camera frame; for every model,
-    grasps sampled (a) on the partial cloud in the camera frame and (b) on the full cloud in the
-    object frame after registration (one registration per case, the same keys for every model);
-    both mapped into the true object frame and checked."""
+    grasps sampled (a) on the partial cloud in the camera frame, (b) on the partial cloud in the
+    robot base frame (moved there with the camera's extrinsics: z up, as the training objects
+    stand) and (c) on the full cloud in the object frame after registration (one registration per
+    case, the same keys for every model and method); all mapped into the true object frame and
+    checked."""
     from tqdm import tqdm
     cam = make_camera()
     hand = builtin_hand()
@@ -343,9 +352,14 @@ def compare(cases, *, models: list[Model], sampler: str, num_grasps: int, seed: 
             sc = configs[m.name]
             # (a) the partial cloud, camera frame
             res_a = api.sample(m.params, partial, mano_cam, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
-            # (b) registration, full cloud, object frame
+            # (b) the partial cloud moved into the robot base frame with the camera's extrinsics (z up)
+            res_c = api.sample(m.params, se3.transform_points(cam.base_from_camera, partial),
+                               frames.mano_to_frame(mano_cam, cam.base_from_camera), keys[2], num_grasps=num_grasps,
+                               config=sc, hand=hand)
+            # (c) registration, full cloud, object frame
             res_b = api.sample(m.params, full, mano_est, keys[2], num_grasps=num_grasps, config=sc, hand=hand)
             grasps = {"partial": se3.invert(cam_from_obj) @ res_a.grasps,
+                      "partial_base": se3.invert(base_from_obj) @ res_c.grasps,
                       "registered_full": se3.invert(cam_from_obj) @ est.camera_from_object @ res_b.grasps}
             record["results"][m.name] = {name: _scores(obj, g, base_from_obj, part, target_true)
                                          for name, g in grasps.items()}
@@ -366,6 +380,8 @@ def compare(cases, *, models: list[Model], sampler: str, num_grasps: int, seed: 
     result = {"command": command, "date": datetime.date.today().isoformat(), "backend": jax.default_backend(),
               "num_grasps": num_grasps, "sampler": sampler,
               "models": [{"name": m.name, **m.record} for m in models], "summary": summary, "cases": rows}
+    if full_check:
+        result["unguided_test_split"] = unguided_test_split(models, seed=seed)
     atomic.atomic_write_text(out_json, json.dumps(result, indent=1) + "\n")
     lines = [f"# Partial cloud vs full cloud after registration ({len(rows)} test demonstrations)", "",
              f"`{command}` ({result['date']}, {result['backend']}); {num_grasps} grasps per demonstration and "
@@ -384,9 +400,19 @@ def compare(cases, *, models: list[Model], sampler: str, num_grasps: int, seed: 
                          f"({round(s['best_task_success'] * len(rows))} / {len(rows)}) | "
                          f"{s['authors_criterion_pct']:.1f} % | {s['outcome_pct']['collision']:.1f} % | "
                          f"{s['outcome_pct']['no_contact']:.1f} % |")
-    head = " | ".join(f"{m.name}: {w} held / task" for m in models for w in ("partial", "full"))
+    if full_check:
+        u = result["unguided_test_split"]
+        lines += ["", f"Full clouds, no demonstration: {u['objects']} test objects x {u['grasps_per_object']} unguided "
+                  f"grasps, the paper's sampler ({' x '.join(map(str, u['schedule'][:2]))} + {u['schedule'][2]}), "
+                  "plain-MuJoCo check with the default SimConfig, the protocol of `experiments.eval_sampler`:", "",
+                  "| parameters | simulated success | collision | no contact | slipped |", "|---|---|---|---|---|"]
+        for m in models:
+            o = u["models"][m.name]
+            lines.append(f"| {m.name} | {o['success_pct']:.1f} % | {o['outcome_pct']['collision']:.1f} % | "
+                         f"{o['outcome_pct']['no_contact']:.1f} % | {o['outcome_pct']['slipped']:.1f} % |")
+    head = " | ".join(f"{m.name}: {w} held / task" for m in models for w in ("partial", "partial base", "full"))
     lines += ["", f"| object | task | visible px | registration ADD-S | {head} |",
-              "|---|---|---|---|" + "---|" * (2 * len(models))]
+              "|---|---|---|---|" + "---|" * (len(METHODS) * len(models))]
     for r in rows:
         cells = " | ".join(f"{r['results'][m.name][method]['held_pct']:.0f} / "
                            f"{r['results'][m.name][method]['task_success_pct']:.0f} %"
@@ -396,6 +422,76 @@ def compare(cases, *, models: list[Model], sampler: str, num_grasps: int, seed: 
     atomic.atomic_write_text(out_md, "\n".join(lines) + "\n")
     print("\n".join(lines))
     return result
+
+
+def unguided_test_split(models: list[Model], *, seed: int = 0, grasps: int = 16, objects_per_category: int = 1) -> dict:
+    """The full-cloud check of ``experiments.eval_sampler`` (its default protocol: the test split's
+    objects, ``grasps`` unguided grasps each from the paper's sampler, 1024-point clouds, the same
+    clouds and keys for every model, plain-MuJoCo check with the default SimConfig), per model:
+    simulated success and outcome shares (%)."""
+    from experiments import eval_sampler
+    from hgd_jax import sim
+    from hgd_jax.diffusion import grasp_sampler as sampling
+    from hgd_jax.diffusion import guidance
+    from hgd_jax.diffusion import langevin as sampler_lib
+    from hgd_jax.objects import object_split
+    from hgd_jax.sim import cpu_deadlock
+
+    inst = object_split("test", objects_per_category, None)
+    objs = [make_object(c, k) for c, k in inst]
+    clouds = np.stack([sample_surface(o, CLOUD_POINTS, seed=[seed, i]).points for i, o in enumerate(objs)])
+    check, labeller = eval_sampler.make_check(objs, "mujoco", sim.default_config(**cpu_deadlock.with_safe_chunk({})))
+    sc = sampler_lib.SamplerConfig()
+    out = {"objects": len(objs), "grasps_per_object": grasps, "labeller": labeller,
+           "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps], "models": {}}
+    for m in models:
+        fn = sampling.make_grasp_sampler(m.config, sc, grasps, guided=False)
+        batched = jax.jit(jax.vmap(fn, in_axes=(None, 0, 0, None, None, None, None)))
+        kn, gk, tgt = sampler_lib.default_knobs(), guidance.default_knobs(), sampling.identity_target()
+        key, poses = jax.random.PRNGKey(seed), []
+        for s0 in range(0, len(objs), 32):  # eval_sampler's 32 objects a call, its keys
+            chunk = jnp.asarray(clouds[s0:s0 + 32])
+            key, sub = jax.random.split(key)
+            poses.append(np.asarray(batched(m.params, chunk, jax.random.split(sub, len(chunk)), kn, tgt, gk,
+                                            jnp.eye(4))))
+        code = check(np.repeat(np.arange(len(objs)), grasps), np.concatenate(poses).reshape(-1, 4, 4))
+        out["models"][m.name] = {"success_pct": float(100 * np.mean(code == sim.SUCCESS)),
+                                 "outcome_pct": {n: float(100 * np.mean(code == i))
+                                                 for i, n in enumerate(sim.OUTCOME_NAMES)}}
+        print(f"{m.name}: unguided success on the test split {out['models'][m.name]['success_pct']:.1f} %")
+    return out
+
+
+def dsm_check(models: list[Model], data: str, *, batches: int = 4, batch_objects: int = 16, grasps: int = 32,
+              points: int = CLOUD_POINTS) -> dict:
+    """The denoising-score-matching loss (:func:`hgd_jax.diffusion.score_matching.dsm_loss`) of
+    every model on fixed batches of a dataset's ``train`` split (``experiments.make_dataset``
+    folder ``data``): full clouds and single-view partial clouds (``partial_views`` p = 1), each
+    in the object frame and turned by a random rotation (clouds and grasps together: a frame
+    other than the objects' own, as the camera frame is).  The same batches, rotations and noise
+    for every model; batch ``i`` is drawn from key ``100 + i``, its noise from ``7 + i``."""
+    from hgd_jax.diffusion import score_matching as diffusion
+    from hgd_jax.train import loop as trainer
+    ds = trainer.to_device_dataset(trainer.load_process_records(data, split="train"), cloud_points=2048, seed=0,
+                                   with_normals=True)
+    out = {}
+    for views in (0.0, 1.0):
+        draw = jax.jit(trainer.make_batch_sampler(ds, batch_objects, grasps, points, partial_views=views))
+        plain = [draw(jax.random.PRNGKey(100 + i)) for i in range(batches)]
+        turns = [se3.make_pose(se3.random_rotation(jax.random.PRNGKey(500 + i)), jnp.zeros(3)) for i in range(batches)]
+        turned = [{"cloud": b["cloud"] @ t[:3, :3].T, "grasps": t @ b["grasps"]} for b, t in zip(plain, turns)]
+        for frame, bs in (("object frame", plain), ("turned", turned)):
+            row = f"{'partial' if views else 'full'} clouds, {frame}"
+            out[row] = {}
+            for m in models:
+                loss = jax.jit(lambda p, b, k, cfg=m.config: diffusion.dsm_loss(p, b, k, cfg)[0])
+                out[row][m.name] = float(np.mean([float(loss(m.params, b, jax.random.PRNGKey(7 + i)))
+                                                  for i, b in enumerate(bs)]))
+    print(f"DSM loss, {batches} batches of {batch_objects} {data} objects x {grasps} grasps, {points} points")
+    print("| clouds | " + " | ".join(m.name for m in models) + " |\n|---|" + "---|" * len(models))
+    for row, v in out.items():
+        print(f"| {row} | " + " | ".join(f"{v[m.name]:.3f}" for m in models) + " |")
+    return out
 
 
 # --- the partial-view augmentation against rendered views ------------------------------------
@@ -473,6 +569,11 @@ def main(argv=None) -> dict:
                     help="--compare: the parameter files compared, each 'shipped', PATH or NAME=PATH "
                          "(default: --params, or the shipped checkpoint)")
     ap.add_argument("--out", default="experiments/results/camera_partial_vs_full", help="--compare: result stem")
+    ap.add_argument("--no-full-check", action="store_true",
+                    help="--compare: skip the unguided full-cloud check on the test split")
+    ap.add_argument("--dsm-check", default=None, metavar="DATA",
+                    help="print the DSM loss of the --params-list models on fixed batches of DATA's train split "
+                         "(full and partial clouds, object frame and turned)")
     ap.add_argument("--view-fidelity", action="store_true",
                     help="compare the partial-view training augmentation with rendered views of the --compare "
                          "objects (all 12) and print the table")
@@ -480,6 +581,8 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     if a.view_fidelity:
         return view_fidelity(COMPARE_CASES, seed=a.seed)
+    if a.dsm_check:
+        return dsm_check(load_models(a.params_list or a.params or "shipped"), a.dsm_check)
     if a.compare:
         if not 1 <= a.compare <= len(COMPARE_CASES):
             raise SystemExit(f"--compare takes 1..{len(COMPARE_CASES)}")
@@ -488,9 +591,11 @@ def main(argv=None) -> dict:
         names = ", ".join(f"{m.name} ({m.record['params']})" for m in models)
         print(f"models: {names}; backend {jax.default_backend()}")
         command = (f"python -m experiments.camera_demo --compare {a.compare} --params-list {spec} --num-grasps "
-                   f"{a.num_grasps} --sampler {a.sampler} --seed {a.seed}")
+                   f"{a.num_grasps} --sampler {a.sampler} --seed {a.seed}" + (" --no-full-check" if a.no_full_check
+                                                                             else ""))
         return compare(COMPARE_CASES[:a.compare], models=models, sampler=a.sampler, num_grasps=a.num_grasps,
-                       seed=a.seed, out_json=a.out + ".json", out_md=a.out + ".md", command=command)
+                       seed=a.seed, out_json=a.out + ".json", out_md=a.out + ".md", command=command,
+                       full_check=not a.no_full_check)
     params, model_cfg, src = cli.load_model(a.params, a.backbone, small=False, seed=a.seed)
     print(f"checkpoint: {src}; backend {jax.default_backend()}")
     print(f"{'stage':34s} {'error against the ground truth':62s} {'time':>9s}")

@@ -172,6 +172,8 @@ def init_params(path: str, backbone: str, model_cfg: model_lib.ModelConfig):
     from hgd_jax.train import checkpoint, pretrained
 
     file = pretrained.pretrained_path(backbone) if path == "shipped" else path
+    if os.path.abspath(file).startswith(os.getcwd() + os.sep):
+        file = os.path.relpath(file)  # a path inside the working folder is recorded relative to it
     params, cfg, meta = checkpoint.load_params(file)
     if dataclasses.replace(cfg, compute_dtype=model_cfg.compute_dtype) != model_cfg:
         raise SystemExit(f"--init-params {file}: its model {cfg} is not this run's {model_cfg} (pick --config / "
