@@ -511,7 +511,7 @@ STAGES: dict = {
                      {"grasps": "1,10,100,1000", "objects": "32x100", "mlp_grasps": "1,100"}),
     "latency_fewstep": Stage(stage_latency_fewstep, 120, "the DiT with the paper's Langevin schedule and the few-step "
                              "probability-flow sampler, same run, speed-up per case",
-                             {"schedules": "paper,flow", "grasps": "1,10,100"}),
+                             {"schedules": "paper,flow,flow-unrolled", "grasps": "1,10,100"}),
     "latency_pallas": Stage(stage_latency_pallas, 100, "the DiT with the fused Pallas kernel (kernel=both: and XLA's, same run)",
                             {"kernel": "pallas", "grasps": "1,10,100"}),
     "latency_objects": Stage(stage_latency_objects, 60, "the DiT at 32 objects x 100 grasps in one call",

@@ -213,6 +213,10 @@ def test_guidance_substeps_alone_pull_grasps_into_the_region_with_no_extra_netwo
     free = run(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(guidance_scale=0.0), target, gk)
     vf = guidance.constraint_values(free, target)
     assert float(jnp.median(vf["region_distance"])) > 0.05 and float(jnp.median(vf["angle"])) > 1.0
+    # unrolling the step and sub-step loops (benchmarks.latency's flow-unrolled) is the same arithmetic
+    unrolled = _guided_zero_score(dataclasses.replace(cfg, unroll=cfg.num_steps, substep_unroll=4), 32)
+    np.testing.assert_allclose(np.asarray(unrolled(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(), target, gk)),
+                               np.asarray(poses), atol=1e-5)
 
 
 def test_same_key_same_result_keys_matter_and_knobs_do_not_recompile():
@@ -295,7 +299,7 @@ def test_sample_config_schedule_names():
 @pytest.mark.parametrize("kw", [dict(num_steps=0), dict(sigma_min=1e-4), dict(sigma_max=0.9), dict(rho=0.0),
                                 dict(churn=-0.1), dict(sigma_min=0.5, sigma_max=0.4), dict(num_steps=1, denoise=False),
                                 dict(corrector_steps=-1), dict(num_steps=4, corrector_from=4),
-                                dict(num_steps=4, corrector_from=2, corrector_to=2), dict(num_steps=4, corrector_to=5)])
+                                dict(num_steps=4, corrector_from=2, corrector_to=2), dict(num_steps=4, corrector_to=5), dict(substep_unroll=0)])
 def test_bad_flow_configs_raise(kw):
     with pytest.raises(ValueError):
         pf.FlowConfig(**kw)

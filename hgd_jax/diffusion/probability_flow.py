@@ -141,6 +141,8 @@ class FlowConfig:
     refine_step_gain: multiplies the knob ``step_size`` in the refine steps' score move (a few
       refine steps stand for the paper's 50; the guidance sub-steps keep the paper's push).
     unroll: lax.scan unroll of the step loop.
+    substep_unroll: lax.scan unroll of the guidance sub-step loop (the same arithmetic; on a GPU
+      an unrolled loop runs without a loop iteration's launch and predicate round trip).
     """
 
     num_steps: int = 8
@@ -161,9 +163,11 @@ class FlowConfig:
     corrector_to: int | None = None
     corrector_gain: float = 1.0
     unroll: int = 1
+    substep_unroll: int = 1
 
     def __post_init__(self):
-        if (self.num_steps < 1 or self.refine_steps < 0 or self.unroll < 1 or self.guidance_substeps < 0
+        if (self.num_steps < 1 or self.refine_steps < 0 or self.unroll < 1 or self.substep_unroll < 1
+                or self.guidance_substeps < 0
                 or self.corrector_steps < 0 or not 0 <= self.corrector_from < self.corrector_end <= self.num_steps):
             raise ValueError(f"bad flow sampler sizes (need 0 <= corrector_from < corrector_to <= num_steps): {self}")
         if self.solver not in SOLVERS:
@@ -328,7 +332,7 @@ def make_flow_sampler(cfg: FlowConfig):
 
             def sub(s, push):
                 return FlowState(*_move(s.rot, s.trans, -size * push * guide(s.rot, s.trans)), s.key), None
-            state, _ = jax.lax.scan(sub, state, jnp.asarray(pushes)[i])
+            state, _ = jax.lax.scan(sub, state, jnp.asarray(pushes)[i], unroll=cfg.substep_unroll)
             return state
 
         def drift(state_rot, state_trans, s_level, row):
