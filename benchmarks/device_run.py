@@ -463,6 +463,29 @@ def stage_registration(ctx: StageContext) -> None:
             "registration.log")
 
 
+SOAK_MARGIN_S = 20  # a soak command's start (imports, the model) and its last write, beyond its --budget-s
+
+
+def stage_soak(ctx: StageContext) -> None:
+    """benchmarks.soak's ``stages`` (sample, sim) in turn into soak-gpu.json, the time left shared
+    between them; a carried ``resume`` file (the JSON an earlier call returned) is continued."""
+    out = Path(ctx.path("soak-gpu.json"))
+    resume = ctx.opt("resume")
+    src = Path(resume) if Path(resume).is_absolute() else REPO / resume
+    if resume and not out.exists() and src.is_file() and not ctx.dry_run:
+        shutil.copyfile(src, out)
+        _log(f"  soak: continuing {resume}")
+    stages = ctx.opt_list("stages")
+    if not stages or any(s not in ("sample", "sim") for s in stages):
+        raise StageError(f"soak.stages must list sample and/or sim, got {ctx.opt('stages')!r}")
+    for i, name in enumerate(stages):
+        budget = (ctx.remaining() - SOAK_MARGIN_S * (len(stages) - i)) / (len(stages) - i)
+        if budget < 10 and not ctx.dry_run:
+            raise StageError(f"soak: {ctx.remaining():.0f} s is too little for {stages[i:]}")
+        ctx.run(_py("benchmarks.soak", "--stage", name, "--out", str(out), "--budget-s", f"{budget:.0f}",
+                    *shlex.split(ctx.opt("args"))), f"soak-{name}.log", timeout=budget + SOAK_MARGIN_S)
+
+
 LABEL_MARGIN_S = 25  # the labeller's start (imports, the world's first objects) before its budget counts
 
 
@@ -545,6 +568,9 @@ STAGES: dict = {
                        {"grasps": "", "reps": "", "inner": "", "dtype": "", "variants": ""}),
     "registration": Stage(stage_registration, 90, "time per object registration (single view, and vmapped views)",
                           {"batch": "8"}),
+    "soak": Stage(stage_soak, 500, "benchmarks.soak's guided-sampling and simulator stages to the stage's end, "
+                  "resumable (resume: a carried soak JSON)",
+                  {"stages": "sample,sim", "resume": "runs/soak/soak-gpu.json", "args": ""}),
     "label": Stage(stage_label, 480, "world shards MJX-labelled into labels/ to the stage's end (skip: a carried manifest)",
                    {"split": "train", "shard_objects": "16", "candidates": "1024", "labeller": "mjx",
                     "world_source": "auto", "workers": "14", "chunk": "8192", "pad_layout": "5,1,12,16",

@@ -218,6 +218,33 @@ def test_train_resume_copies_the_state_and_passes_resume(tmp_path):
         device_run.train_jobs(device_run.StageContext("train", out, 0.0, {**opts, "data": str(tmp_path / "x")}, {}), 100)
 
 
+def test_soak_stage_continues_a_carried_file_and_shares_its_time(tmp_path):
+    resume, out = tmp_path / "soak-returned.json", tmp_path / "out"
+    resume.write_text('{"calls": 3}')
+    calls = []
+
+    class Recording(device_run.StageContext):
+        def run(self, argv, log, **kw):
+            calls.append((argv, log, kw["timeout"]))
+
+    import time
+    opts = {**device_run.STAGES["soak"].options, "resume": str(resume), "args": "--model dit-small"}
+    device_run.stage_soak(Recording("soak", out, time.monotonic() + 200, opts, {}))
+    assert (out / "soak-gpu.json").read_text() == '{"calls": 3}'  # the carried run is continued
+    (a, la, ta), (b, lb, tb) = calls
+    assert [x[x.index("--stage") + 1] for x in (a, b)] == ["sample", "sim"] and (la, lb) == ("soak-sample.log", "soak-sim.log")
+    assert a[a.index("--out") + 1] == b[b.index("--out") + 1] == str(out / "soak-gpu.json") and a[-2:] == ["--model", "dit-small"]
+    budget_a = float(a[a.index("--budget-s") + 1])
+    assert 70 < budget_a < 100 and math.isclose(ta, budget_a + device_run.SOAK_MARGIN_S, abs_tol=1)  # half the time, less the margins
+    resume.write_text('{"calls": 9}')  # an output already there is not replaced by the carried file
+    device_run.stage_soak(Recording("soak", out, time.monotonic() + 200, opts, {}))
+    assert (out / "soak-gpu.json").read_text() == '{"calls": 3}'
+    with pytest.raises(StageError, match="sample and/or sim"):
+        device_run.stage_soak(Recording("soak", out, time.monotonic() + 200, {**opts, "stages": "sample,label"}, {}))
+    with pytest.raises(StageError, match="too little"):
+        device_run.stage_soak(Recording("soak", out, time.monotonic() + 30, opts, {}))
+
+
 def test_download_command_pins_the_versions_tested_here():
     cmd = device_run.download_wheels_command("w")
     assert cmd[cmd.index("-d") + 1] == "w" and "--no-deps" in cmd and "3.12" in cmd
