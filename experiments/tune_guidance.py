@@ -46,7 +46,10 @@ SWEPT = (("guidance_scale", "alphas", "a", True, "alpha"), ("beta", "betas", "b"
          ("gamma", "gammas", "g", True, "gamma"), ("pad_weight", "pad_weights", "p", False, "pad weight"),
          ("refine_guidance", "refine_guidances", "r", False, "refine alpha x"),
          ("tau_direct", "tau_directs", "td", False, "tau_direct"),
-         ("approach_only", "approach_only", "ao", False, "approach only"))
+         ("approach_only", "approach_only", "ao", False, "approach only"),
+         ("pad_region_weight", "pad_region_weights", "pr", False, "pad-region weight"),
+         ("pad_region_radius", "pad_region_radii", "prr", False, "pad-region radius"),
+         ("pad_gap_weight", "pad_gap_weights", "pg", False, "pad-gap weight"))
 
 
 def _library_defaults() -> dict:
@@ -57,7 +60,8 @@ def _library_defaults() -> dict:
 
 
 DEFAULT = _library_defaults()  # {"guidance_scale": 20, "beta": 10, "step_size": 0.001, "noise_scale": 0.5, "gamma": 0,
-#                                   "pad_weight": 0, "refine_guidance": 1, "tau_direct": 0.35, "approach_only": 0}
+#                                   "pad_weight": 0, "refine_guidance": 1, "tau_direct": 0.35, "approach_only": 0,
+#                                   "pad_region_weight": 0, "pad_region_radius": 0.03, "pad_gap_weight": 0}
 SPLIT = "val"
 
 
@@ -174,6 +178,12 @@ def parser() -> argparse.ArgumentParser:
                     help="tau_direct [rad] (the orientation tolerance of L_direct)")
     ap.add_argument("--approach-only", default="0",
                     help="0: L_direct on the whole rotation (paper); 1: on the approach axis only (authors' code)")
+    ap.add_argument("--pad-region-weights", default="0",
+                    help="weights of the pad-region term [1/m] (hgdp_N; 0: the paper's guidance)")
+    ap.add_argument("--pad-region-radii", default=f"{DEFAULT['pad_region_radius']:g}",
+                    help="pad-region radius [m]: how far from P_region a pad may meet the cloud")
+    ap.add_argument("--pad-gap-weights", default="0",
+                    help="weights of the pad-gap term [1/m] (hgdp_N; 0: the paper's guidance)")
     ap.add_argument("--no-default", action="store_true", help="do not add the library-default setting")
     ap.add_argument("--no-demograsp", action="store_true", help="skip the DemoGrasp reference row")
     ap.add_argument("--resume", action="store_true", help="keep matching settings already in --out")
@@ -210,6 +220,8 @@ def main(argv=None) -> dict:
         raise SystemExit("--gammas acts only with the collision term: use --method hgdc_N")
     if fam != "hgdp" and any(st["pad_weight"] != 0 for st in settings):
         raise SystemExit("--pad-weights acts only with the pad-contact term: use --method hgdp_N")
+    if fam != "hgdp" and any(st["pad_region_weight"] != 0 or st["pad_gap_weight"] != 0 for st in settings):
+        raise SystemExit("--pad-region-weights / --pad-gap-weights act only with the pad terms: use --method hgdp_N")
     fns = tog_methods.build_methods((args.method,) + (() if args.no_demograsp else ("demograsp",)), params, cfg, None, None,
                                     sampler_cfg, hand_model, base)
     cats = sorted({c.record.spec.category for c in cases})

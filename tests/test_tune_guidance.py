@@ -47,7 +47,9 @@ def test_tune_grid_and_best():
     want = {"guidance_scale": d.sampler.guidance_scale, "beta": d.guidance.beta,
             "step_size": d.sampler.step_size, "noise_scale": d.sampler.noise_scale, "gamma": d.guidance.gamma,
             "pad_weight": d.guidance.pad_weight, "refine_guidance": d.sampler.refine_guidance,
-            "tau_direct": d.guidance.tau_direct, "approach_only": d.guidance.approach_only}
+            "tau_direct": d.guidance.tau_direct, "approach_only": d.guidance.approach_only,
+            "pad_region_weight": d.guidance.pad_region_weight, "pad_region_radius": d.guidance.pad_region_radius,
+            "pad_gap_weight": d.guidance.pad_gap_weight}
     assert set(want) == set(tune_guidance.DEFAULT)
     assert all(np.isclose(tune_guidance.DEFAULT[k], float(v)) for k, v in want.items())
     rows = [{"name": "a", "success": 40.0, "collision": 20.0, "knobs": dict(tune_guidance.DEFAULT)},

@@ -1,0 +1,163 @@
+"""How often the demonstration's own target puts both pads on the demonstrated part.
+
+    python -m experiments.target_ceiling --demos data_cache/demos_val_1
+
+No learned model and no simulation: for every demonstration the gripper is placed exactly at
+the target the guidance asks for -- orientation D_direct, grasp centre (0.1034 m along the
+approach axis) on P_region, object frame, metres -- and the benchmark's pad test
+(:func:`hgd_jax.metrics.task_compliance`, part labels) says whether both pads close on the
+demonstrated part.  A sampler that tracks its target exactly scores this share at best; the
+rows below vary the target to see what a different one would give:
+
+* the grasp centre: P_region (the mean hand contact), the centroid of the cloud within
+  2 / 3 cm of it, the mean contact of the finger segments only (not the palm), the medoid
+  of the contacts, and P_region 1 / 2 cm deeper or shallower along the approach axis;
+* the closing axis (the roll about D_direct's approach axis, 0..165 deg in 15 deg steps):
+  the roll closest to the local thin direction (PCA of the cloud within 3 cm of P_region, in
+  the plane across the approach), the best roll by the labels (an upper bound, not a
+  method), and label-free picks over the rolls that use only the cloud, P_region and the
+  hand's contacts -- the narrowest gap between the points the pads first meet, those points
+  nearest P_region, nearest the contacts (:func:`hgd_jax.selection.pad_contact_distance`),
+  the lowest L_pad_region (:func:`hgd_jax.diffusion.guidance.pads_off_region`) -- each plus
+  ``--roll-penalty`` metres per radian away from D_direct's roll (ties go to D_direct).
+
+Prints a markdown table (share of the demonstrations, %); ``--report`` also writes it.
+"""
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from experiments import cli
+from hgd_jax import gripper, metrics, selection
+from hgd_jax.atomic import atomic_write_text
+from hgd_jax.demos import cases as cases_lib
+from hgd_jax.diffusion import guidance
+from hgd_jax.hand import mano as mano_lib
+from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.hand.contacts import contacts
+from hgd_jax.objects.geometry import ObjectSDF
+
+ROLLS = np.deg2rad(np.arange(0.0, 180.0, 15.0))  # rad, about D_direct's approach axis
+FINGER_SEGMENTS_FROM = 1  # contacts' hand part: 0 is the palm (MANO joint 0), 1..15 finger segments
+
+
+def hand_pose(rot: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(4, 4) gripper pose with orientation rot (3, 3) and grasp centre `centre` (3,) m."""
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = centre - rot[:, 2] * gripper.GRASP_CENTER[2]
+    return pose
+
+
+def rolled(rot: np.ndarray, roll: float) -> np.ndarray:
+    """rot @ Rz(roll): the same approach axis, the closing axis turned by roll [rad]."""
+    c, s = np.cos(roll), np.sin(roll)
+    return rot @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def thin_roll(cloud: np.ndarray, point: np.ndarray, rot: np.ndarray, radius: float = 0.03) -> float:
+    """The roll [rad] in ROLLS whose closing axis is nearest the direction, across the approach
+    axis, in which the cloud within `radius` m of `point` is thinnest (local PCA)."""
+    z = rot[:, 2]
+    near = cloud[np.linalg.norm(cloud - point, axis=-1) < radius]
+    if len(near) < 3:
+        return 0.0
+    q = near - near.mean(0)
+    q = q - np.outer(q @ z, z)
+    _, vec = np.linalg.eigh(q.T @ q)
+    across = [vec[:, k] for k in range(3) if abs(vec[:, k] @ z) < 0.5]
+    thin = across[0]
+    xs = np.stack([rolled(rot, r)[:, 0] for r in ROLLS])
+    return float(ROLLS[np.argmax(np.abs(xs @ thin))])
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description="Pad compliance of the demonstrations' own targets (no model).")
+    cli.add_demo_set_arguments(ap, "data_cache/demos_val_1", "demo-set dir")
+    ap.add_argument("--split", default="val")
+    cli.add_cloud_and_seed_arguments(ap)
+    ap.add_argument("--roll-penalty", type=float, default=0.01, help="m per rad away from D_direct's roll")
+    ap.add_argument("--report", default=None, help="also write the markdown table here")
+    return ap
+
+
+def main(argv=None) -> dict:
+    args = parser().parse_args(argv)
+    hand_model = builtin_hand()
+    cases, _ = cases_lib.load_cases(args.demos, args.split, args.objects_per_category, args.demo_seed, None, None,
+                                    hand_model, args.num_points, args.seed, args.max_demos, progress=False)
+    touch = jax.jit(lambda hand, cloud: contacts(mano_lib.forward(hand_model, hand), cloud))
+    pad_points = jax.jit(selection.pad_contact_points)
+    pad_contact = jax.jit(selection.pad_contact_distance)
+    region_term = jax.jit(jax.vmap(guidance.pads_off_region, (0, 0, None, None)))
+    lam = args.roll_penalty * np.minimum(ROLLS, np.pi - ROLLS)  # m
+    rows = {}
+
+    def put(name, ok):
+        rows.setdefault(name, []).append(bool(ok))
+
+    for case in tqdm(cases, desc="targets"):
+        sdf = ObjectSDF(case.obj)
+        rot0, point = np.asarray(case.target.rot, float), np.asarray(case.target.point, float)
+        cloud = np.asarray(case.cloud, float)
+        c = touch(case.hand, jnp.asarray(cloud, jnp.float32))
+        mask, seg = np.asarray(c.mask), np.asarray(c.part)
+
+        def on_part(poses):
+            return metrics.task_compliance(case.obj, np.stack(poses), case.record.part, rot0, sdf=sdf).pads_on_part
+
+        def centroid(m):
+            return cloud[m].mean(0) if m.any() else point
+
+        z = rot0[:, 2]
+        near = lambda r: np.linalg.norm(cloud - point, axis=-1) < r  # noqa: E731
+        if mask.any():
+            pts = cloud[mask]
+            medoid = pts[np.argmin(np.linalg.norm(pts[:, None] - pts[None], axis=-1).sum(1))]
+        else:
+            medoid = point
+        centres = {"target: P_region, D_direct": point, "centre: cloud centroid within 2 cm": centroid(near(0.02)),
+                   "centre: cloud centroid within 3 cm": centroid(near(0.03)),
+                   "centre: mean finger-segment contact": centroid(mask & (seg >= FINGER_SEGMENTS_FROM)),
+                   "centre: contact medoid": medoid,
+                   "centre: 1 cm deeper": point + 0.01 * z, "centre: 2 cm deeper": point + 0.02 * z,
+                   "centre: 1 cm shallower": point - 0.01 * z, "centre: 2 cm shallower": point - 0.02 * z}
+        ok = on_part([hand_pose(rot0, p) for p in centres.values()])
+        for name, v in zip(centres, ok):
+            put(name, v)
+        rots = [rolled(rot0, r) for r in ROLLS]
+        poses = np.stack([hand_pose(r, point) for r in rots])
+        by_roll = on_part(list(poses))
+        put("roll: the local thin direction (PCA, 3 cm)", by_roll[list(ROLLS).index(thin_roll(cloud, point, rot0))])
+        put("roll: best by the labels (upper bound)", by_roll.any())
+        pj = jnp.asarray(poses, jnp.float32)
+        cj = jnp.asarray(cloud, jnp.float32)
+        idx, hit = (np.asarray(x) for x in pad_points(pj, cj))
+        first = cloud[idx]  # (R, 2, 3)
+        gap = np.where(hit.all(-1), np.linalg.norm(first[:, 0] - first[:, 1], axis=-1), 0.2)
+        to_p = np.where(hit, np.linalg.norm(first - point, axis=-1), 0.1).max(-1)
+        to_contacts = np.asarray(pad_contact(pj, cj, jnp.asarray(mask)))
+        term = np.asarray(region_term(pj[:, :3, :3], pj[:, :3, 3], cj, jnp.asarray(point, jnp.float32)))
+        for name, score in (("narrowest gap between the pads' first points", gap),
+                            ("pads' first points nearest P_region", to_p),
+                            ("pads' first points nearest the contacts", to_contacts),
+                            ("lowest L_pad_region", term)):
+            put(f"roll: {name}", by_roll[int(np.argmin(score + lam + 1e-9 * np.arange(len(ROLLS))))])
+    n = len(cases)
+    table = ["| target | both pads on the demonstrated part % |", "|---|---|"]
+    table += [f"| {name} | {100.0 * np.mean(v):.1f} |" for name, v in rows.items()]
+    text = (f"{n} demonstrations of `{args.demos}` ({args.split}); roll penalty {args.roll_penalty:g} m/rad.\n\n"
+            + "\n".join(table) + "\n")
+    print(text)
+    if args.report:
+        atomic_write_text(args.report, text)
+    return {k: 100.0 * float(np.mean(v)) for k, v in rows.items()}
+
+
+if __name__ == "__main__":
+    main()
