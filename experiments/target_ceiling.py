@@ -22,10 +22,14 @@ rows below vary the target to see what a different one would give:
   ``--roll-penalty`` metres per radian away from D_direct's roll (ties go to D_direct).
 
 Prints a markdown table (share of the demonstrations, %); ``--report`` also writes it.
+``--sweep FILE`` (a :mod:`experiments.tune_guidance` result on the same demo set) adds, for its
+first setting, how the grasps that hold but are not task-compliant split by their target: it
+passes the pad test at D_direct's roll, only at another roll, or at none.
 """
 from __future__ import annotations
 
 import argparse
+import json
 
 import jax
 import jax.numpy as jnp
@@ -76,6 +80,20 @@ def thin_roll(cloud: np.ndarray, point: np.ndarray, rot: np.ndarray, radius: flo
     return float(ROLLS[np.argmax(np.abs(xs @ thin))])
 
 
+def split_failures(sweep: dict, roll_grid: np.ndarray, num_cases: int) -> str:
+    """Held but non-compliant grasps of the sweep's first setting, split by their target's
+    pad test at the rolls of `roll_grid` (C, R) bool (column 0: D_direct's roll)."""
+    st = sweep["settings"][0]
+    outcome, comp = np.asarray(st["case_outcome"]), np.asarray(st["case_compliant"], bool)
+    if len(outcome) != num_cases:
+        raise SystemExit(f"--sweep has {len(outcome)} cases, the demo set {num_cases}")
+    held_off = (outcome == 0) & ~comp  # 0: SUCCESS (hgd_jax.sim.OUTCOME_NAMES)
+    at_d, anywhere = roll_grid[:, 0], roll_grid.any(1)
+    return (f"Setting `{st['name']}`: {int(held_off.sum())} grasps hold but are not compliant; their target "
+            f"passes the pad test at D_direct's roll for {int((held_off & at_d).sum())}, only at another roll "
+            f"for {int((held_off & ~at_d & anywhere).sum())}, at none for {int((held_off & ~anywhere).sum())}.")
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description="Pad compliance of the demonstrations' own targets (no model).")
     cli.add_demo_set_arguments(ap, "data_cache/demos_val_1", "demo-set dir")
@@ -83,6 +101,8 @@ def parser() -> argparse.ArgumentParser:
     cli.add_cloud_and_seed_arguments(ap)
     ap.add_argument("--roll-penalty", type=float, default=0.01, help="m per rad away from D_direct's roll")
     ap.add_argument("--report", default=None, help="also write the markdown table here")
+    ap.add_argument("--sweep", default=None, help="a tune_guidance JSON of the same demo set: split its first "
+                                                  "setting's held, non-compliant grasps by their target")
     return ap
 
 
@@ -97,6 +117,7 @@ def main(argv=None) -> dict:
     region_term = jax.jit(jax.vmap(guidance.pads_off_region, (0, 0, None, None)))
     lam = args.roll_penalty * np.minimum(ROLLS, np.pi - ROLLS)  # m
     rows = {}
+    roll_grid = []  # (C, R) bool: the target at each roll passes the pad test
 
     def put(name, ok):
         rows.setdefault(name, []).append(bool(ok))
@@ -133,6 +154,7 @@ def main(argv=None) -> dict:
         rots = [rolled(rot0, r) for r in ROLLS]
         poses = np.stack([hand_pose(r, point) for r in rots])
         by_roll = on_part(list(poses))
+        roll_grid.append(by_roll)
         put("roll: the local thin direction (PCA, 3 cm)", by_roll[list(ROLLS).index(thin_roll(cloud, point, rot0))])
         put("roll: best by the labels (upper bound)", by_roll.any())
         pj = jnp.asarray(poses, jnp.float32)
@@ -153,6 +175,8 @@ def main(argv=None) -> dict:
     table += [f"| {name} | {100.0 * np.mean(v):.1f} |" for name, v in rows.items()]
     text = (f"{n} demonstrations of `{args.demos}` ({args.split}); roll penalty {args.roll_penalty:g} m/rad.\n\n"
             + "\n".join(table) + "\n")
+    if args.sweep:
+        text += "\n" + split_failures(json.load(open(args.sweep)), np.array(roll_grid), len(cases)) + "\n"
     print(text)
     if args.report:
         atomic_write_text(args.report, text)
