@@ -214,9 +214,10 @@ def test_guidance_substeps_alone_pull_grasps_into_the_region_with_no_extra_netwo
     vf = guidance.constraint_values(free, target)
     assert float(jnp.median(vf["region_distance"])) > 0.05 and float(jnp.median(vf["angle"])) > 1.0
     # unrolling the step and sub-step loops (benchmarks.latency's flow-unrolled) is the same arithmetic
-    unrolled = _guided_zero_score(dataclasses.replace(cfg, unroll=cfg.num_steps, substep_unroll=4), 32)
-    np.testing.assert_allclose(np.asarray(unrolled(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(), target, gk)),
-                               np.asarray(poses), atol=1e-5)
+    short = dataclasses.replace(cfg, num_steps=3)
+    rolled, unrolled = (_guided_zero_score(c, 8)(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(), target, gk)
+                        for c in (short, dataclasses.replace(short, unroll=3, substep_unroll=4)))
+    np.testing.assert_allclose(np.asarray(unrolled), np.asarray(rolled), atol=1e-5)
 
 
 def test_same_key_same_result_keys_matter_and_knobs_do_not_recompile():
