@@ -279,16 +279,18 @@ def stage_latency_objects(ctx: StageContext) -> None:
 
 def cmdbuf_ratios(plain: dict, cmdbuf: dict) -> list:
     """Per (backbone, objects, grasps) row in both latency JSONs: command-buffer median / plain median."""
-    key = lambda r: (r["backbone"], r["kernel"], r["objects"], r["grasps"])
+    key = lambda r: (r["backbone"], r["kernel"], r.get("schedule", "paper"), r["objects"], r["grasps"])
     base = {key(r): r["median_s"] for r in plain.get("rows", [])}
-    return [{"backbone": r["backbone"], "kernel": r["kernel"], "objects": r["objects"], "grasps": r["grasps"],
+    return [{"backbone": r["backbone"], "kernel": r["kernel"], "schedule": r.get("schedule", "paper"),
+             "objects": r["objects"], "grasps": r["grasps"],
              "plain_median_s": base[key(r)], "cmdbuf_median_s": r["median_s"],
              "cmdbuf_over_plain": r["median_s"] / base[key(r)]}
             for r in cmdbuf.get("rows", []) if key(r) in base]
 
 
 def stage_latency_cmdbuf(ctx: StageContext) -> None:
-    args = ["--model", "paper", "--backbone", "dit", "--grasps", ctx.opt("grasps"), "--objects", ""]
+    args = ["--model", "paper", "--backbone", "dit", "--schedule", ctx.opt("schedules"), "--grasps", ctx.opt("grasps"),
+            "--objects", ""]
     ctx.run(_py("benchmarks.latency", *args, "--out", ctx.path("latency-dit-plain.json")), "latency-plain.log",
             timeout=ctx.remaining() / 2)
     ctx.run(_py("benchmarks.latency", *args, "--out", ctx.path("latency-dit-cmdbuf.json")), "latency-cmdbuf.log",
@@ -539,8 +541,9 @@ STAGES: dict = {
                             {"kernel": "pallas", "grasps": "1,10,100"}),
     "latency_objects": Stage(stage_latency_objects, 60, "the DiT at 32 objects x 100 grasps in one call",
                              {"objects": "32x100"}),
-    "latency_cmdbuf": Stage(stage_latency_cmdbuf, 110, "the DiT plain, then with XLA command buffers; ratio on one card",
-                            {"grasps": "1,100"}),
+    "latency_cmdbuf": Stage(stage_latency_cmdbuf, 110, "the DiT plain, then with XLA command buffers; ratio on one card "
+                            "(schedules: benchmarks.latency --schedule, e.g. flow-unrolled)",
+                            {"grasps": "1,100", "schedules": "paper"}),
     "profile_step": Stage(stage_profile_step, 70, "one Langevin step vs the loop, kernels per step (variants f32,bf16,cmdbuf)",
                           {"grasps": "1,100", "variants": "f32"}),
     "sim": Stage(stage_sim, 240, "MJX grasp-check throughput (trials/s) at the given batches",

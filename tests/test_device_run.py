@@ -185,7 +185,12 @@ def test_stage_helpers():
                       for g, s in ((1, 0.02), (100, 0.05))]}
     cmd = {"rows": [{"backbone": "dit", "kernel": "xla", "objects": 1, "grasps": 1, "median_s": 0.03}]}
     (r,) = device_run.cmdbuf_ratios(plain, cmd)
-    assert r["grasps"] == 1 and math.isclose(r["cmdbuf_over_plain"], 1.5)
+    assert r["grasps"] == 1 and math.isclose(r["cmdbuf_over_plain"], 1.5) and r["schedule"] == "paper"
+    # rows of several schedules are paired by schedule, not mixed
+    two = lambda rows: {"rows": [{"backbone": "dit", "kernel": "xla", "objects": 1, "grasps": 1, "schedule": n, "median_s": m}
+                                 for n, m in rows]}
+    ratios = device_run.cmdbuf_ratios(two([("paper", 0.02), ("flow", 0.004)]), two([("paper", 0.01), ("flow", 0.003)]))
+    assert {r["schedule"]: round(r["cmdbuf_over_plain"], 6) for r in ratios} == {"paper": 0.5, "flow": 0.75}
 
 
 def test_checkpoint_args(tmp_path):
