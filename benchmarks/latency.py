@@ -20,7 +20,7 @@ and recorded only for rows of that configuration (``reference_ratios``), never f
 ``--schedule`` takes a comma-separated list (``paper``: 70 x 2 + 50 Langevin steps;
 ``small``: 20 x 2 + 10; ``flow``: the probability-flow sampler,
 :func:`hgd_jax.diffusion.probability_flow.default_config`, 15 network calls; ``flow-unrolled``:
-the same with its step and guidance sub-step loops unrolled); every case
+the same with its guidance sub-step loop unrolled, 8 sub-steps per loop iteration); every case
 runs once per schedule, and rows of a schedule other than the first carry
 ``speedup_over_<first>``: the first schedule's median / this row's median, same case,
 same run.
@@ -66,9 +66,9 @@ def schedule_config(name: str):
         return sampler_lib.small_sampler_config()
     if name == "flow":
         return probability_flow.default_config()
-    if name == "flow-unrolled":  # the same sampler, both loops unrolled
+    if name == "flow-unrolled":  # the same sampler, its guidance sub-step loop unrolled
         cfg = probability_flow.default_config()
-        return dataclasses.replace(cfg, unroll=cfg.num_steps, substep_unroll=cfg.guidance_substeps)
+        return dataclasses.replace(cfg, substep_unroll=cfg.guidance_substeps)
     raise ValueError(f"unknown schedule {name!r}; known: {', '.join(SCHEDULES)}")
 
 PAPER_GPU_S = {1: 0.191, 100: 0.716}  # HGDiffuser paper, RTX 3090, PyTorch: seconds for 1 / 100 samples
@@ -193,7 +193,7 @@ def main(argv=None):
     ap.add_argument("--schedule", default="paper",
                     help="comma-separated schedules, each case timed with every one: paper (70 levels x 2 steps "
                          "+ 50 refinement steps), small (20 x 2 + 10), flow (probability flow, 15 network calls), "
-                         "flow-unrolled (the same, its loops unrolled)")
+                         "flow-unrolled (the same, its guidance sub-steps unrolled)")
     ap.add_argument("--kernel", choices=["xla", "pallas", "both"], default="xla",
                     help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.nn.fused_dit)")
     ap.add_argument("--out", default=None, help="JSON path (default runs/latency/latency-<device>.json)")

@@ -213,7 +213,7 @@ def test_guidance_substeps_alone_pull_grasps_into_the_region_with_no_extra_netwo
     free = run(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(guidance_scale=0.0), target, gk)
     vf = guidance.constraint_values(free, target)
     assert float(jnp.median(vf["region_distance"])) > 0.05 and float(jnp.median(vf["angle"])) > 1.0
-    # unrolling the step and sub-step loops (benchmarks.latency's flow-unrolled) is the same arithmetic
+    # unrolling the step and sub-step loops (FlowConfig.unroll, substep_unroll) is the same arithmetic
     short = dataclasses.replace(cfg, num_steps=3)
     rolled, unrolled = (_guided_zero_score(c, 8)(_cloud(), jax.random.PRNGKey(0), sampler.default_knobs(), target, gk)
                         for c in (short, dataclasses.replace(short, unroll=3, substep_unroll=4)))
