@@ -37,7 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments import cli
-from hgd_jax import api, metrics, selection
+from hgd_jax import gripper, metrics, selection
 from hgd_jax.atomic import atomic_write_text
 from hgd_jax.demos import cases as cases_lib
 from hgd_jax.diffusion import guidance
@@ -51,9 +51,11 @@ FINGER_SEGMENTS_FROM = 1  # contacts' hand part: 0 is the palm (MANO joint 0), 1
 
 
 def hand_pose(rot: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """(4, 4) gripper pose with orientation rot (3, 3) and grasp centre `centre` (3,) m
-    (:func:`hgd_jax.api.hand_pose` of that target)."""
-    return np.asarray(api.hand_pose(guidance.GraspTarget(np.asarray(centre, float), np.asarray(rot, float))))
+    """(4, 4) gripper pose with orientation rot (3, 3) and grasp centre `centre` (3,) m."""
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = centre - rot[:, 2] * gripper.GRASP_CENTER[2]
+    return pose
 
 
 def rolled(rot: np.ndarray, roll: float) -> np.ndarray:
