@@ -198,7 +198,11 @@ def pads_off_region(rot: jax.Array, trans: jax.Array, cloud: jax.Array, point: j
     """L_pad_region [m]: for each pad, how much farther than ``radius`` [m] from ``point``
     (P_region (3,), m) the cloud points it first meets lie on average; summed over the two
     pads.  rot (..., 3, 3), trans (..., 3), cloud (N, 3), object frame.  -> (...) >= 0."""
-    w = pad_first_points(rot, trans, cloud, softness)  # (..., 2, N)
+    return _off_region(pad_first_points(rot, trans, cloud, softness), cloud, point, radius)
+
+
+def _off_region(w: jax.Array, cloud: jax.Array, point: jax.Array, radius) -> jax.Array:
+    """pads_off_region from the pads' first-point weights w (..., 2, N)."""
     far = jax.nn.relu(jnp.linalg.norm(cloud - point, axis=-1) - radius)  # (N,)
     return jnp.sum(w * far, axis=(-2, -1))
 
@@ -207,7 +211,11 @@ def pad_gap(rot: jax.Array, trans: jax.Array, cloud: jax.Array, softness=0.003) 
     """L_pad_gap [m]: the gap along the closing axis between the (soft) points the +x and -x pad
     first meet, a pad meeting nothing counting as open (0.04 m).  rot (..., 3, 3), trans (..., 3)
     m, cloud (N, 3) m, object frame.  -> (...) in [0, 0.08]."""
-    w = pad_first_points(rot, trans, cloud, softness)  # (..., 2, N)
+    return _gap(pad_first_points(rot, trans, cloud, softness), rot, trans, cloud)
+
+
+def _gap(w: jax.Array, rot: jax.Array, trans: jax.Array, cloud: jax.Array) -> jax.Array:
+    """pad_gap from the pads' first-point weights w (..., 2, N)."""
     x = jnp.einsum("...i,...ni->...n", rot[..., :, 0], cloud - trans[..., None, :])  # (..., N) gripper x
     open_x = PAD_SLAB[1, 0]
     mass = jnp.sum(w, -1)  # (..., 2): 1, or 0 for an empty half
@@ -229,9 +237,9 @@ def guidance_loss(rot: jax.Array, trans: jax.Array, target: GraspTarget, cloud: 
         if target.contacts is None:
             raise ValueError("pads=True needs target.contacts (N,): which cloud points the hand touches")
         loss = loss + knobs.pad_weight * pads_off_contacts(rot, trans, cloud, target.contacts, knobs.pad_softness)
-        loss = loss + knobs.pad_region_weight * pads_off_region(rot, trans, cloud, target.point,
-                                                                knobs.pad_region_radius, knobs.pad_softness)
-        loss = loss + knobs.pad_gap_weight * pad_gap(rot, trans, cloud, knobs.pad_softness)
+        first = pad_first_points(rot, trans, cloud, knobs.pad_softness)  # (..., 2, N), shared by both terms
+        loss = loss + knobs.pad_region_weight * _off_region(first, cloud, target.point, knobs.pad_region_radius)
+        loss = loss + knobs.pad_gap_weight * _gap(first, rot, trans, cloud)
     return loss
 
 
