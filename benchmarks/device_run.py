@@ -272,8 +272,8 @@ def stage_latency_pallas(ctx: StageContext) -> None:
 
 
 def stage_latency_objects(ctx: StageContext) -> None:
-    ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit", "--grasps", "",
-                "--objects", ctx.opt("objects"), "--out", ctx.path("latency-dit-objects.json")),
+    ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit", "--schedule", ctx.opt("schedules"),
+                "--grasps", "", "--objects", ctx.opt("objects"), "--out", ctx.path("latency-dit-objects.json")),
             "latency-objects.log")
 
 
@@ -539,8 +539,9 @@ STAGES: dict = {
                              {"schedules": "paper,flow,flow-unrolled", "grasps": "1,10,100"}),
     "latency_pallas": Stage(stage_latency_pallas, 100, "the DiT with the fused Pallas kernel (kernel=both: and XLA's, same run)",
                             {"kernel": "pallas", "grasps": "1,10,100"}),
-    "latency_objects": Stage(stage_latency_objects, 60, "the DiT at 32 objects x 100 grasps in one call",
-                             {"objects": "32x100"}),
+    "latency_objects": Stage(stage_latency_objects, 60, "the DiT at 32 objects x 100 grasps in one call "
+                             "(schedules: benchmarks.latency --schedule, e.g. paper,flow)",
+                             {"objects": "32x100", "schedules": "paper"}),
     "latency_cmdbuf": Stage(stage_latency_cmdbuf, 110, "the DiT plain, then with XLA command buffers; ratio on one card "
                             "(schedules: benchmarks.latency --schedule, e.g. flow-unrolled)",
                             {"grasps": "1,100", "schedules": "paper"}),
