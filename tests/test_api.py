@@ -270,7 +270,10 @@ def test_knob_changes_do_not_recompile(params):
         api.Knobs(api.default_knobs().sampler._replace(guidance_scale=7), api.default_knobs().guidance,
                   api.default_knobs().contact._replace(max_angle=0.1)),  # python scalars
     ]
-    outs = [api.sample(params, cloud, p, key=k, num_grasps=NG, config=cfg, knobs=kn) for kn in changed]
+    outs = [api.sample(params, cloud, p, key=k, num_grasps=NG, config=cfg, knobs=kn) for kn in changed[:3]]
+    with pytest.warns(api.FallbackTargetWarning):  # contact_dist = 0: the hand touches no point
+        outs.append(api.sample(params, cloud, p, key=k, num_grasps=NG, config=cfg, knobs=changed[3]))
+    outs += [api.sample(params, cloud, p, key=k, num_grasps=NG, config=cfg, knobs=kn) for kn in changed[4:]]
     assert fn._cache_size() == 1
     for o in outs[:3]:
         assert not np.allclose(o.grasps, base.grasps) or not np.allclose(o.loss, base.loss)
