@@ -78,6 +78,30 @@ def read_npz(path, what: str = "numpy .npz file") -> dict[str, np.ndarray]:
         raise FileFormatError(p, what, _problem(e)) from None
 
 
+def read_format_npz(path, what: str, fmt: str, fields, version: int) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file of one of our formats: its 0-d ``format`` string is
+    ``fmt``, every name in ``fields`` is present and its ``version`` is at most ``version``.
+
+    FileNotFoundError when missing; :class:`FileFormatError` naming the file otherwise."""
+    a = read_npz(path, what)
+    if "format" not in a or a["format"].shape != () or str(a["format"]) != fmt:
+        raise FileFormatError(path, what, f"no 'format' = {fmt!r}")
+    for k in fields:
+        field(a, k, path, what)
+    found = interpret(path, what, lambda: int(a["version"].item()))
+    if found > version:
+        raise FileFormatError(path, what, f"version {found} is newer than {version}")
+    return a
+
+
+def check_shapes(arrays: dict, want: dict, path, what: str) -> None:
+    """:class:`FileFormatError` naming the first field of ``want`` (name -> shape) whose array
+    has another shape."""
+    for key, shape in want.items():
+        if np.shape(arrays[key]) != tuple(shape):
+            raise FileFormatError(path, what, f"{key} has shape {np.shape(arrays[key])}, expected {tuple(shape)}")
+
+
 def read_json(path, what: str = "JSON file"):
     """The parsed JSON of ``path``; FileNotFoundError / :class:`FileFormatError`."""
     p = _check_exists(path, what)

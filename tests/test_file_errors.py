@@ -192,3 +192,21 @@ def test_non_finite_parameters_refused(originals, tmp_path):
     checkpoint.save_npz(str(bad), arrays)
     with pytest.raises(files.FileFormatError, match="non-finite"):
         checkpoint.load_params(str(bad))
+
+
+@pytest.mark.parametrize("kind", ("shard", "label_shard"))
+@pytest.mark.parametrize("change, message", [
+    (lambda a: a.update(format=np.array("other-format")), "no 'format'"),
+    (lambda a: a.update(version=np.array(int(a["version"]) + 1)), "newer than"),
+    (lambda a: a.pop("outcome_names"), "no field 'outcome_names'"),
+    (lambda a: a.update(outcome=a["outcome"][:-1]), r"\w+ has shape \(\d+,\), expected"),
+])
+def test_shard_headers_and_shapes_are_checked(originals, tmp_path, kind, change, message):
+    path, reader = originals[kind]
+    arrays = files.read_npz(path)
+    change(arrays)
+    bad = tmp_path / "changed.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(files.FileFormatError, match=message) as e:
+        reader(bad)
+    assert e.value.path == str(bad)

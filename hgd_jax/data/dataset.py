@@ -160,15 +160,9 @@ def load_shard(path) -> ObjectRecord:
     :class:`hgd_jax.files.FileFormatError` naming the file when damaged, another file, of a
     newer version, or with a missing or ill-shaped field)."""
     path = os.fspath(path)
-    a = files.read_npz(path, SHARD_WHAT)
-    if "format" not in a or a["format"].shape != () or str(a["format"]) != SHARD_FORMAT:
-        raise files.FileFormatError(path, SHARD_WHAT, f"no 'format' = {SHARD_FORMAT!r}")
-    for k in _SHARD_FIELDS:
-        files.field(a, k, path, SHARD_WHAT)
+    a = files.read_format_npz(path, SHARD_WHAT, SHARD_FORMAT, _SHARD_FIELDS, VERSION)
 
     def build() -> ObjectRecord:
-        if int(a["version"]) > VERSION:
-            raise files.FileFormatError(path, SHARD_WHAT, f"shard version {int(a['version'])} is newer than {VERSION}")
         s = lambda k: str(a[k].item())  # noqa: E731  (a 0-d string array; .item() refuses other sizes)
         rec = ObjectRecord(
             name=s("name"), category=s("category"), cloud=a["cloud"], grasps=a["grasps"], success=a["success"],
@@ -181,9 +175,7 @@ def load_shard(path) -> ObjectRecord:
         m, k = len(rec.cloud), len(rec.grasps)
         want = dict(cloud_normals=(m, 3), cloud_parts=(m,), outcome=(k,), widths=(k,), contacts=(k, 2, 3),
                     contact_parts=(k, 2))
-        for key, shape in want.items():
-            if np.shape(a[key]) != shape:
-                raise files.FileFormatError(path, SHARD_WHAT, f"{key} has shape {np.shape(a[key])}, expected {shape}")
+        files.check_shapes(a, want, path, SHARD_WHAT)
         return rec
 
     return files.interpret(path, SHARD_WHAT, build)

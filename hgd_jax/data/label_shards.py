@@ -277,21 +277,13 @@ def load_label_shard(path) -> LabelShard:
     :class:`hgd_jax.files.FileFormatError` naming the file when damaged, another file, of a
     newer version, or with a missing or ill-shaped field)."""
     path = os.fspath(path)
-    a = files.read_npz(path, SHARD_WHAT)
-    if "format" not in a or a["format"].shape != () or str(a["format"]) != SHARD_FORMAT:
-        raise files.FileFormatError(path, SHARD_WHAT, f"no 'format' = {SHARD_FORMAT!r}")
-    for k in _SHARD_FIELDS:
-        files.field(a, k, path, SHARD_WHAT)
+    a = files.read_format_npz(path, SHARD_WHAT, SHARD_FORMAT, _SHARD_FIELDS, VERSION)
 
     def build() -> LabelShard:
-        if int(a["version"].item()) > VERSION:
-            raise files.FileFormatError(path, SHARD_WHAT, f"shard version {int(a['version'])} is newer than {VERSION}")
         n, k = len(a["outcome"]), len(a["object_ids"])
         want = dict(object_families=(k,), object_seeds=(k,), grasp_object=(n,), position=(n, 3), quat=(n, 4),
                     outcome=(n,))
-        for key, shape in want.items():
-            if np.shape(a[key]) != shape:
-                raise files.FileFormatError(path, SHARD_WHAT, f"{key} has shape {np.shape(a[key])}, expected {shape}")
+        files.check_shapes(a, want, path, SHARD_WHAT)
         if n and int(a["grasp_object"].max()) >= k:
             raise files.FileFormatError(path, SHARD_WHAT, f"grasp_object indexes past its {k} objects")
         s = lambda key: str(a[key].item())  # noqa: E731
