@@ -19,7 +19,14 @@ rows below vary the target to see what a different one would give:
   hand's contacts -- the narrowest gap between the points the pads first meet, those points
   nearest P_region, nearest the contacts (:func:`hgd_jax.selection.pad_contact_distance`),
   the lowest L_pad_region (:func:`hgd_jax.diffusion.guidance.pads_off_region`) -- each plus
-  ``--roll-penalty`` metres per radian away from D_direct's roll (ties go to D_direct).
+  ``--roll-penalty`` metres per radian away from D_direct's roll (ties go to D_direct);
+* a part cue without labels (:func:`hgd_jax.objects.cloud_segments.segment_cloud`, the cloud cut
+  into smooth convex segments at its concave creases): the roll whose two pads' first points
+  both lie in the segment holding P_region (or holding most of the hand's contacts), the
+  nearest P_region among those (the same roll penalty; the nearest P_region of all rolls when
+  none qualifies); the centre moved to the centroid of that segment within 3 cm of P_region,
+  alone and with that roll; and the same roll rule with the cloud's part labels in place of the
+  segments (the rule's upper bound, not a method).
 
 Prints a markdown table (share of the demonstrations, %); ``--report`` also writes it.
 ``--sweep FILE`` (a :mod:`experiments.tune_guidance` result on the same demo set) adds, for its
@@ -44,6 +51,7 @@ from hgd_jax.diffusion import guidance
 from hgd_jax.hand import mano as mano_lib
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.hand.contacts import contacts
+from hgd_jax.objects import cloud_segments
 from hgd_jax.objects.geometry import ObjectSDF
 
 ROLLS = np.deg2rad(np.arange(0.0, 180.0, 15.0))  # rad, about D_direct's approach axis
@@ -80,6 +88,15 @@ def thin_roll(cloud: np.ndarray, point: np.ndarray, rot: np.ndarray, radius: flo
     return float(ROLLS[np.argmax(np.abs(xs @ thin))])
 
 
+def in_segment_roll(first: np.ndarray, hit: np.ndarray, segments: np.ndarray, segment: int, to_point: np.ndarray,
+                    penalty: np.ndarray) -> int:
+    """Index into ROLLS of the roll whose pads' first points (cloud indices `first` (R, 2), `hit`
+    (R, 2) bool) both lie in `segment` of `segments` (N,), lowest `to_point` (R,) m + `penalty`
+    (R,) m among those (among all rolls when none qualifies); ties go to the lower index."""
+    inside = hit.all(-1) & (segments[first] == segment).all(-1)
+    return int(np.argmin(to_point + penalty + np.where(inside, 0.0, 1.0) + 1e-9 * np.arange(len(to_point))))
+
+
 def split_failures(sweep: dict, roll_grid: np.ndarray, num_cases: int) -> str:
     """Held but non-compliant grasps of the sweep's first setting, split by their target's
     pad test at the rolls of `roll_grid` (C, R) bool (column 0: D_direct's roll)."""
@@ -100,6 +117,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--split", default="val")
     cli.add_cloud_and_seed_arguments(ap)
     ap.add_argument("--roll-penalty", type=float, default=0.01, help="m per rad away from D_direct's roll")
+    ap.add_argument("--seg-neighbours", type=int, default=cloud_segments.default_config().neighbours,
+                    help="cloud segments: kNN graph degree")
+    ap.add_argument("--seg-crease", type=float, default=cloud_segments.default_config().crease,
+                    help="cloud segments: concavity threshold (dimensionless)")
+    ap.add_argument("--seg-min-size", type=int, default=cloud_segments.default_config().min_size,
+                    help="cloud segments: fewest points of a segment")
     ap.add_argument("--report", default=None, help="also write the markdown table here")
     ap.add_argument("--sweep", default=None, help="a tune_guidance JSON of the same demo set: split its first "
                                                   "setting's held, non-compliant grasps by their target")
@@ -116,7 +139,9 @@ def main(argv=None) -> dict:
     pad_contact = jax.jit(selection.pad_contact_distance)
     region_term = jax.jit(jax.vmap(guidance.pads_off_region, (0, 0, None, None)))
     lam = args.roll_penalty * np.minimum(ROLLS, np.pi - ROLLS)  # m
+    seg_cfg = cloud_segments.SegmentConfig(args.seg_neighbours, args.seg_crease, args.seg_min_size)
     rows = {}
+    num_segments = []
     roll_grid = []  # (C, R) bool: the target at each roll passes the pad test
 
     def put(name, ok):
@@ -170,10 +195,30 @@ def main(argv=None) -> dict:
                             ("pads' first points nearest the contacts", to_contacts),
                             ("lowest L_pad_region", term)):
             put(f"roll: {name}", by_roll[int(np.argmin(score + lam + 1e-9 * np.arange(len(ROLLS))))])
+        segs = cloud_segments.segment_cloud(cloud, seg_cfg)
+        num_segments.append(int(segs.max()) + 1)
+        at_p = cloud_segments.segment_at(segs, cloud, point)
+        by_contacts = cloud_segments.majority_segment(segs, mask) if mask.any() else at_p
+        labels = np.asarray(sdf.part_of_primitive)[np.argmin(sdf.per_primitive(cloud), -1)]  # (N,) part index
+        for name, ss, s0 in (("both pads' first points in P_region's segment", segs, at_p),
+                             ("both pads' first points in the contacts' segment", segs, by_contacts),
+                             ("both pads' first points on P_region's part by the labels (upper bound of the rule)",
+                              labels, cloud_segments.segment_at(labels, cloud, point))):
+            put(f"roll: {name}", by_roll[in_segment_roll(idx, hit, ss, s0, to_p, lam)])
+        local = centroid(near(0.03) & (segs == at_p))
+        moved = np.stack([hand_pose(r, local) for r in rots])
+        idx_m, hit_m = (np.asarray(x) for x in pad_points(jnp.asarray(moved, jnp.float32), cj))
+        to_p_m = np.where(hit_m, np.linalg.norm(cloud[idx_m] - point, axis=-1), 0.1).max(-1)
+        pick = in_segment_roll(idx_m, hit_m, segs, at_p, to_p_m, lam)
+        ok_moved = on_part([moved[0], moved[pick]])
+        put("centre: centroid of P_region's segment within 3 cm", ok_moved[0])
+        put("centre and roll: that centroid, both pads' first points in P_region's segment", ok_moved[1])
     n = len(cases)
     table = ["| target | both pads on the demonstrated part % |", "|---|---|"]
     table += [f"| {name} | {100.0 * np.mean(v):.1f} |" for name, v in rows.items()]
-    text = (f"{n} demonstrations of `{args.demos}` ({args.split}); roll penalty {args.roll_penalty:g} m/rad.\n\n"
+    text = (f"{n} demonstrations of `{args.demos}` ({args.split}); roll penalty {args.roll_penalty:g} m/rad; cloud "
+            f"segments: {seg_cfg.neighbours} neighbours, crease {seg_cfg.crease:g}, at least {seg_cfg.min_size} points, "
+            f"median {np.median(num_segments):g} segments a cloud (1 in {np.mean(np.array(num_segments) == 1):.0%}).\n\n"
             + "\n".join(table) + "\n")
     if args.sweep:
         text += "\n" + split_failures(json.load(open(args.sweep)), np.array(roll_grid), len(cases)) + "\n"
