@@ -80,11 +80,7 @@ def make_grasp_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg,
             if isinstance(sampler_cfg, probability_flow.FlowConfig) and sampler_cfg.guidance_substeps:
                 extra["guide"] = sampler_lib.tangent_grad(loss)  # the flow's guidance sub-steps
         key, k_init = jax.random.split(key)
-        if init == "prior":
-            rot0, trans0 = sampler_lib.prior_init(k_init, num_grasps, prior_trans_std)
-        else:
-            rot0 = jnp.broadcast_to(se3.pose_rot(init_pose), (num_grasps, 3, 3))
-            trans0 = jnp.broadcast_to(diffusion.to_network(se3.pose_trans(init_pose), norm), (num_grasps, 3))
+        rot0, trans0 = sampler_lib.initial_grasps(k_init, num_grasps, init, init_pose, norm, prior_trans_std)
         rot, trans_n = run(score, rot0, trans0, key, knobs, **extra)
         # re-orthonormalise against float drift after many left-multiplications
         rot = se3.quat_to_matrix(se3.matrix_to_quat(rot))

@@ -176,3 +176,14 @@ def prior_init(key: jax.Array, num: int, trans_std: float = 1.0):
     (std ``trans_std`` network units, i.e. trans_std / 8 m around the cloud mean)."""
     kr, kt = jax.random.split(key)
     return se3.random_rotation(kr, (num,)), trans_std * jax.random.normal(kt, (num, 3))
+
+
+def initial_grasps(key: jax.Array, num: int, init: str, init_pose: jax.Array, norm, trans_std: float = 1.0):
+    """The chains' starting grasps ``(rot (num, 3, 3), trans (num, 3) network units)``: drawn
+    from the noise prior (``init="prior"``, see :func:`prior_init`), or else every chain at
+    ``init_pose`` ((4, 4), object frame, metres; its translation taken to network units with
+    the cloud's ``norm``)."""
+    if init == "prior":
+        return prior_init(key, num, trans_std)
+    rot0 = jnp.broadcast_to(se3.pose_rot(init_pose), (num, 3, 3))
+    return rot0, jnp.broadcast_to(diffusion.to_network(se3.pose_trans(init_pose), norm), (num, 3))

@@ -140,11 +140,7 @@ def make_trajectory_sampler(model_cfg: model_lib.ModelConfig, sampler_cfg: sampl
                 return guidance.guidance_loss(rot, trans, target, cloud, gknobs, collision=collision, pads=pads)
             score = sampler_lib.guided_score(score, loss, sampler_lib.guidance_schedule(sampler_cfg, knobs))
         key, k_init = jax.random.split(key)
-        if init == "prior":
-            rot0, trans0 = sampler_lib.prior_init(k_init, num_grasps, prior_trans_std)
-        else:
-            rot0 = jnp.broadcast_to(se3.pose_rot(init_pose), (num_grasps, 3, 3))
-            trans0 = jnp.broadcast_to(diffusion.to_network(se3.pose_trans(init_pose), norm), (num_grasps, 3))
+        rot0, trans0 = sampler_lib.initial_grasps(k_init, num_grasps, init, init_pose, norm, prior_trans_std)
         rots, trans_n = run(score, rot0, trans0, key, knobs)  # (S + 1, B, ...)
         rots, trans_n = rots[frames], trans_n[frames]
         rots = se3.quat_to_matrix(se3.matrix_to_quat(rots))
