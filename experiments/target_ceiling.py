@@ -184,10 +184,14 @@ def main(argv=None) -> dict:
         put("roll: best by the labels (upper bound)", by_roll.any())
         pj = jnp.asarray(poses, jnp.float32)
         cj = jnp.asarray(cloud, jnp.float32)
-        idx, hit = (np.asarray(x) for x in pad_points(pj, cj))
+
+        def first_points(poses):  # the pads' first cloud points (R, 2), whether met, the farther one's distance to P_region
+            i, h = (np.asarray(x) for x in pad_points(jnp.asarray(poses, jnp.float32), cj))
+            return i, h, np.where(h, np.linalg.norm(cloud[i] - point, axis=-1), 0.1).max(-1)
+
+        idx, hit, to_p = first_points(pj)
         first = cloud[idx]  # (R, 2, 3)
         gap = np.where(hit.all(-1), np.linalg.norm(first[:, 0] - first[:, 1], axis=-1), 0.2)
-        to_p = np.where(hit, np.linalg.norm(first - point, axis=-1), 0.1).max(-1)
         to_contacts = np.asarray(pad_contact(pj, cj, jnp.asarray(mask)))
         term = np.asarray(region_term(pj[:, :3, :3], pj[:, :3, 3], cj, jnp.asarray(point, jnp.float32)))
         for name, score in (("narrowest gap between the pads' first points", gap),
@@ -207,8 +211,7 @@ def main(argv=None) -> dict:
             put(f"roll: {name}", by_roll[in_segment_roll(idx, hit, ss, s0, to_p, lam)])
         local = centroid(near(0.03) & (segs == at_p))
         moved = np.stack([hand_pose(r, local) for r in rots])
-        idx_m, hit_m = (np.asarray(x) for x in pad_points(jnp.asarray(moved, jnp.float32), cj))
-        to_p_m = np.where(hit_m, np.linalg.norm(cloud[idx_m] - point, axis=-1), 0.1).max(-1)
+        idx_m, hit_m, to_p_m = first_points(moved)
         pick = in_segment_roll(idx_m, hit_m, segs, at_p, to_p_m, lam)
         ok_moved = on_part([moved[0], moved[pick]])
         put("centre: centroid of P_region's segment within 3 cm", ok_moved[0])
