@@ -21,6 +21,7 @@ import lzma
 import os
 import pickle
 import struct
+import tokenize
 import zipfile
 import zlib
 from pathlib import Path
@@ -29,10 +30,13 @@ import numpy as np
 
 # What a damaged file can make the libraries raise while reading it (a flipped bit in a zip
 # header can name an unknown compression method, NotImplementedError, or set the encrypted
-# flag, RuntimeError; a cut header fails struct.unpack, struct.error)
+# flag, RuntimeError; a cut header fails struct.unpack, struct.error; a flipped bit in a .npy
+# member's header dict, read before the member's CRC is checked, fails numpy's parse of it,
+# SyntaxError, or its tokenizer, tokenize.TokenError)
 _READ_ERRORS = (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError, KeyError, TypeError,
                 IndexError, AttributeError, zlib.error, UnicodeDecodeError, OSError, OverflowError,
-                MemoryError, ImportError, RuntimeError, struct.error, lzma.LZMAError)
+                MemoryError, ImportError, RuntimeError, struct.error, lzma.LZMAError, SyntaxError,
+                tokenize.TokenError)
 
 
 class FileFormatError(ValueError):

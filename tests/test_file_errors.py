@@ -175,6 +175,18 @@ def test_bit_flip_is_caught_or_harmless(originals, tmp_path_factory, kind, pos, 
         _same(got[0] if kind in ("params", "state") else got, want[0] if kind in ("params", "state") else want)
 
 
+def test_damaged_member_header_is_a_format_error(tmp_path):
+    """A flipped byte in a member's .npy header dict is read before the member's CRC is
+    checked; numpy's header parser then raises SyntaxError or tokenize.TokenError."""
+    p = tmp_path / "a.npz"
+    np.savez(p, a=np.zeros((16, 96), np.float32))
+    data = p.read_bytes()
+    i = data.index(b"}", data.index(b"{'descr'")) + 2  # the header's space padding after the dict
+    p.write_bytes(data[:i] + b"(" + data[i + 1:])  # an unclosed bracket: tokenize.TokenError
+    with pytest.raises(files.FileFormatError, match="a.npz"):
+        files.read_npz(p)
+
+
 def test_numpy_advice_is_not_passed_on(tmp_path):
     p = tmp_path / "obj.npz"
     np.savez(p, a=np.array([object()], dtype=object))
