@@ -16,6 +16,7 @@ into that error, so a caller catches one type.
 """
 from __future__ import annotations
 
+import io
 import json
 import lzma
 import os
@@ -66,16 +67,27 @@ def _problem(e: BaseException) -> str:
     return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 
 
+NPY_MAGIC = b"\x93NUMPY"
+
+
 def read_npz(path, what: str = "numpy .npz file") -> dict[str, np.ndarray]:
-    """All arrays of an ``.npz`` file, read eagerly (so every member's CRC is checked).
+    """All arrays of an ``.npz`` file, each member's CRC checked before it is parsed.
 
     FileNotFoundError when missing; :class:`FileFormatError` when damaged or not an npz."""
     p = _check_exists(path, what)
     try:
-        with np.load(p, allow_pickle=False) as z:
-            if not hasattr(z, "files"):
+        with open(p, "rb") as f:
+            if f.read(len(NPY_MAGIC)) == NPY_MAGIC:
                 raise FileFormatError(p, what, "a single .npy array, not an .npz archive")
-            return {k: np.asarray(z[k]) for k in z.files}
+        out = {}
+        with zipfile.ZipFile(p) as zf:
+            for name in zf.namelist():
+                # Each member's bytes whole, so that its CRC is checked before numpy parses it:
+                # a flipped digit of the shape in a member's header would otherwise make numpy
+                # read a smaller array and stop before the CRC check.
+                buf = io.BytesIO(zf.read(name))
+                out[name.removesuffix(".npy")] = np.lib.format.read_array(buf, allow_pickle=False)
+        return out
     except FileFormatError:
         raise
     except _READ_ERRORS as e:

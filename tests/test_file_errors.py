@@ -187,6 +187,18 @@ def test_damaged_member_header_is_a_format_error(tmp_path):
         files.read_npz(p)
 
 
+def test_flipped_shape_digit_is_caught(tmp_path):
+    """One flipped bit turns the shape (16, 96) into (16, 16) ('9' ^ 8 = '1'): numpy would read
+    a smaller array and stop before the member's CRC check; the reader checks it first."""
+    p = tmp_path / "a.npz"
+    np.savez(p, a=np.arange(16 * 96, dtype=np.float32).reshape(16, 96))
+    data = bytearray(p.read_bytes())
+    data[data.index(b"(16, 96)") + 5] ^= 1 << 3
+    p.write_bytes(bytes(data))
+    with pytest.raises(files.FileFormatError, match="a.npz"):
+        files.read_npz(p)
+
+
 def test_numpy_advice_is_not_passed_on(tmp_path):
     p = tmp_path / "obj.npz"
     np.savez(p, a=np.array([object()], dtype=object))
