@@ -8,6 +8,8 @@ readable file of its kind (a text mesh cut after a face is still a mesh), or rai
 FileFormatError whose message starts with the file's path; never another exception type.
 """
 import pickle
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -197,6 +199,46 @@ def test_flipped_shape_digit_is_caught(tmp_path):
     p.write_bytes(bytes(data))
     with pytest.raises(files.FileFormatError, match="a.npz"):
         files.read_npz(p)
+
+
+def _acronym_file(path, file_value):
+    with h5py.File(path, "w") as f:
+        f["grasps/transforms"] = np.tile(np.eye(4), (3, 1, 1))
+        f["grasps/qualities/flex/object_in_gripper"] = np.array([1, 0, 1])
+        f["object/file"] = file_value
+        f["object/scale"] = 0.01
+    return path
+
+
+def test_acronym_field_of_another_type_is_a_format_error(tmp_path):
+    seq = np.empty((), dtype=h5py.vlen_dtype(np.uint8))
+    seq[()] = np.frombuffer(b"meshes/Mug/abc.obj", np.uint8)
+    p = _acronym_file(tmp_path / "Mug_abc_0.01.h5", seq)  # bytes, but not a string
+    with pytest.raises(files.FileFormatError, match="'object/file' holds variable-length sequences"):
+        acronym.read_acronym(p)
+    with h5py.File(p, "a") as f:
+        del f["object/file"], f["grasps/transforms"]
+        f["object/file"] = "meshes/Mug/abc.obj"
+        f["grasps/transforms"] = np.array(["x"] * 48, dtype="S1").reshape(3, 4, 4)  # text, not numbers
+    with pytest.raises(files.FileFormatError, match="'grasps/transforms' holds dtype"):
+        acronym.read_acronym(p)
+
+
+def test_acronym_damaged_string_type_does_not_crash(tmp_path):
+    """One flipped bit in the datatype message of ``object/file`` (a variable-length UTF-8
+    string: class 9, version 1, bit fields 01 01) makes it a sequence of bytes over data stored
+    as a string, and reading it crashes HDF5; the reader refuses the type before reading."""
+    p = _acronym_file(tmp_path / "Mug_abc_0.01.h5", "meshes/Mug/abc.obj")
+    data = bytearray(p.read_bytes())
+    i = data.index(b"\x19\x01\x01\x00\x10\x00\x00\x00")  # HDF5's vlen-string type message
+    data[i + 1] ^= 1 << 1
+    p.write_bytes(bytes(data))
+    code = ("import sys; from hgd_jax import files; from hgd_jax.data import acronym\n"
+            "try: acronym.read_acronym(sys.argv[1])\n"
+            "except files.FileFormatError as e: print('FileFormatError', e)\n")
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]  # -11 is the segmentation fault
+    assert r.stdout.startswith(f"FileFormatError {p}"), r.stdout
 
 
 def test_numpy_advice_is_not_passed_on(tmp_path):

@@ -68,6 +68,28 @@ def parse_acronym_name(path) -> tuple[str, str, float | None]:
     return cat, rest, None
 
 
+def _dataset(f, key: str, path, kinds: str):
+    """``f[key]`` when it is a dataset whose numpy dtype kind is one of ``kinds`` ('S' also takes
+    HDF5 variable-length strings); :class:`FileFormatError` otherwise.  Checked before any read:
+    HDF5 converts the stored bytes by the file's own type message, and a damaged one (a
+    variable-length string turned into a byte sequence) crashes the interpreter on reading."""
+    h5py = _h5py()
+    d = f[key]
+    if not isinstance(d, h5py.Dataset):
+        raise files.FileFormatError(path, ACRONYM_WHAT, f"'{key}' is not a dataset")
+    dt = d.dtype
+    ok = dt.kind in kinds or ("S" in kinds and h5py.check_string_dtype(dt) is not None)
+    if not ok:
+        inner = h5py.check_vlen_dtype(dt)
+        held = f"variable-length sequences of {inner}" if inner is not None else f"dtype {dt}"
+        raise files.FileFormatError(path, ACRONYM_WHAT,
+                                    f"'{key}' holds {held}, not {'a string' if 'S' in kinds else 'numbers'}")
+    return d
+
+
+NUMBER = "fiub"  # the dtype kinds of a numeric dataset
+
+
 def _str(v) -> str:
     v = v[()] if hasattr(v, "shape") else v
     if isinstance(v, np.ndarray):
@@ -99,31 +121,31 @@ def read_acronym(path) -> AcronymFile:
             for key in REQUIRED_KEYS:
                 if key not in f:
                     raise files.FileFormatError(path, ACRONYM_WHAT, f"missing '{key}'")
-            tf = np.asarray(f["grasps/transforms"], np.float64)
+            tf = np.asarray(_dataset(f, "grasps/transforms", path, NUMBER), np.float64)
             if tf.ndim != 3 or tf.shape[1:] != (4, 4):
                 raise files.FileFormatError(path, ACRONYM_WHAT, f"grasps/transforms must be (N, 4, 4), got {tf.shape}")
             if not np.all(np.isfinite(tf)):
                 raise files.FileFormatError(path, ACRONYM_WHAT, "grasps/transforms holds NaN or inf")
-            ok = np.asarray(f[SUCCESS_KEY], np.float64).reshape(-1)
+            ok = np.asarray(_dataset(f, SUCCESS_KEY, path, NUMBER), np.float64).reshape(-1)
             if ok.shape != (len(tf),):
                 raise files.FileFormatError(path, ACRONYM_WHAT,
                                             f"{SUCCESS_KEY} has {ok.shape[0]} entries for {len(tf)} grasps")
             qual = {}
             if "grasps/qualities/flex" in f:
-                for k, v in f["grasps/qualities/flex"].items():
-                    qual[k] = np.asarray(v)
-            get = lambda k, d=None: f[k][()] if k in f else d  # noqa: E731
+                for k in f["grasps/qualities/flex"]:
+                    qual[k] = np.asarray(_dataset(f, f"grasps/qualities/flex/{k}", path, NUMBER))
+            get = lambda k, d=None: _dataset(f, k, path, NUMBER)[()] if k in f else d  # noqa: E731
             scale = float(np.asarray(get("object/scale"), np.float64).reshape(-1)[0])
             if not (np.isfinite(scale) and scale > 0):
                 raise files.FileFormatError(path, ACRONYM_WHAT, f"object/scale must be finite and > 0, got {scale}")
             return AcronymFile(
                 path=path, category=cat, object_id=oid, transforms=tf, success=ok > 0.5,
-                mesh_file=_str(f["object/file"]), scale=scale,
+                mesh_file=_str(_dataset(f, "object/file", path, "SU")), scale=scale,
                 mass=None if get("object/mass") is None else float(np.asarray(get("object/mass")).reshape(-1)[0]),
                 com=None if get("object/com") is None else np.asarray(get("object/com"), float),
                 density=float(np.asarray(get("object/density", 150.0)).reshape(-1)[0]),
                 friction=float(np.asarray(get("object/friction", 1.0)).reshape(-1)[0]),
-                gripper_type=_str(f["gripper/type"]) if "gripper/type" in f else "panda", qualities=qual)
+                gripper_type=_str(_dataset(f, "gripper/type", path, "SU")) if "gripper/type" in f else "panda", qualities=qual)
 
         try:
             return files.interpret(path, ACRONYM_WHAT, build)
