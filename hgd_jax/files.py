@@ -19,9 +19,11 @@ from __future__ import annotations
 import io
 import json
 import lzma
+import multiprocessing
 import os
 import pickle
 import struct
+import threading
 import tokenize
 import zipfile
 import zlib
@@ -46,6 +48,9 @@ class FileFormatError(ValueError):
     def __init__(self, path, what: str, problem: str):
         self.path, self.what, self.problem = os.fspath(path), what, problem
         super().__init__(f"{self.path}: not a readable {what} ({problem})")
+
+    def __reduce__(self):  # pickles (from a reader's child process) with its three fields
+        return type(self), (self.path, self.what, self.problem)
 
 
 def _check_exists(path, what: str) -> Path:
@@ -167,3 +172,80 @@ def check_zip_directory(path, what: str = "numpy .npz file") -> None:
             z.infolist()
     except _READ_ERRORS as e:
         raise FileFormatError(p, what, _problem(e)) from None
+
+
+def _serve(conn, reader) -> None:
+    """The child process of :class:`IsolatedReader`: ``reader(path)`` for each path received."""
+    while True:
+        try:
+            path = conn.recv()
+        except EOFError:  # the parent closed its end
+            return
+        try:
+            out = ("ok", reader(path))
+        except BaseException as e:  # noqa: BLE001 - passed on to the caller, who raises it
+            try:
+                pickle.dumps(e)
+                out = ("raise", e)
+            except Exception:  # noqa: BLE001 - an exception that does not pickle goes back as text
+                out = ("raise", RuntimeError(f"{type(e).__name__}: {e}"))
+        conn.send(out)
+
+
+class IsolatedReader:
+    """``reader(path)`` run in a long-lived child process, so that a library that crashes or
+    hangs on a damaged file (HDF5 does on some damaged headers) costs a
+    :class:`FileFormatError` naming the file, not the interpreter.
+
+    ``reader`` is a module-level function (it is pickled by name); its result and exceptions come
+    back pickled.  The child starts on the first call (``spawn``: about 2 s, it imports the
+    package), serves the calls in turn, and is started again after a crash or after a read
+    that gave no answer within ``timeout`` seconds (then killed).  In a daemonic process (a
+    ``multiprocessing.Pool`` worker), which may not start children, ``reader`` runs in the
+    caller's process.
+    """
+
+    def __init__(self, reader, what: str, timeout: float = 60.0):
+        self.reader, self.what, self.timeout = reader, what, float(timeout)
+        self._proc = self._conn = None
+        self._lock = threading.Lock()
+
+    def _start(self) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, self.reader), daemon=True,
+                                 name=f"hgd-jax reader: {self.what}")
+        self._proc.start()
+        child.close()
+
+    def close(self) -> None:
+        """Stop the child process (the next call starts another)."""
+        if self._proc is not None:
+            self._conn.close()
+            self._proc.kill()
+            self._proc.join(5)
+            self._proc = self._conn = None
+
+    def __call__(self, path, timeout: float | None = None):
+        p = _check_exists(path, self.what)
+        if multiprocessing.current_process().daemon:
+            return self.reader(str(p))
+        wait = self.timeout if timeout is None else float(timeout)
+        with self._lock:
+            if self._proc is None or not self._proc.is_alive():
+                self._start()
+            self._conn.send(str(p))
+            if not self._conn.poll(wait):
+                self.close()
+                raise FileFormatError(p, self.what, f"the reader gave no answer within {wait:g} s and was stopped")
+            try:
+                kind, value = self._conn.recv()
+            except (EOFError, OSError):
+                self._proc.join(5)
+                code = self._proc.exitcode
+                self.close()
+                how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+                raise FileFormatError(p, self.what, f"the reader's process died reading it ({how})") from None
+        if kind == "raise":
+            raise value
+        return value

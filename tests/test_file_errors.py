@@ -8,8 +8,6 @@ readable file of its kind (a text mesh cut after a face is still a mesh), or rai
 FileFormatError whose message starts with the file's path; never another exception type.
 """
 import pickle
-import subprocess
-import sys
 
 import jax
 import numpy as np
@@ -233,12 +231,53 @@ def test_acronym_damaged_string_type_does_not_crash(tmp_path):
     i = data.index(b"\x19\x01\x01\x00\x10\x00\x00\x00")  # HDF5's vlen-string type message
     data[i + 1] ^= 1 << 1
     p.write_bytes(bytes(data))
-    code = ("import sys; from hgd_jax import files; from hgd_jax.data import acronym\n"
-            "try: acronym.read_acronym(sys.argv[1])\n"
-            "except files.FileFormatError as e: print('FileFormatError', e)\n")
-    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]  # -11 is the segmentation fault
-    assert r.stdout.startswith(f"FileFormatError {p}"), r.stdout
+    with pytest.raises(files.FileFormatError, match="'object/file' holds variable-length sequences"):
+        acronym._read_acronym_here(str(p))  # in this process: a crash would end the test run
+
+
+def test_acronym_reader_that_hangs_is_stopped(tmp_path):
+    """A global heap collection whose size is 128 bytes too large ("GCOL", version, 3 reserved
+    bytes, then the 8-byte size) sends HDF5 into an endless loop reading ``object/file``."""
+    p = _acronym_file(tmp_path / "Mug_abc_0.01.h5", "meshes/Mug/abc.obj")
+    good = acronym.read_acronym(p)
+    data = bytearray(p.read_bytes())
+    data[data.index(b"GCOL") + 8] ^= 1 << 7
+    p.write_bytes(bytes(data))
+    with pytest.raises(files.FileFormatError, match=r"no answer within 3 s"):
+        acronym.read_acronym(p, timeout=3)
+    p.write_bytes(_acronym_file(tmp_path / "again.h5", "meshes/Mug/abc.obj").read_bytes())
+    assert acronym.read_acronym(p).mesh_file == good.mesh_file  # a new reader process took over
+
+
+def _die(path):
+    """A reader that crashes its process, as HDF5 does on some damaged files."""
+    import os
+    import signal
+    os.kill(os.getpid(), signal.SIGSEGV)
+
+
+def _echo(path):
+    if path.endswith(".bad"):
+        raise files.FileFormatError(path, "echo file", "it ends in .bad")
+    return path.upper()
+
+
+def test_isolated_reader_survives_its_child(tmp_path):
+    p = tmp_path / "a.txt"
+    p.write_text("x")
+    r = files.IsolatedReader(_die, "test file")
+    with pytest.raises(files.FileFormatError, match=r"a\.txt: .*died reading it \(signal 11\)"):
+        r(p)
+    with pytest.raises(FileNotFoundError):
+        r(tmp_path / "missing.txt")
+    e = files.IsolatedReader(_echo, "echo file")
+    assert e(p) == str(p).upper()
+    (tmp_path / "b.bad").write_text("x")
+    with pytest.raises(files.FileFormatError, match="it ends in .bad") as err:
+        e(tmp_path / "b.bad")
+    assert err.value.path == str(tmp_path / "b.bad") and err.value.what == "echo file"
+    e.close()
+    assert e(p) == str(p).upper()  # started again
 
 
 def test_numpy_advice_is_not_passed_on(tmp_path):

@@ -101,15 +101,21 @@ ACRONYM_WHAT = "ACRONYM grasp file"
 REQUIRED_KEYS = ("grasps/transforms", SUCCESS_KEY, "object/file", "object/scale")
 
 
-def read_acronym(path) -> AcronymFile:
+def read_acronym(path, *, timeout: float = 60.0) -> AcronymFile:
     """Read one ACRONYM grasp file.
 
     FileNotFoundError when missing; :class:`hgd_jax.files.FileFormatError` naming the file when
     it is not HDF5 (truncated, random bytes, another format), lacks a required key, or holds a
-    field of the wrong shape or type, or non-finite transforms."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"ACRONYM file not found: {path}")
+    field of the wrong shape or type, or non-finite transforms.
+
+    HDF5 runs in a child process (:class:`hgd_jax.files.IsolatedReader`, started on the first
+    call and reused): on some damaged files it crashes the process or never returns, and that
+    becomes a FileFormatError too (no answer within ``timeout`` seconds)."""
+    return _ISOLATED(path, timeout)
+
+
+def _read_acronym_here(path: str) -> AcronymFile:
+    """:func:`read_acronym` in this process (the child's work)."""
     h5py = _h5py()
     cat, oid, _ = parse_acronym_name(path)
     try:
@@ -151,6 +157,9 @@ def read_acronym(path) -> AcronymFile:
             return files.interpret(path, ACRONYM_WHAT, build)
         except RuntimeError as e:  # h5py reports damaged chunks and headers while reading as these too
             raise files.FileFormatError(path, ACRONYM_WHAT, files.describe(e)) from None
+
+
+_ISOLATED = files.IsolatedReader(_read_acronym_here, ACRONYM_WHAT)
 
 
 def resolve_mesh(mesh_file: str, mesh_root) -> str:
