@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from hgd_jax import files
 from hgd_jax.hand import builtin, loader, mano
 from hgd_jax.hand.mano import PARENTS, forward, mano_params
 
@@ -164,6 +165,14 @@ def test_mano_reader_errors(tmp_path, monkeypatch):
         pickle.dump(d, fh)
     with pytest.raises(ValueError, match="posedirs"):
         mano.load_mano(tmp_path / "short.pkl")
+    d = _fake_mano_dict(np.random.default_rng(0))
+    for key, value in (("v_template", np.nan), ("weights", np.inf), ("shapedirs", 1e300)):  # 1e300: inf in float32
+        arr = np.array(d[key], np.float64)
+        arr.flat[7] = value
+        with open(tmp_path / "nonfinite.pkl", "wb") as fh:
+            pickle.dump(dict(d, **{key: arr}), fh)
+        with pytest.raises(files.FileFormatError, match=f"nonfinite.pkl.*'{key}' holds NaN, inf"):
+            mano.load_mano(tmp_path / "nonfinite.pkl")
 
 
 def test_hand_model_picks_mano_from_env_else_builtin(tmp_path, monkeypatch):

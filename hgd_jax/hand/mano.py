@@ -432,6 +432,11 @@ def _hand_model(p, d: dict, dtype) -> HandModel:
     mean = np.asarray(d.get("hands_mean", np.zeros(45)), np.float64)
     if comps.shape != (45, 45) or mean.shape != (45,):
         raise files.FileFormatError(p, MANO_WHAT, f"hands_components / hands_mean must be (45, 45) / (45,)")
+    for k, a in (("v_template", v), ("shapedirs", shapedirs), ("posedirs", d["posedirs"]), ("J_regressor", jreg),
+                 ("weights", weights), ("hands_components", comps), ("hands_mean", mean)):
+        with np.errstate(over="ignore"):  # beyond float32's range is as bad as inf
+            if not np.isfinite(np.asarray(a, np.float64).astype(np.float32)).all():
+                raise files.FileFormatError(p, MANO_WHAT, f"MANO key {k!r} holds NaN, inf or values beyond float32")
     part = np.argmax(weights, 1)
     rest_j = jreg @ v
     finger_axis = np.array([np.sign(rest_j[4, 0] - rest_j[0, 0]) or -1.0, 0.0, 0.0])
