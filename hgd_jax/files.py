@@ -16,13 +16,16 @@ into that error, so a caller catches one type.
 """
 from __future__ import annotations
 
+import importlib
 import io
 import json
 import lzma
-import multiprocessing
 import os
 import pickle
+import select
 import struct
+import subprocess
+import sys
 import threading
 import tokenize
 import zipfile
@@ -174,22 +177,42 @@ def check_zip_directory(path, what: str = "numpy .npz file") -> None:
         raise FileFormatError(p, what, _problem(e)) from None
 
 
-def _serve(conn, reader) -> None:
-    """The child process of :class:`IsolatedReader`: ``reader(path)`` for each path received."""
+def _send(stream, obj) -> None:
+    data = pickle.dumps(obj)
+    stream.write(len(data).to_bytes(8, "little") + data)
+    stream.flush()
+
+
+def _recv(stream):
+    head = stream.read(8)
+    if len(head) < 8:
+        raise EOFError
+    data = stream.read(int.from_bytes(head, "little"))
+    if len(data) < int.from_bytes(head, "little"):
+        raise EOFError
+    return pickle.loads(data)
+
+
+def serve_reader(target: str) -> None:
+    """The child process of :class:`IsolatedReader` (``target``: ``"module:function"``): reads a
+    path from stdin, answers ``("ok", reader(path))`` or ``("raise", exception)`` on stdout."""
+    module, name = target.split(":")
+    reader = getattr(importlib.import_module(module), name)
+    inp, out = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # what the reader prints must not enter the answer pipe
     while True:
         try:
-            path = conn.recv()
+            path = _recv(inp)
         except EOFError:  # the parent closed its end
             return
         try:
-            out = ("ok", reader(path))
+            answer = ("ok", reader(path))
         except BaseException as e:  # noqa: BLE001 - passed on to the caller, who raises it
-            try:
-                pickle.dumps(e)
-                out = ("raise", e)
-            except Exception:  # noqa: BLE001 - an exception that does not pickle goes back as text
-                out = ("raise", RuntimeError(f"{type(e).__name__}: {e}"))
-        conn.send(out)
+            answer = ("raise", e)
+        try:
+            _send(out, answer)
+        except Exception as e:  # noqa: BLE001 - an answer that does not pickle goes back as text
+            _send(out, ("raise", RuntimeError(f"{type(e).__name__}: {e}")))
 
 
 class IsolatedReader:
@@ -197,54 +220,51 @@ class IsolatedReader:
     hangs on a damaged file (HDF5 does on some damaged headers) costs a
     :class:`FileFormatError` naming the file, not the interpreter.
 
-    ``reader`` is a module-level function (it is pickled by name); its result and exceptions come
-    back pickled.  The child starts on the first call (``spawn``: about 2 s, it imports the
-    package), serves the calls in turn, and is started again after a crash or after a read
-    that gave no answer within ``timeout`` seconds (then killed).  In a daemonic process (a
-    ``multiprocessing.Pool`` worker), which may not start children, ``reader`` runs in the
-    caller's process.
+    ``reader`` is a module-level function (the child imports it by name, with this process's
+    ``sys.path``; it does not import the caller's ``__main__``); its result and exceptions come
+    back pickled.  The child starts on the first call (about 2 s: it imports the package),
+    serves the calls in turn, and is started again after a crash or after a read that gave no
+    answer within ``timeout`` seconds (then killed).
     """
 
     def __init__(self, reader, what: str, timeout: float = 60.0):
-        self.reader, self.what, self.timeout = reader, what, float(timeout)
-        self._proc = self._conn = None
+        self.target = f"{reader.__module__}:{reader.__qualname__}"
+        self.what, self.timeout = what, float(timeout)
+        self._proc = None
         self._lock = threading.Lock()
 
     def _start(self) -> None:
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, self.reader), daemon=True,
-                                 name=f"hgd-jax reader: {self.what}")
-        self._proc.start()
-        child.close()
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        code = f"from hgd_jax.files import serve_reader; serve_reader({self.target!r})"
+        self._proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, env=env)
 
     def close(self) -> None:
         """Stop the child process (the next call starts another)."""
         if self._proc is not None:
-            self._conn.close()
             self._proc.kill()
-            self._proc.join(5)
-            self._proc = self._conn = None
+            self._proc.wait(5)
+            self._proc.stdin.close()
+            self._proc.stdout.close()
+            self._proc = None
 
     def __call__(self, path, timeout: float | None = None):
         p = _check_exists(path, self.what)
-        if multiprocessing.current_process().daemon:
-            return self.reader(str(p))
         wait = self.timeout if timeout is None else float(timeout)
         with self._lock:
-            if self._proc is None or not self._proc.is_alive():
+            if self._proc is None or self._proc.poll() is not None:
+                self.close()
                 self._start()
-            self._conn.send(str(p))
-            if not self._conn.poll(wait):
-                self.close()
-                raise FileFormatError(p, self.what, f"the reader gave no answer within {wait:g} s and was stopped")
             try:
-                kind, value = self._conn.recv()
+                _send(self._proc.stdin, str(p))
+                if not select.select([self._proc.stdout], [], [], wait)[0]:
+                    self.close()
+                    raise FileFormatError(p, self.what, f"the reader gave no answer within {wait:g} s and was stopped")
+                kind, value = _recv(self._proc.stdout)
             except (EOFError, OSError):
-                self._proc.join(5)
-                code = self._proc.exitcode
+                code = self._proc.wait(5)
                 self.close()
-                how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+                how = f"signal {-code}" if code < 0 else f"exit code {code}"
                 raise FileFormatError(p, self.what, f"the reader's process died reading it ({how})") from None
         if kind == "raise":
             raise value

@@ -7,7 +7,10 @@ a reader either returns what was written (the npz files: their members carry CRC
 readable file of its kind (a text mesh cut after a face is still a mesh), or raises
 FileFormatError whose message starts with the file's path; never another exception type.
 """
+import os
 import pickle
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -278,6 +281,20 @@ def test_isolated_reader_survives_its_child(tmp_path):
     assert err.value.path == str(tmp_path / "b.bad") and err.value.what == "echo file"
     e.close()
     assert e(p) == str(p).upper()  # started again
+
+
+def test_isolated_reader_does_not_run_the_callers_script(tmp_path):
+    """The child imports the reader by name; a script without a ``__main__`` guard runs once."""
+    h5 = _acronym_file(tmp_path / "Mug_abc_0.01.h5", "meshes/Mug/abc.obj")
+    log = tmp_path / "runs.txt"
+    script = tmp_path / "user_script.py"
+    script.write_text("from hgd_jax.data import acronym\n"
+                      f"open({str(log)!r}, 'a').write('ran\\n')\n"
+                      f"print(acronym.read_acronym({str(h5)!r}).mesh_file)\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "meshes/Mug/abc.obj" and log.read_text() == "ran\n"
 
 
 def test_numpy_advice_is_not_passed_on(tmp_path):
