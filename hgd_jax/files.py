@@ -38,11 +38,12 @@ import numpy as np
 # header can name an unknown compression method, NotImplementedError, or set the encrypted
 # flag, RuntimeError; a cut header fails struct.unpack, struct.error; a flipped bit in a .npy
 # member's header dict, read before the member's CRC is checked, fails numpy's parse of it,
-# SyntaxError, or its tokenizer, tokenize.TokenError)
+# SyntaxError, or its tokenizer, tokenize.TokenError; a damaged dtype in a pickle makes numpy's
+# unpickling raise SystemError, "bad argument to internal function")
 _READ_ERRORS = (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError, KeyError, TypeError,
                 IndexError, AttributeError, zlib.error, UnicodeDecodeError, OSError, OverflowError,
                 MemoryError, ImportError, RuntimeError, struct.error, lzma.LZMAError, SyntaxError,
-                tokenize.TokenError)
+                tokenize.TokenError, SystemError)
 
 
 class FileFormatError(ValueError):

@@ -17,7 +17,7 @@ import numpy as np
 import optax
 import pytest
 import trimesh
-from hypothesis import given, strategies as st
+from hypothesis import example, given, strategies as st
 
 import h5py  # a dev dependency
 from hgd_jax import files
@@ -166,6 +166,7 @@ def test_truncated(originals, tmp_path_factory, kind, frac):
 
 @pytest.mark.parametrize("kind", KINDS)
 @given(pos=st.floats(0.0, 0.999), bit=st.integers(0, 7))
+@example(pos=0.30859375, bit=4)  # hand_param: a damaged dtype, numpy's unpickling raises SystemError
 def test_bit_flip_is_caught_or_harmless(originals, tmp_path_factory, kind, pos, bit):
     path, reader = originals[kind]
     data = bytearray(path.read_bytes())
