@@ -186,10 +186,9 @@ def _send(stream, obj) -> None:
 
 def _recv(stream):
     head = stream.read(8)
-    if len(head) < 8:
-        raise EOFError
-    data = stream.read(int.from_bytes(head, "little"))
-    if len(data) < int.from_bytes(head, "little"):
+    size = int.from_bytes(head, "little")
+    data = stream.read(size) if len(head) == 8 else b""
+    if len(head) < 8 or len(data) < size:  # the other end closed or died
         raise EOFError
     return pickle.loads(data)
 

@@ -9,6 +9,7 @@ FileFormatError whose message starts with the file's path; never another excepti
 """
 import os
 import pickle
+import signal
 import subprocess
 import sys
 
@@ -255,8 +256,6 @@ def test_acronym_reader_that_hangs_is_stopped(tmp_path):
 
 def _die(path):
     """A reader that crashes its process, as HDF5 does on some damaged files."""
-    import os
-    import signal
     os.kill(os.getpid(), signal.SIGSEGV)
 
 
