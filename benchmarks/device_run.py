@@ -485,7 +485,8 @@ def stage_soak(ctx: StageContext) -> None:
         if budget < 10 and not ctx.dry_run:
             raise StageError(f"soak: {ctx.remaining():.0f} s is too little for {stages[i:]}")
         ctx.run(_py("benchmarks.soak", "--stage", name, "--out", str(out), "--budget-s", f"{budget:.0f}",
-                    *shlex.split(ctx.opt("args"))), f"soak-{name}.log", timeout=budget + SOAK_MARGIN_S)
+                    *shlex.split(ctx.opt("args"))), f"soak-{name}.log", timeout=budget + SOAK_MARGIN_S,
+                env=_jax_cache_env())
 
 
 LABEL_MARGIN_S = 25  # the labeller's start (imports, the world's first objects) before its budget counts
