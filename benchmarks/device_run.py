@@ -260,7 +260,8 @@ def stage_latency(ctx: StageContext) -> None:
 
 
 def stage_latency_fewstep(ctx: StageContext) -> None:
-    ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit", "--schedule", ctx.opt("schedules"),
+    ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit",
+                "--schedule", *shlex.split(ctx.opt("schedules")),
                 "--grasps", ctx.opt("grasps"), "--objects", "", "--out", ctx.path("latency-fewstep.json")),
             "latency-fewstep.log")
 
@@ -272,7 +273,8 @@ def stage_latency_pallas(ctx: StageContext) -> None:
 
 
 def stage_latency_objects(ctx: StageContext) -> None:
-    ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit", "--schedule", ctx.opt("schedules"),
+    ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit",
+                "--schedule", *shlex.split(ctx.opt("schedules")),
                 "--grasps", "", "--objects", ctx.opt("objects"), "--out", ctx.path("latency-dit-objects.json")),
             "latency-objects.log")
 
@@ -289,8 +291,8 @@ def cmdbuf_ratios(plain: dict, cmdbuf: dict) -> list:
 
 
 def stage_latency_cmdbuf(ctx: StageContext) -> None:
-    args = ["--model", "paper", "--backbone", "dit", "--schedule", ctx.opt("schedules"), "--grasps", ctx.opt("grasps"),
-            "--objects", ""]
+    args = ["--model", "paper", "--backbone", "dit", "--schedule", *shlex.split(ctx.opt("schedules")),
+            "--grasps", ctx.opt("grasps"), "--objects", ""]
     ctx.run(_py("benchmarks.latency", *args, "--out", ctx.path("latency-dit-plain.json")), "latency-plain.log",
             timeout=ctx.remaining() / 2)
     ctx.run(_py("benchmarks.latency", *args, "--out", ctx.path("latency-dit-cmdbuf.json")), "latency-cmdbuf.log",
@@ -575,7 +577,7 @@ STAGES: dict = {
                           {"batch": "8"}),
     "soak": Stage(stage_soak, 500, "benchmarks.soak's guided-sampling and simulator stages to the stage's end, "
                   "resumable (resume: a carried soak JSON)",
-                  {"stages": "sample,sim", "resume": "runs/soak/soak-gpu.json", "args": ""}),
+                  {"stages": "sample,sim", "resume": "runs/soak/soak-gpu.json", "args": "--sim-chunk-size 32768"}),
     "label": Stage(stage_label, 480, "world shards MJX-labelled into labels/ to the stage's end (skip: a carried manifest)",
                    {"split": "train", "shard_objects": "16", "candidates": "1024", "labeller": "mjx",
                     "world_source": "auto", "workers": "14", "chunk": "8192", "pad_layout": "5,1,12,16",

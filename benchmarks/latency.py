@@ -17,11 +17,15 @@ the paper's schedule and a 1024-point cloud, one object, guided; the ratios are 
 and recorded only for rows of that configuration (``reference_ratios``), never for
 ``--model small``, ``--schedule small`` or other cloud sizes, which do different work.
 
-``--schedule`` takes a comma-separated list (``paper``: 70 x 2 + 50 Langevin steps;
-``small``: 20 x 2 + 10; ``flow``: the probability-flow sampler,
-:func:`hgd_jax.diffusion.probability_flow.default_config`, 15 network calls; ``flow-unrolled``:
-the same with its guidance sub-step loop unrolled, 8 sub-steps per loop iteration); every case
-runs once per schedule, and rows of a schedule other than the first carry
+``--schedule`` takes schedules (``paper``: 70 x 2 + 50 Langevin steps; ``small``: 20 x 2 + 10;
+``flow``: the probability-flow sampler, :func:`hgd_jax.diffusion.probability_flow.default_config`,
+15 network calls; ``flow-unrolled``: the same with its guidance sub-step loop unrolled, 8
+sub-steps per loop iteration; or a spec of ``experiments.cli.parse_schedule``, e.g.
+``flow:guidance_substeps=16`` or ``langevin:num_levels=7,steps_per_level=2``), one argument
+each (an argument without ``:`` may list names separated by commas: ``paper,flow``), e.g.
+``--schedule paper,flow flow:guidance_substeps=0 flow:guidance_substeps=16`` times what the
+flow's guidance sub-steps cost; every case runs once per schedule, and rows of a schedule
+other than the first carry
 ``speedup_over_<first>``: the first schedule's median / this row's median, same case,
 same run.
 
@@ -59,7 +63,14 @@ SCHEDULES = ("paper", "small", "flow", "flow-unrolled")
 
 
 def schedule_config(name: str):
-    """The sampler config of a ``--schedule`` name (see the module docstring)."""
+    """(sampler config, SamplerKnobs) of a ``--schedule`` name or spec (module docstring)."""
+    if ":" in name:
+        from experiments.cli import parse_schedule
+        return parse_schedule(name)
+    return _named_schedule(name), sampler_lib.default_knobs()
+
+
+def _named_schedule(name: str):
     if name == "paper":
         return sampler_lib.SamplerConfig()
     if name == "small":
@@ -190,22 +201,25 @@ def main(argv=None):
     ap.add_argument("--objects", default="4x100" if on_cpu else "32x100", help="OxG case (vmap over objects); '' to skip")
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--schedule", default="paper",
-                    help="comma-separated schedules, each case timed with every one: paper (70 levels x 2 steps "
-                         "+ 50 refinement steps), small (20 x 2 + 10), flow (probability flow, 15 network calls), "
-                         "flow-unrolled (the same, its guidance sub-steps unrolled)")
+    ap.add_argument("--schedule", nargs="+", default=["paper"],
+                    help="schedules, each case timed with every one: paper (70 levels x 2 steps + 50 refinement "
+                         "steps), small (20 x 2 + 10), flow (probability flow, 15 network calls), flow-unrolled "
+                         "(the same, its guidance sub-steps unrolled), or a spec like flow:guidance_substeps=16 "
+                         "(one argument each; names without ':' may be comma-separated)")
     ap.add_argument("--kernel", choices=["xla", "pallas", "both"], default="xla",
                     help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.nn.fused_dit)")
     ap.add_argument("--out", default=None, help="JSON path (default runs/latency/latency-<device>.json)")
     args = ap.parse_args(argv)
 
-    names = [n for n in args.schedule.split(",") if n]
+    names = [n for a in args.schedule for n in ([a] if ":" in a else a.split(",")) if n]
     if not names or len(set(names)) != len(names):
-        ap.error(f"--schedule: a comma-separated list of distinct names from {SCHEDULES}, got {args.schedule!r}")
+        ap.error(f"--schedule: distinct names from {SCHEDULES} or specs (kind:key=value,...), got {args.schedule!r}")
     try:
-        schedules = {n: schedule_config(n) for n in names}
+        parsed = {n: schedule_config(n) for n in names}
     except ValueError as e:
         ap.error(str(e))
+    schedules = {n: c for n, (c, _) in parsed.items()}
+    sampler_knobs = {n: k for n, (_, k) in parsed.items()}
     backbones = ["dit", "mlp"] if args.backbone == "both" else [args.backbone]
     dev = device_name()
     rows = []
@@ -215,7 +229,9 @@ def main(argv=None):
     def write_json():  # after every case, so a run cut short by a timeout keeps what it measured
         atomic.atomic_write_text(out, json.dumps({"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,
                                 "schedules": {n: {"type": type(c).__name__, **dataclasses.asdict(c),
-                                                  "network_calls": sampling.num_calls(c)} for n, c in schedules.items()},
+                                                  "network_calls": sampling.num_calls(c),
+                                                  "knobs": {k: float(v) for k, v in sampler_knobs[n]._asdict().items()}}
+                                              for n, c in schedules.items()},
                                 "repeats": args.repeats, "rows": rows}, indent=1))
 
     kernels = ["xla", "pallas"] if args.kernel == "both" else [args.kernel]
@@ -231,19 +247,19 @@ def main(argv=None):
         for (n_obj, n_grasp), (sname, sc) in ((c, s) for c in cases for s in schedules.items()):
             fn1 = sampling.make_grasp_sampler(cfg, sc, n_grasp, guided=True, init="prior")
             if n_obj == 1:
-                def make_args(i, n_grasp=n_grasp):
+                def make_args(i, n_grasp=n_grasp, knobs=sampler_knobs[sname]):
                     k = jax.random.PRNGKey(i)
                     kc, kt, ks = jax.random.split(k, 3)
                     tgt = jax.tree_util.tree_map(lambda x: x[0], random_targets(kt, 1))
-                    return (params, random_cloud(kc, args.points), ks, sampler_lib.default_knobs(), tgt,
+                    return (params, random_cloud(kc, args.points), ks, knobs, tgt,
                             guidance.default_knobs(), jnp.eye(4))
                 fn = fn1
             else:
-                def make_args(i, n_obj=n_obj):
+                def make_args(i, n_obj=n_obj, knobs=sampler_knobs[sname]):
                     k = jax.random.PRNGKey(i)
                     kc, kt, ks = jax.random.split(k, 3)
                     clouds = jax.vmap(lambda kk: random_cloud(kk, args.points))(jax.random.split(kc, n_obj))
-                    return (params, clouds, jax.random.split(ks, n_obj), sampler_lib.default_knobs(),
+                    return (params, clouds, jax.random.split(ks, n_obj), knobs,
                             random_targets(kt, n_obj), guidance.default_knobs(), jnp.eye(4))
                 fn = jax.vmap(fn1, in_axes=(None, 0, 0, None, 0, None, None))
             compiled, compile_s, times = time_case(fn, make_args, args.repeats)

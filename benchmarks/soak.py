@@ -16,12 +16,16 @@ finger angles (N(0, 0.15) rad) and shape (N(0, 1)); most touch the object, the o
 fallback target (counted).  Counted per call: grasps, non-finite grasps (any NaN / inf in the pose or the
 loss), whether ``SampleResult.finite`` agrees with the arrays, fallback targets.
 
-Stage ``sim``: ``--trials`` simulator trials: the antipodal candidates of the objects
-(``--candidates-per-object`` each), ``--objects-per-call`` objects a call, each call's poses
-moved by a seeded random 2 mm / 2 degree perturbation so no two calls check the same grasps.
-``--sim mjx`` (default): the batched MJX check, padded to one compiled layout
-(:class:`hgd_jax.data.label_shards.PaddedSimLabeller`'s objects); ``--sim mujoco``: the
-plain-MuJoCo reference (CPU).  Counted per call: trials, outcomes, non-finite result fields
+Stage ``sim``: ``--trials`` simulator trials: the antipodal candidates of ``--objects``
+objects (``--candidates-per-object`` each), ``--objects-per-call`` objects a call, each call's
+poses moved by a seeded random 2 mm / 2 degree perturbation so no two calls check the same
+grasps.  ``--sim-objects test``: the sample stage's procedural test objects; ``boxes``
+(default): random boxes (:func:`hgd_jax.sim.scenes.demo_objects`, sizes, densities and so
+masses varying), the check's primitive fast path (one box geom, 20 contact slots an
+environment), so that 10^6 trials fit one lent-GPU call.  ``--sim mjx`` (default): the batched
+MJX check, the test objects padded to one compiled layout
+(:class:`hgd_jax.data.label_shards.PaddedSimLabeller`'s objects: 34 geoms, every step of every
+grasp paying their contact slots); ``--sim mujoco``: the plain-MuJoCo reference (CPU).  Counted per call: trials, outcomes, non-finite result fields
 (split by UNSTABLE and the rest), MuJoCo warnings.
 
 Memory, after every call: the device's ``bytes_in_use`` and ``peak_bytes_in_use`` (where the
@@ -29,9 +33,10 @@ backend reports them) and the process's resident set size.  ``summary`` compares
 quarter of the calls with the first quarter after the first call (which compiles): growth of
 the median device bytes and of the resident set.
 
-Resumable and bounded: the JSON (atomic) holds each stage's finished calls; a re-run with the
-same settings continues after the last one (a run with other settings refuses the file unless
-``--overwrite``).  ``--budget-s`` stops starting calls when this run's mean call time says the
+Resumable and bounded: the JSON (atomic) holds each stage's finished calls and the settings
+that determine them (each stage its own, so a finished sample stage is kept when the sim
+stage's settings change); a re-run continues a stage after its last call, and a stage of
+other settings refuses the file unless ``--overwrite`` (which starts a new record).  ``--budget-s`` stops starting calls when this run's mean call time says the
 next would end after that many seconds; ``--max-calls`` caps the calls of this run.  A call's
 inputs depend only on the seed and its index, so a resumed soak is the uninterrupted one.
 """
@@ -49,7 +54,7 @@ import time
 import numpy as np
 
 STAGES = ("sample", "sim")
-FORMAT = "hgd-jax-soak"
+FORMAT = "hgd-jax-soak-2"
 
 
 def parse_args(argv=None):
@@ -67,6 +72,8 @@ def parse_args(argv=None):
     p.add_argument("--grasps-per-object", type=int, default=256)
     p.add_argument("--candidates-per-object", type=int, default=1024)
     p.add_argument("--sim", choices=("mjx", "mujoco"), default="mjx")
+    p.add_argument("--sim-objects", choices=("boxes", "test"), default="boxes",
+                   help="objects of the sim stage: random boxes (the primitive fast path) or the test objects")
     p.add_argument("--sim-chunk-size", type=int, default=4096, help="MJX grasps per vmapped call")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget-s", type=float, default=None)
@@ -80,11 +87,15 @@ def parse_args(argv=None):
     return args
 
 
-def settings(args) -> dict:
-    """What determines the soak's results (the budget and call caps do not)."""
-    keys = ("model", "schedule", "grasps", "trials", "objects", "points", "objects_per_call", "grasps_per_object",
-            "candidates_per_object", "sim", "seed")
-    return {k: getattr(args, k) for k in keys}
+STAGE_KEYS = {  # what determines each stage's results (the budget, call caps and chunk size do not)
+    "sample": ("model", "schedule", "grasps", "objects", "points", "objects_per_call", "grasps_per_object", "seed"),
+    "sim": ("trials", "objects", "points", "objects_per_call", "candidates_per_object", "sim", "sim_objects", "seed"),
+}
+
+
+def settings(args, stage: str) -> dict:
+    """The settings that determine ``stage``'s calls."""
+    return {k: getattr(args, k) for k in STAGE_KEYS[stage]}
 
 
 def settings_hash(s: dict) -> str:
@@ -94,18 +105,19 @@ def settings_hash(s: dict) -> str:
 # --------------------------------------------------------------------------- the record
 
 
-def load_record(path: str, s: dict, overwrite: bool) -> dict:
-    """The soak's JSON at ``path`` (a fresh one when absent or ``overwrite``); SystemExit when it
-    holds a soak of other settings."""
+def load_record(path: str, args, stages, overwrite: bool) -> dict:
+    """The soak's JSON at ``path`` (a fresh one when absent or ``overwrite``); SystemExit when
+    one of ``stages`` is recorded there with other settings."""
     from hgd_jax import files
-    fresh = {"format": FORMAT, "settings": s, "settings_hash": settings_hash(s), "stages": {}}
     if overwrite or not os.path.exists(path):
-        return fresh
+        return {"format": FORMAT, "stages": {}}
     rec = files.read_json(path, "soak record")
-    if not isinstance(rec, dict) or rec.get("format") != FORMAT:
-        raise files.FileFormatError(path, "soak record", f"no 'format' = {FORMAT!r}")
-    if rec.get("settings_hash") != settings_hash(s):
-        raise SystemExit(f"{path} holds a soak with other settings; use another --out or --overwrite")
+    if not isinstance(rec, dict) or rec.get("format") != FORMAT or not isinstance(rec.get("stages"), dict):
+        raise files.FileFormatError(path, "soak record", f"no 'format' = {FORMAT!r} with 'stages'")
+    for stage in stages:
+        st = rec["stages"].get(stage)
+        if st is not None and st.get("settings_hash") != settings_hash(settings(args, stage)):
+            raise SystemExit(f"{path} holds a {stage} stage with other settings; use another --out or --overwrite")
     return rec
 
 
@@ -127,11 +139,14 @@ def memory() -> dict:
             "host_rss_bytes": int(rss)}
 
 
-def run_calls(stage: str, rec: dict, path: str, total_calls: int, do_call, budget_s, max_calls, t0) -> None:
+def run_calls(stage: str, rec: dict, path: str, total_calls: int, do_call, args, t0) -> None:
     """Run calls ``calls_done .. total_calls - 1`` of ``stage`` (``do_call(i) -> dict``), saving the
-    record after each; stops early for the budget or ``max_calls``."""
+    record after each; stops early for ``args.budget_s`` or ``args.max_calls``."""
     from tqdm import tqdm
-    st = rec["stages"].setdefault(stage, {"calls": total_calls, "calls_done": 0, "per_call": []})
+    budget_s, max_calls = args.budget_s, args.max_calls
+    s = settings(args, stage)
+    st = rec["stages"].setdefault(stage, {"settings": s, "settings_hash": settings_hash(s), "calls": total_calls,
+                                          "calls_done": 0, "per_call": []})
     durations, ran = [], 0
     bar = tqdm(total=total_calls, initial=st["calls_done"], desc=stage, unit="call")
     try:
@@ -270,7 +285,7 @@ def sample_stage(args, rec, objects, t0) -> None:
                 "flag_disagrees": int((finite != arrays_finite).sum()), "fallback": int(np.asarray(r.fallback).sum()),
                 "hands": int(len(idx)), "contacts_mean": float(np.mean(np.asarray(r.num_contacts)))}
 
-    run_calls("sample", rec, args.out, total_calls, do_call, args.budget_s, args.max_calls, t0)
+    run_calls("sample", rec, args.out, total_calls, do_call, args, t0)
 
 
 # --------------------------------------------------------------------------- stage: sim
@@ -295,8 +310,13 @@ def perturb(poses: np.ndarray, rng: np.random.Generator, dist: float = 0.002, an
 def sim_stage(args, rec, objects, t0) -> None:
     import hgd_jax.sim as sim
     from hgd_jax.data import label_shards
+    from hgd_jax.sim import scenes
     cfg = label_shards.default_config(candidates_per_object=args.candidates_per_object, seed=args.seed)
-    cands = [label_shards.object_candidates(o, name, cfg).poses for name, o, _, _ in objects]
+    if args.sim_objects == "boxes":
+        objects = [(o.name, o) for o in scenes.demo_objects(args.objects, seed=args.seed, kind="boxes")]
+    else:
+        objects = [(name, o) for name, o, _, _ in objects]
+    cands = [label_shards.object_candidates(o, name, cfg).poses for name, o in objects]
     groups = [list(range(i, min(i + args.objects_per_call, len(objects))))
               for i in range(0, len(objects), args.objects_per_call)]
     sim_cfg = sim.default_config(chunk_size=args.sim_chunk_size)
@@ -316,9 +336,12 @@ def sim_stage(args, rec, objects, t0) -> None:
                     out[k][sel] = getattr(r, k)
             return sim.GraspResult(**out)
         key = tuple(group)
-        if key not in checkers:
-            labeller = label_shards.PaddedSimLabeller(sim_cfg, objects_per_call=args.objects_per_call)
-            checkers[key] = sim.make_checker(labeller.checker_objects([objects[j][1] for j in group]), sim_cfg)
+        if key not in checkers:  # boxes share one layout; the test objects are padded to one
+            objs = [objects[j][1] for j in group]
+            if args.sim_objects == "test":
+                labeller = label_shards.PaddedSimLabeller(sim_cfg, objects_per_call=args.objects_per_call)
+                objs = labeller.checker_objects(objs)
+            checkers[key] = sim.make_checker(objs, sim_cfg)
         n, c = len(poses), args.sim_chunk_size
         fill = -n % c  # whole chunks: one compiled shape
         r = checkers[key].check(np.concatenate([idx, np.repeat(idx[-1:], fill)]),
@@ -344,13 +367,13 @@ def sim_stage(args, rec, objects, t0) -> None:
         bad = np.zeros(len(out), bool)
         for f in RESULT_FLOATS:
             bad |= ~np.isfinite(np.asarray(getattr(r, f), np.float64))
-        return {"trials": int(len(out)), "outcomes": {name: int((out == code).sum())
-                                                      for code, name in enumerate(sim.OUTCOME_NAMES)},
+        return {"trials": int(len(out)), "objects": [objects[j][0] for j in group],
+                "outcomes": {name: int((out == code).sum()) for code, name in enumerate(sim.OUTCOME_NAMES)},
                 "nonfinite_unstable": int((bad & unstable).sum()), "nonfinite_other": int((bad & ~unstable).sum()),
                 "bad_outcome_codes": int(((out < 0) | (out >= len(sim.OUTCOME_NAMES))).sum()),
                 "mujoco_warnings": int(np.asarray(r.warnings).sum())}
 
-    run_calls("sim", rec, args.out, total_calls, do_call, args.budget_s, args.max_calls, t0)
+    run_calls("sim", rec, args.out, total_calls, do_call, args, t0)
 
 
 # --------------------------------------------------------------------------- summary
@@ -396,11 +419,10 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     t0 = time.monotonic()
     import jax
-    s = settings(args)
-    rec = load_record(args.out, s, args.overwrite)
+    stages = STAGES if args.stage == "all" else (args.stage,)
+    rec = load_record(args.out, args, stages, args.overwrite)
     rec["device"] = str(jax.devices()[0].device_kind)
     rec["jax"] = jax.__version__
-    stages = STAGES if args.stage == "all" else (args.stage,)
     objects = prepare_objects(args.objects, args.points, args.seed)
     for stage in stages:
         (sample_stage if stage == "sample" else sim_stage)(args, rec, objects, t0)

@@ -7,11 +7,13 @@ help texts are arguments where the commands differ.  :func:`sampler_config` and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 import jax
 
 from hgd_jax.diffusion import langevin as sampler_lib
+from hgd_jax.diffusion import probability_flow
 from hgd_jax.nn import score_network as model_lib
 from hgd_jax.sim.config import OverrideError, parse_override
 from hgd_jax.train import checkpoint
@@ -67,6 +69,46 @@ def sampler_config(name: str) -> sampler_lib.SamplerConfig:
     if name == "tiny":
         return sampler_lib.SamplerConfig(num_levels=3, steps_per_level=1, refine_steps=2)
     raise ValueError(f"unknown sampler schedule {name!r}; known: {', '.join(SAMPLERS)}")
+
+
+def _number(text: str):
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text  # a name, e.g. solver=euler
+
+
+def parse_schedule(spec: str):
+    """``"kind[:key=value,...]"`` -> (SamplerConfig | FlowConfig, SamplerKnobs): ``paper`` (fixed),
+    ``langevin:...`` (SamplerConfig fields) or ``flow:...`` (FlowConfig fields over
+    :func:`hgd_jax.diffusion.probability_flow.default_config`); keys named like
+    :class:`~hgd_jax.diffusion.langevin.SamplerKnobs` fields set knobs.  ValueError on a bad spec."""
+    kind, _, rest = spec.partition(":")
+    pairs = [p for p in rest.split(",") if p]
+    cfg_kw, knob_kw = {}, {}
+    for p in pairs:
+        k, eq, v = p.partition("=")
+        if not eq:
+            raise ValueError(f"schedule {spec!r}: expected key=value, got {p!r}")
+        (knob_kw if k in sampler_lib.SamplerKnobs._fields else cfg_kw)[k] = _number(v)
+    if kind in ("paper", "langevin"):
+        if kind == "paper" and cfg_kw:
+            raise ValueError(f"schedule {spec!r}: 'paper' is fixed; use 'langevin:...' for another Langevin schedule")
+        base, cls = sampler_lib.SamplerConfig(), sampler_lib.SamplerConfig
+    elif kind == "flow":
+        base, cls = probability_flow.default_config(), probability_flow.FlowConfig
+    else:
+        raise ValueError(f"schedule {spec!r}: kind must be paper, langevin or flow")
+    fields = {f.name for f in dataclasses.fields(cls)}
+    bad = sorted(set(cfg_kw) - fields)
+    if bad:
+        raise ValueError(f"schedule {spec!r}: unknown keys {bad}; known: {sorted(fields)} "
+                         f"and knobs {list(sampler_lib.SamplerKnobs._fields)}")
+    return dataclasses.replace(base, **cfg_kw), sampler_lib.default_knobs(**knob_kw)
 
 
 def add_params_arguments(parser: argparse.ArgumentParser,

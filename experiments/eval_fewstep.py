@@ -58,48 +58,10 @@ from hgd_jax.atomic import atomic_write_text
 from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.diffusion import guidance
 from hgd_jax.diffusion import langevin as sampler_lib
-from hgd_jax.diffusion import probability_flow
 from hgd_jax.objects import make_object, object_split, sample_surface
 from hgd_jax.sim import cpu_deadlock
 
 DEFAULT_SCHEDULES = ("paper", "flow", "langevin:num_levels=7,steps_per_level=2,refine_steps=1")
-KNOB_FIELDS = sampler_lib.SamplerKnobs._fields
-
-
-def _number(text: str):
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text  # a name, e.g. solver=euler
-
-
-def parse_schedule(spec: str):
-    """``"kind[:key=value,...]"`` -> (SamplerConfig | FlowConfig, SamplerKnobs)."""
-    kind, _, rest = spec.partition(":")
-    pairs = [p for p in rest.split(",") if p]
-    cfg_kw, knob_kw = {}, {}
-    for p in pairs:
-        k, eq, v = p.partition("=")
-        if not eq:
-            raise ValueError(f"schedule {spec!r}: expected key=value, got {p!r}")
-        (knob_kw if k in KNOB_FIELDS else cfg_kw)[k] = _number(v)
-    if kind in ("paper", "langevin"):
-        if kind == "paper" and cfg_kw:
-            raise ValueError(f"schedule {spec!r}: 'paper' is fixed; use 'langevin:...' for another Langevin schedule")
-        base, cls = sampler_lib.SamplerConfig(), sampler_lib.SamplerConfig
-    elif kind == "flow":
-        base, cls = probability_flow.default_config(), probability_flow.FlowConfig
-    else:
-        raise ValueError(f"schedule {spec!r}: kind must be paper, langevin or flow")
-    fields = {f.name for f in dataclasses.fields(cls)}
-    bad = sorted(set(cfg_kw) - fields)
-    if bad:
-        raise ValueError(f"schedule {spec!r}: unknown keys {bad}; known: {sorted(fields)} and knobs {list(KNOB_FIELDS)}")
-    return dataclasses.replace(base, **cfg_kw), sampler_lib.default_knobs(**knob_kw)
 
 
 def parse_args(argv=None):
@@ -208,8 +170,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from hgd_jax import sim
     from hgd_jax.train import checkpoint, pretrained
-    schedules = [(s, *parse_schedule(s)) for s in args.schedules]
-    task_schedules = ([(s, *parse_schedule(s)) for s in args.task_schedules]
+    schedules = [(s, *cli.parse_schedule(s)) for s in args.schedules]
+    task_schedules = ([(s, *cli.parse_schedule(s)) for s in args.task_schedules]
                       if args.task_schedules is not None else schedules)
     path = args.params or pretrained.pretrained_path("dit")
     params, model_cfg, _ = checkpoint.load_params(path)

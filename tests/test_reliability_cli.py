@@ -50,3 +50,22 @@ def test_train_builds_make_datasets_default_dataset(monkeypatch, tmp_path, capsy
     assert make_dataset.parse_args([]).out == train.parse_args([]).data  # the README's order shares the folder
     err = capsys.readouterr().err
     assert "plain MuJoCo labels on the CPU" in err and "MJX" not in err
+
+
+def test_schedule_specs_set_config_fields_and_knobs():
+    from experiments.cli import parse_schedule
+    from hgd_jax.diffusion import langevin as sampler_lib
+    from hgd_jax.diffusion import probability_flow
+    cfg, knobs = latency.schedule_config("flow:guidance_substeps=3,num_steps=5,noise_scale=0.25")
+    default = probability_flow.default_config()
+    assert (cfg.guidance_substeps, cfg.num_steps, cfg.drift_gain) == (3, 5, default.drift_gain)
+    assert float(knobs.noise_scale) == 0.25
+    named, named_knobs = latency.schedule_config("flow-unrolled")
+    assert named.substep_unroll == default.guidance_substeps
+    assert float(named_knobs.noise_scale) == float(sampler_lib.default_knobs().noise_scale) != 0.25
+    for bad, msg in (("flow:no_such_field=1", "unknown keys"), ("flow:guidance_substeps", "key=value"),
+                     ("paper:num_levels=3", "fixed"), ("heun:num_steps=3", "kind")):
+        with pytest.raises(ValueError, match=msg):
+            parse_schedule(bad)
+    with pytest.raises(ValueError, match="unknown schedule"):
+        latency.schedule_config("fast")

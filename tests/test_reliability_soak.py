@@ -53,3 +53,24 @@ def test_a_stopped_soak_resumes_to_the_uninterrupted_record(whole, tmp_path):
 def test_other_settings_are_refused(whole):
     with pytest.raises(SystemExit, match="other settings"):
         soak.main([a if a != "16" else "24" for a in TINY] + ["--out", str(whole)])
+
+
+def test_a_stage_of_other_settings_is_refused_and_the_finished_stage_kept(whole, tmp_path):
+    out = tmp_path / "changed.json"
+    out.write_text(whole.read_text())
+    with pytest.raises(SystemExit, match="sim stage with other settings"):
+        soak.main(TINY + ["--sim-objects", "test", "--out", str(out)])
+    rec = json.loads(out.read_text())
+    del rec["stages"]["sim"]  # a record whose sample stage is done takes a sim stage of other settings
+    out.write_text(json.dumps(rec))
+    assert soak.main(TINY + ["--sim-objects", "test", "--stage", "sim", "--out", str(out)]) == 0
+    got, rec = _rows(out, "sample")
+    assert got == _rows(whole, "sample")[0]
+    sim_stage = rec["stages"]["sim"]
+    assert sim_stage["settings"]["sim_objects"] == "test" and sim_stage["calls_done"] == sim_stage["calls"]
+    whole_sim = json.loads(whole.read_text())["stages"]["sim"]
+    assert whole_sim["settings"]["sim_objects"] == "boxes"
+    assert sum(rec["summary"]["sim"]["outcomes"].values()) == rec["summary"]["sim"]["trials"] >= 10
+    test_names = {n for r in sim_stage["per_call"] for n in r["objects"]}
+    box_names = {n for r in whole_sim["per_call"] for n in r["objects"]}
+    assert all(n.startswith("box") for n in box_names) and not any(n.startswith("box") for n in test_names)
