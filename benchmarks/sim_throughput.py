@@ -11,7 +11,7 @@ depends on the grasps' collision share, which each row records (``collision_shar
 ``protocol_runs_per_s`` (the grasps that ran the whole 325-step protocol, per second);
 ``--compare-full`` also times each batch with ``prescreen=False``.  The grid run times
 checking O objects x G grasps twice (random boxes - the primitive fast path - unless
---objects mixed): the first call, which compiles again when its chunk is of a new shape,
+--objects mixed, or --objects padded:B,S,C,H, the layout label shards are padded to): the first call, which compiles again when its chunk is of a new shape,
 and a second, warm one (``seconds_warm``, and ``trials_per_s`` from it); ``--skip-grid``
 leaves it out.  Agreement runs the same grasps through MJX and ``reference_check`` (plain
 MuJoCo, CPU): spread-out grasps (``scenes.spread_grasps``) on ``scenes.demo_objects('mixed')``
@@ -50,11 +50,38 @@ def _grid(s: str) -> tuple[int, int]:
     return int(o), int(g)
 
 
+def objects_arg(text: str) -> str:
+    """argparse ``type=`` of ``--objects``: boxes, mixed or padded:B,S,C,H (geoms per kind)."""
+    if text in ("boxes", "mixed"):
+        return text
+    kind, _, counts = text.partition(":")
+    try:
+        layout = tuple(int(c) for c in counts.split(","))
+        if kind != "padded" or len(layout) != 4 or min(layout) < 0 or max(layout) == 0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected boxes, mixed or padded:B,S,C,H (4 non-negative counts, not all 0), got {text!r}") from None
+    return text
+
+
+def throughput_objects(spec: str, n: int) -> list:
+    """``n`` objects of ``--objects``: random boxes or mixed demo objects (``scenes.demo_objects``),
+    or ``padded:B,S,C,H``: the labeller's two padding objects of that layout
+    (:func:`hgd_jax.data.label_shards.padding_objects`: B boxes, S spheres, C capsules, H hulls
+    of 42 / 40 vertices) in turn, i.e. what every grasp of a padded label shard pays."""
+    if not spec.startswith("padded:"):
+        return scenes.demo_objects(n, seed=1, kind=spec)
+    from hgd_jax.data.label_shards import padding_objects
+    pads = padding_objects(tuple(int(c) for c in spec.partition(":")[2].split(",")))
+    return [pads[i % len(pads)] for i in range(n)]
+
+
 def throughput(args, cfg, sink=lambda part: None) -> dict:
     """Trials/s per batch size, then the OBJECTSxGRASPS grid's wall time.  `sink` gets the
     partial result after each row, so a run cut short still leaves its finished rows."""
     n_obj, n_grasp = _grid(args.grid)
-    objs = scenes.demo_objects(n_obj, seed=1, kind=args.objects)
+    objs = throughput_objects(args.objects, n_obj)
     t0 = time.perf_counter()
     checker = sim.make_checker(objs, cfg)
     build_s = time.perf_counter() - t0
@@ -156,7 +183,9 @@ def main(argv=None):
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32] if cpu else [256, 1024, 4096, 8192])
     ap.add_argument("--repeats", type=int, default=2, help="timed grasps = batch * repeats")
     ap.add_argument("--grid", default="4x16" if cpu else "100x100", help="OBJECTSxGRASPS for the wall-time run")
-    ap.add_argument("--objects", choices=["boxes", "mixed"], default="boxes")
+    ap.add_argument("--objects", type=objects_arg, default="boxes",
+                    help="boxes (random boxes: the primitive fast path), mixed (demo objects of every kind) or "
+                         "padded:B,S,C,H (the label shards' padding objects: geoms per kind, e.g. padded:5,1,12,16)")
     ap.add_argument("--agree-grasps", type=int, default=0 if cpu else 300)
     ap.add_argument("--agree-objects", type=int, default=6, help="mixed demo objects in the agreement set")
     ap.add_argument("--agree-thin", default="pen,pincer,toothbrush,wrench",

@@ -1,6 +1,7 @@
 """Command lines say what they do: benchmarks.latency's help names only files of the
 repository and its JSON goes under runs/ by default; experiments.train builds make_dataset's
 default dataset (one folder, one config, either order) and says which labeller it uses."""
+import argparse
 import pathlib
 import re
 import subprocess
@@ -69,3 +70,16 @@ def test_schedule_specs_set_config_fields_and_knobs():
             parse_schedule(bad)
     with pytest.raises(ValueError, match="unknown schedule"):
         latency.schedule_config("fast")
+
+
+def test_sim_throughput_objects_of_a_padded_layout():
+    from benchmarks import sim_throughput
+    objs = sim_throughput.throughput_objects(sim_throughput.objects_arg("padded:2,0,1,3"), 5)
+    assert len(objs) == 5 and len({o.name for o in objs}) == 2
+    for o in objs:
+        counts = tuple(sum(p.kind == k for p in o.primitives) for k in ("box", "sphere", "capsule", "convex"))
+        assert counts == (2, 0, 1, 3)
+    assert [o.primitives[0].kind for o in sim_throughput.throughput_objects("boxes", 3)] == ["box"] * 3
+    for bad in ("padded:1,2", "padded:0,0,0,0", "padded:a,b,c,d", "layout:1,1,1,1", "spheres"):
+        with pytest.raises(argparse.ArgumentTypeError, match="padded:B,S,C,H"):
+            sim_throughput.objects_arg(bad)
