@@ -25,8 +25,9 @@ masses varying), the check's primitive fast path (one box geom, 20 contact slots
 environment), so that 10^6 trials fit one lent-GPU call.  ``--sim mjx`` (default): the batched
 MJX check, the test objects padded to one compiled layout
 (:class:`hgd_jax.data.label_shards.PaddedSimLabeller`'s objects: 34 geoms, every step of every
-grasp paying their contact slots); ``--sim mujoco``: the plain-MuJoCo reference (CPU).  Counted per call: trials, outcomes, non-finite result fields
-(split by UNSTABLE and the rest), MuJoCo warnings.
+grasp paying their contact slots); ``--sim mujoco``: the plain-MuJoCo reference (CPU).
+Counted per call: the objects, trials, outcomes, non-finite result fields (split by UNSTABLE
+and the rest), MuJoCo warnings.
 
 Memory, after every call: the device's ``bytes_in_use`` and ``peak_bytes_in_use`` (where the
 backend reports them) and the process's resident set size.  ``summary`` compares the last
@@ -36,8 +37,9 @@ the median device bytes and of the resident set.
 Resumable and bounded: the JSON (atomic) holds each stage's finished calls and the settings
 that determine them (each stage its own, so a finished sample stage is kept when the sim
 stage's settings change); a re-run continues a stage after its last call, and a stage of
-other settings refuses the file unless ``--overwrite`` (which starts a new record).  ``--budget-s`` stops starting calls when this run's mean call time says the
-next would end after that many seconds; ``--max-calls`` caps the calls of this run.  A call's
+other settings refuses the file unless ``--overwrite`` (which starts a new record).
+``--budget-s`` stops starting calls when this run's mean call time says the next would end
+after that many seconds; ``--max-calls`` caps the calls of this run.  A call's
 inputs depend only on the seed and its index, so a resumed soak is the uninterrupted one.
 """
 from __future__ import annotations
@@ -423,7 +425,8 @@ def main(argv=None) -> int:
     rec = load_record(args.out, args, stages, args.overwrite)
     rec["device"] = str(jax.devices()[0].device_kind)
     rec["jax"] = jax.__version__
-    objects = prepare_objects(args.objects, args.points, args.seed)
+    needs_test_objects = "sample" in stages or args.sim_objects == "test"
+    objects = prepare_objects(args.objects, args.points, args.seed) if needs_test_objects else []
     for stage in stages:
         (sample_stage if stage == "sample" else sim_stage)(args, rec, objects, t0)
         rec["summary"] = summarize(rec)
