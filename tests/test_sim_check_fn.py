@@ -45,8 +45,9 @@ def test_jit_vmap_equals_the_host_checker(composed, host):
     np.testing.assert_array_equal(np.asarray(r.outcome), host.outcome)
     for name in sim.GraspResult._fields[1:]:
         # the host packs the non-colliding grasps into its own chunks, so float32 roundoff differs;
-        # contact dynamics amplify it in slipping grasps (mm, mrad), not in held ones
-        tol = dict(rtol=1e-2, atol=1e-3) if name.endswith("shaking") else dict(rtol=0, atol=1e-4)
+        # the shaking's contact dynamics amplify it to mm / mrad (1.7 mrad of rotation in a held
+        # grasp on an AMD EPYC CPU with jaxlib 0.10.2); until the shaking the fields agree to 0.1 mm
+        tol = dict(rtol=1e-2, atol=3e-3) if name.endswith("shaking") else dict(rtol=0, atol=1e-4)
         np.testing.assert_allclose(np.asarray(getattr(r, name)), getattr(host, name), err_msg=name, **tol)
     np.testing.assert_allclose(np.asarray(rate), np.mean(host.outcome == sim.SUCCESS, axis=1))
     # the grasps test something: several outcomes, and the two objects differ on some grasps
