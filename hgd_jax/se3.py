@@ -141,11 +141,15 @@ def quat_multiply(q1: jax.Array, q2: jax.Array) -> jax.Array:
 
 
 def geodesic_distance(r1: jax.Array, r2: jax.Array) -> jax.Array:
-    """Angle [rad] of the rotation taking r1 to r2, in [0, pi]; (..., 3, 3) x2 -> (...)."""
+    """Angle [rad] of the rotation taking r1 to r2, in [0, pi]; (..., 3, 3) x2 -> (...).
+
+    atan2(|vee(rel)|, (tr(rel) - 1) / 2) = atan2(sin a, cos a) of rel = r1^T r2: accurate over
+    the whole range (about 1e-6 rad in float32) and, unlike the quaternion of rel, no branches,
+    which keeps the guidance gradient that differentiates it short."""
     rel = jnp.swapaxes(r1, -1, -2) @ r2
-    q = matrix_to_quat(rel)
-    s, _ = _safe_norm(q[..., 1:])
-    return 2.0 * jnp.arctan2(s, jnp.abs(q[..., 0]))
+    s, _ = _safe_norm(vee(rel))
+    c = 0.5 * (jnp.trace(rel, axis1=-2, axis2=-1) - 1.0)
+    return jnp.arctan2(s, c)
 
 
 def random_rotation(key: jax.Array, shape: tuple[int, ...] = (), dtype=jnp.float32) -> jax.Array:

@@ -214,3 +214,28 @@ def test_approach_only_direct_loss_ignores_the_roll_about_the_approach(seed):
     np.testing.assert_allclose(a, np.arccos(np.clip(np.dot(rot[:, 2], target.rot[:, 2]), -1, 1)), atol=1e-5)
     g = jax.grad(lambda r: guidance.approach_angle(r, target.rot))(target.rot @ roll)
     chex.assert_tree_all_finite(g)
+
+
+def test_tangent_grad_is_the_derivative_along_the_exponential_map():
+    """g(R, t)_k = d/dxi_k L(Exp(xi_rot) R, t + xi_trans) at 0, checked by central differences on a
+    smooth loss that couples rotation and translation (a sign or axis error is off by O(1))."""
+    from hgd_jax import se3
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(3, 3)), jnp.float32)
+    b = jnp.asarray([0.3, -0.2, 0.5])
+
+    def loss(rot, trans):  # no symmetry that could hide a sign or axis error
+        return jnp.sum(a * (rot @ rot @ a.T)) + jnp.sum(jnp.sin(rot @ trans + b)) + jnp.sum(trans ** 3)
+
+    rot = se3.random_rotation(jax.random.PRNGKey(3), (5,))
+    trans = jnp.asarray(np.random.default_rng(1).normal(size=(5, 3)), jnp.float32)
+    g = np.asarray(sampler.tangent_grad(loss)(rot, trans))  # (5, 6)
+    eps = 1e-3
+    for k in range(6):
+        xi = np.zeros(6, np.float32)
+        xi[k] = eps
+
+        def moved(sign):
+            step = jnp.asarray(sign * xi)
+            return jax.vmap(lambda r, t: loss(se3.so3_exp(step[3:]) @ r, t + step[:3]))(rot, trans)
+        fd = (np.asarray(moved(1.0), np.float64) - np.asarray(moved(-1.0), np.float64)) / (2 * eps)
+        np.testing.assert_allclose(g[:, k], fd, rtol=2e-3, atol=2e-3)

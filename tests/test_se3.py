@@ -107,3 +107,15 @@ def test_gradients_finite_at_singular_points(angle):
     assert np.all(np.isfinite(g1)) and np.all(np.isfinite(g2))
     if angle < 1.0:  # the log inverts the exp: its Jacobian at a small angle is the identity
         np.testing.assert_allclose(g2, np.eye(3), atol=1e-3)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-4, 0.3, np.pi / 2, np.pi - 1e-3, np.pi])
+def test_geodesic_distance_at_small_and_half_turn_angles(angle):
+    axes = np.random.default_rng(2).normal(size=(200, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    r1 = Rotation.random(200, random_state=6)
+    r2 = r1 * Rotation.from_rotvec(axes * angle)
+    ours = se3.geodesic_distance(jnp.asarray(r1.as_matrix(), jnp.float32), jnp.asarray(r2.as_matrix(), jnp.float32))
+    np.testing.assert_allclose(ours, angle, atol=2e-6)
+    grad = jax.grad(lambda r: jnp.sum(se3.geodesic_distance(r, jnp.asarray(r2.as_matrix(), jnp.float32))))
+    assert bool(jnp.all(jnp.isfinite(grad(jnp.asarray(r1.as_matrix(), jnp.float32)))))

@@ -92,13 +92,16 @@ def tangent_grad(loss_fn: Callable[[jax.Array, jax.Array], jax.Array]):
     """Gradient of a per-grasp loss(rot (3,3), trans (3,)) in left tangent coordinates.
 
     Returns ``g(rot (B,3,3), trans (B,3)) -> (B, 6)`` = d/dxi loss(Exp(xi_rot) R, t + xi_trans) at xi = 0.
+    Since d/dxi_k Exp(xi) R = hat(e_k) R at 0, the rotation part is <dL/dR, hat(e_k) R> =
+    2 vee(dL/dR R^T)_k: one ``jax.grad`` of the loss in (R, t), no exponential map differentiated.
     """
+    grad = jax.grad(loss_fn, argnums=(0, 1))
 
-    def at_zero(xi, rot, trans):
-        return loss_fn(se3.so3_exp(xi[3:]) @ rot, trans + xi[:3])
+    def one(rot, trans):
+        g_rot, g_trans = grad(rot, trans)  # (3, 3), (3,)
+        return jnp.concatenate([g_trans, 2.0 * se3.vee(g_rot @ rot.T)])  # (6,)
 
-    grad = jax.grad(at_zero)
-    return jax.vmap(lambda r, t: grad(jnp.zeros((6,), r.dtype), r, t))
+    return jax.vmap(one)
 
 
 def guided_score(score_fn: ScoreFn, loss_fn, guidance_scale) -> ScoreFn:
