@@ -83,3 +83,18 @@ def test_sim_throughput_objects_of_a_padded_layout():
     for bad in ("padded:1,2", "padded:0,0,0,0", "padded:a,b,c,d", "layout:1,1,1,1", "spheres"):
         with pytest.raises(argparse.ArgumentTypeError, match="padded:B,S,C,H"):
             sim_throughput.objects_arg(bad)
+
+
+def test_latency_card_keeps_one_call_per_command(tmp_path):
+    card = str(tmp_path / "latency-card.json")
+    cmd = latency.run_command(["--grasps", "1", "--out", "x.json", "--into=card.json", "--schedule", "paper,flow"])
+    assert cmd == "python -m benchmarks.latency --grasps 1 --schedule paper,flow"
+    run = {"device": "cpu (x86_64, 2 cores)", "model": "paper", "points": 1024, "jax": "0.10.2", "schedules": {},
+           "repeats": 5, "command": cmd, "rows": [{"median_s": 1.0}]}
+    latency.merge_into(card, run, "2026-12-01")
+    latency.merge_into(card, {**run, "command": cmd + " --repeats 5"}, "2026-12-02")
+    doc = latency.merge_into(card, {**run, "rows": [{"median_s": 0.5}]}, "2026-12-03")  # the same command again
+    assert [(c["command"], c["date"], c["rows"][0]["median_s"]) for c in doc["calls"]] == [
+        (cmd + " --repeats 5", "2026-12-02", 1.0), (cmd, "2026-12-03", 0.5)]
+    with pytest.raises(ValueError, match="this run is"):
+        latency.merge_into(card, {**run, "device": "NVIDIA H100 80GB HBM3"}, "2026-12-04")
