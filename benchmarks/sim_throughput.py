@@ -11,8 +11,8 @@ depends on the grasps' collision share, which each row records (``collision_shar
 ``protocol_runs_per_s`` (the grasps that ran the whole 325-step protocol, per second);
 ``--compare-full`` also times each batch with ``prescreen=False``.  The grid run times
 checking O objects x G grasps twice (random boxes - the primitive fast path - unless
---objects mixed, or --objects padded:B,S,C,H, the layout label shards are padded to): the first call, which compiles again when its chunk is of a new shape,
-and a second, warm one (``seconds_warm``, and ``trials_per_s`` from it); ``--skip-grid``
+--objects mixed, or --objects padded:B,S,C,H, the layout label shards are padded to): the
+first call, which compiles again when its chunk is of a new shape, and a second, warm one (``seconds_warm``, and ``trials_per_s`` from it); ``--skip-grid``
 leaves it out.  Agreement runs the same grasps through MJX and ``reference_check`` (plain
 MuJoCo, CPU): spread-out grasps (``scenes.spread_grasps``) on ``scenes.demo_objects('mixed')``
 and antipodal candidates on thin procedural objects (``--agree-thin``), reported per set.
