@@ -144,12 +144,20 @@ def run_command(argv) -> str:
     return shlex.join(["python", "-m", "benchmarks.latency", *out])
 
 
-def merge_into(card: str, run: dict, date: str) -> dict:
+RUN_FIELDS = ("device", "model", "points", "command", "jax", "schedules", "repeats", "rows")
+
+
+def merge_into(card: str, run: dict, date: str | None = None) -> dict:
     """Put one run's JSON (what ``--out`` writes) into the card file ``card`` (atomic): the card
-    holds ``device``, ``model``, ``points`` and ``calls``, one per command (``command``, ``date``,
-    ``jax``, ``schedules``, ``repeats``, ``rows``); a run of a command already there replaces its
-    call.  ValueError when the run is of another device, model or cloud size than the card."""
+    holds ``device``, ``model``, ``points`` and ``calls``, one per command (``command``, ``date``
+    (default: the run's), ``jax``, ``schedules``, ``repeats``, ``rows``); a run of a command
+    already there replaces its call.  ValueError when the run lacks one of :data:`RUN_FIELDS` or
+    is of another device, model or cloud size than the card."""
     from hgd_jax import files
+    missing = [k for k in RUN_FIELDS + (() if date else ("date",)) if not isinstance(run, dict) or k not in run]
+    if missing:
+        raise ValueError(f"the run has no {', '.join(map(repr, missing))}")
+    date = date or run["date"]
     head = {k: run[k] for k in ("device", "model", "points")}
     doc = files.read_json(card, "latency card") if os.path.exists(card) else {**head, "calls": []}
     if any(doc.get(k) != v for k, v in head.items()):
@@ -254,12 +262,10 @@ def main(argv=None):
             ap.error("--merge needs --into")
         from hgd_jax import files
         run = files.read_json(args.merge, "latency run")
-        missing = [k for k in ("device", "model", "points", "command", "jax", "schedules", "repeats", "rows")
-                   if not isinstance(run, dict) or k not in run]
-        if missing:
-            raise files.FileFormatError(args.merge, "latency run", f"no {', '.join(map(repr, missing))}")
-        when = time.strftime("%Y-%m-%d", time.gmtime(os.path.getmtime(args.merge)))
-        merge_into(args.into, run, run.get("date", when))
+        try:
+            merge_into(args.into, run)
+        except ValueError as e:
+            raise files.FileFormatError(args.merge, "latency run", str(e)) from None
         print(f"merged {args.merge} ({run['command']}) into {args.into}")
         return
     command = run_command(sys.argv[1:] if argv is None else argv)
@@ -280,14 +286,17 @@ def main(argv=None):
     key = jax.random.PRNGKey(0)
     out = args.out or default_out(dev)
 
+    def record() -> dict:
+        """The run's JSON: what --out writes and what --into puts into the card."""
+        schedule_records = {n: {"type": type(c).__name__, **dataclasses.asdict(c), "network_calls": sampling.num_calls(c),
+                                "knobs": {k: float(v) for k, v in sampler_knobs[n]._asdict().items()}}
+                            for n, c in schedules.items()}
+        return {"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,
+                "command": command, "date": date, "schedules": schedule_records, "repeats": args.repeats,
+                "rows": rows}
+
     def write_json():  # after every case, so a run cut short by a timeout keeps what it measured
-        atomic.atomic_write_text(out, json.dumps({"device": dev, "jax": jax.__version__, "model": args.model,
-                                "points": args.points, "command": command, "date": date,
-                                "schedules": {n: {"type": type(c).__name__, **dataclasses.asdict(c),
-                                                  "network_calls": sampling.num_calls(c),
-                                                  "knobs": {k: float(v) for k, v in sampler_knobs[n]._asdict().items()}}
-                                              for n, c in schedules.items()},
-                                "repeats": args.repeats, "rows": rows}, indent=1))
+        atomic.atomic_write_text(out, json.dumps(record(), indent=1))
 
     kernels = ["xla", "pallas"] if args.kernel == "both" else [args.kernel]
     variants = [(bb, kn) for bb in backbones for kn in kernels if bb == "dit" or kn == "xla"]
@@ -367,8 +376,7 @@ def main(argv=None):
     write_json()
     print(f"wrote {out}")
     if args.into:
-        with open(out) as f:
-            merge_into(args.into, json.load(f), date)
+        merge_into(args.into, record())
         print(f"put into {args.into}")
 
 
