@@ -288,7 +288,8 @@ def main(argv=None):
 
     def record() -> dict:
         """The run's JSON: what --out writes and what --into puts into the card."""
-        schedule_records = {n: {"type": type(c).__name__, **dataclasses.asdict(c), "network_calls": sampling.num_calls(c),
+        schedule_records = {n: {"type": type(c).__name__, **dataclasses.asdict(c),
+                                "network_calls": sampling.num_calls(c),
                                 "knobs": {k: float(v) for k, v in sampler_knobs[n]._asdict().items()}}
                             for n, c in schedules.items()}
         return {"device": dev, "jax": jax.__version__, "model": args.model, "points": args.points,
