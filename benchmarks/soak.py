@@ -32,7 +32,10 @@ and the rest), MuJoCo warnings.
 Memory, after every call: the device's ``bytes_in_use`` and ``peak_bytes_in_use`` (where the
 backend reports them) and the process's resident set size.  ``summary`` compares the last
 quarter of the calls with the first quarter after the first call (which compiles): growth of
-the median device bytes and of the resident set.
+the median device bytes and of the resident set; for the sim stage also ``after_first_pass``,
+the same from the first call whose objects were all checked before (the simulator keeps one
+compiled checker per object group, so device bytes grow through the first pass and should
+stop there).
 
 Resumable and bounded: the JSON (atomic) holds each stage's finished calls and the settings
 that determine them (each stage its own, so a finished sample stage is kept when the sim
@@ -381,14 +384,26 @@ def sim_stage(args, rec, objects, t0) -> None:
 # --------------------------------------------------------------------------- summary
 
 
-def _growth(rows: list, key: str):
-    vals = [r[key] for r in rows[1:] if r.get(key) is not None]  # the first call compiles
+def _growth(rows: list, key: str, start: int = 1):
+    vals = [r[key] for r in rows[start:] if r.get(key) is not None]  # the first call compiles
     if len(vals) < 4:
         return None
     q = max(1, len(vals) // 4)
     first, last = float(np.median(vals[:q])), float(np.median(vals[-q:]))
     return {"first_quarter_median": first, "last_quarter_median": last,
             "growth": (last - first) / first if first else None}
+
+
+def first_repeat_call(rows: list) -> int | None:
+    """Index of the first call whose objects all appeared in earlier calls (from there on every
+    object's checker exists, so device memory may no longer grow); None before that happens."""
+    seen = set()
+    for i, r in enumerate(rows):
+        objs = set(r.get("objects") or ())
+        if i and objs and objs <= seen:
+            return i
+        seen |= objs
+    return None
 
 
 def summarize(rec: dict) -> dict:
@@ -414,6 +429,11 @@ def summarize(rec: dict) -> dict:
                       "bad_outcome_codes": sum(r["bad_outcome_codes"] for r in rows),
                       "mujoco_warnings": sum(r["mujoco_warnings"] for r in rows),
                       "device_bytes": _growth(rows, "device_bytes"), "host_rss": _growth(rows, "host_rss_bytes")}
+        repeat = first_repeat_call(rows)
+        if repeat is not None:  # memory once every object has been checked once
+            out["sim"]["after_first_pass"] = {"from_call": repeat,
+                                              "device_bytes": _growth(rows, "device_bytes", repeat),
+                                              "host_rss": _growth(rows, "host_rss_bytes", repeat)}
     return out
 
 

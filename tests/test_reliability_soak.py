@@ -74,3 +74,20 @@ def test_a_stage_of_other_settings_is_refused_and_the_finished_stage_kept(whole,
     test_names = {n for r in sim_stage["per_call"] for n in r["objects"]}
     box_names = {n for r in whole_sim["per_call"] for n in r["objects"]}
     assert all(n.startswith("box") for n in box_names) and not any(n.startswith("box") for n in test_names)
+
+
+def test_memory_after_first_pass_starts_at_the_first_call_of_seen_objects():
+    # the GPU soak's shape: device bytes grow while new object groups get checkers, then stay flat
+    rows = [{"objects": [f"box{g}"], "device_bytes": 100 * (g + 1), "host_rss_bytes": 1000, "outcomes": {},
+             "trials": 1, "nonfinite_unstable": 0, "nonfinite_other": 0, "bad_outcome_codes": 0,
+             "mujoco_warnings": 0} for g in range(4)]
+    rows += [dict(rows[i % 4], device_bytes=400) for i in range(12)]
+    assert soak.first_repeat_call(rows) == 4
+    assert soak.first_repeat_call(rows[:4]) is None
+    summary = soak.summarize({"stages": {"sim": {"per_call": rows, "calls_done": 16, "calls": 16}}})["sim"]
+    assert summary["device_bytes"]["growth"] > 0  # the whole run mixes the first pass in
+    steady = summary["after_first_pass"]
+    assert steady["from_call"] == 4 and steady["device_bytes"]["growth"] == 0
+    rows[-1]["device_bytes"] = rows[-2]["device_bytes"] = rows[-3]["device_bytes"] = 800  # a leak shows
+    assert soak.summarize({"stages": {"sim": {"per_call": rows, "calls_done": 16, "calls": 16}}}
+                          )["sim"]["after_first_pass"]["device_bytes"]["growth"] == 1.0
