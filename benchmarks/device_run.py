@@ -504,8 +504,8 @@ def stage_label(ctx: StageContext) -> None:
         raise StageError(f"label: {ctx.remaining():.0f} s is too little (needs more than {LABEL_MARGIN_S + 10} s)")
     args = ["--world", "--world-source", ctx.opt("world_source"), "--split", ctx.opt("split"),
             "--shard-objects", ctx.opt("shard_objects"), "--candidates-per-object", ctx.opt("candidates"),
-            "--labeller", ctx.opt("labeller"), "--workers", ctx.opt("workers"), "--pad-layout", ctx.opt("pad_layout"),
-            "--budget-s", f"{budget:.0f}", *_given(sim_chunk_size=ctx.opt("chunk"), max_shards=ctx.opt("max_shards"))]
+            "--labeller", ctx.opt("labeller"), "--workers", ctx.opt("workers"),
+            "--pad-layout", ctx.opt("pad_layout"), "--round-shards", ctx.opt("round_shards"), "--budget-s", f"{budget:.0f}", *_given(sim_chunk_size=ctx.opt("chunk"), max_shards=ctx.opt("max_shards"))]
     if skip and (Path(skip).is_file() or (REPO / skip).is_file()):
         args += ["--skip-manifest", skip]
     ctx.run(_py("experiments.make_dataset", *args, "--out", ctx.path("labels/"), "--stats-out", ctx.path("label.json")),
@@ -580,7 +580,8 @@ STAGES: dict = {
                   {"stages": "sample,sim", "resume": "runs/soak/soak-gpu.json", "args": "--sim-chunk-size 32768"}),
     "label": Stage(stage_label, 480, "world shards MJX-labelled into labels/ to the stage's end (skip: a carried manifest)",
                    {"split": "train", "shard_objects": "16", "candidates": "1024", "labeller": "mjx",
-                    "world_source": "auto", "workers": "14", "chunk": "8192", "pad_layout": "5,1,12,16",
+                    "world_source": "auto", "workers": "14", "chunk": "8192",
+                    "pad_layout": "0,0,0,2/1,1,2,4/2,1,4,8/5,2,12,16", "round_shards": "4",
                     "max_shards": "", "skip": "data/labels/manifest.json"}),
     "jax_cache": Stage(stage_jax_cache, 30, "save the persistent compilation cache to jax_cache.tgz (list it last)",
                        {"max_mb": "15"}),

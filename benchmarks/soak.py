@@ -23,9 +23,9 @@ grasps.  ``--sim-objects test``: the sample stage's procedural test objects; ``b
 (default): random boxes (:func:`hgd_jax.sim.scenes.demo_objects`, sizes, densities and so
 masses varying), the check's primitive fast path (one box geom, 20 contact slots an
 environment), so that 10^6 trials fit one lent-GPU call.  ``--sim mjx`` (default): the batched
-MJX check, the test objects padded to one compiled layout
-(:class:`hgd_jax.data.label_shards.PaddedSimLabeller`'s objects: 34 geoms, every step of every
-grasp paying their contact slots); ``--sim mujoco``: the plain-MuJoCo reference (CPU).
+MJX check, the test objects padded to the layouts of
+:class:`hgd_jax.data.label_shards.PaddedSimLabeller` (a ladder up to 36 geoms, every step of
+every grasp paying its layout's contact slots); ``--sim mujoco``: the plain-MuJoCo reference (CPU).
 Counted per call: the objects, trials, outcomes, non-finite result fields (split by UNSTABLE
 and the rest), MuJoCo warnings.
 

@@ -52,6 +52,7 @@ from experiments import cli
 from hgd_jax.data.dataset import DatasetWriter
 from hgd_jax.data.generate import (GeometricLabeller, MujocoLabeller, SimLabeller, label_procedural,
                                    prepare_procedural)
+from hgd_jax.data.label_shards import DEFAULT_LADDER
 from hgd_jax.objects.antipodal import default_config as antipodal_config
 from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_name, object_split
 
@@ -99,9 +100,14 @@ def parse_args(argv=None):
     w.add_argument("--skip-manifest", action="append", default=[], metavar="MANIFEST",
                    help="a label manifest (e.g. of earlier runs, carried without its shards) whose shards "
                         "are skipped; repeatable; a path that does not exist is ignored")
-    w.add_argument("--pad-layout", default="5,1,12,16",
-                   help="mjx: geoms per kind (box,sphere,capsule,convex) every shard's checker is padded to, "
-                        "so one compile serves every shard; 'none': each shard's own union layout")
+    w.add_argument("--pad-layout", default="/".join(",".join(map(str, lay)) for lay in DEFAULT_LADDER),
+                   help="mjx: a ladder of layouts, '/'-separated geoms per kind (box,sphere,capsule,convex); "
+                        "each object is checked padded to the first that holds it, so a run compiles once "
+                        "per layout and small objects pay few contact pairs (default %(default)s); one "
+                        "layout pads every object to it; 'none': each shard's own union layout")
+    w.add_argument("--round-shards", type=int, default=1,
+                   help="shards labelled together in one labeller call, so that every layout of the ladder "
+                        "gets full groups of objects (e.g. 4 on a GPU); the budget is checked per round")
     w.add_argument("--process-id", type=int, default=_env_int("JAX_PROCESS_ID", 0),
                    help="this process's index I (takes shards i with i %% P == I) [$JAX_PROCESS_ID]")
     w.add_argument("--num-processes", type=int, default=_env_int("JAX_NUM_PROCESSES", 1),
@@ -147,10 +153,9 @@ def make_labeller(args, padded: bool = False):
     if kind == "mjx":
         cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(over))  # 128 on an affected CPU
         if padded and args.pad_layout != "none":
-            from hgd_jax.data.label_shards import PaddedSimLabeller
+            from hgd_jax.data.label_shards import PaddedSimLabeller, parse_ladder
 
-            layout = tuple(int(c) for c in args.pad_layout.split(","))
-            return PaddedSimLabeller(cfg, objects_per_call=args.shard_objects, layout=layout)
+            return PaddedSimLabeller(cfg, objects_per_call=args.shard_objects, layouts=parse_ladder(args.pad_layout))
         return SimLabeller(cfg)
     return MujocoLabeller(sim.default_config(**over))
 
@@ -249,7 +254,8 @@ def run_world(args) -> dict:
     labeller = make_labeller(args, padded=True)
     skip = [p for p in args.skip_manifest if os.path.isfile(p)]
     r = ls.label_split(args.out, args.split, labeller, config, process_index=index, process_count=count,
-                       budget_s=args.budget_s, skip=skip, max_shards=args.max_shards, workers=args.workers)
+                       budget_s=args.budget_s, skip=skip, max_shards=args.max_shards, workers=args.workers,
+                       round_shards=args.round_shards)
     if count == 1:
         ls.merge(args.out)
     new = [e for e in r.manifest["shards"] if e["split"] == args.split and e["index"] in set(r.labelled)]
@@ -267,7 +273,8 @@ def run_world(args) -> dict:
              "grasps_per_s_wall": r.grasps / r.seconds if r.seconds > 0 else None,
              "bytes_per_grasp": (sum(e["bytes"] for e in new) / r.grasps) if r.grasps else None,
              "shard_objects": args.shard_objects, "candidates_per_object": args.candidates_per_object,
-             "workers": args.workers, "pad_layout": args.pad_layout, "budget_s": args.budget_s}
+             "workers": args.workers, "pad_layout": args.pad_layout, "round_shards": args.round_shards,
+             "budget_s": args.budget_s}
     if args.stats_out:
         atomic_write_text(args.stats_out, json.dumps(stats, indent=1))
     return stats

@@ -5,6 +5,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import types
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ import pytest
 from hgd_jax import files
 from hgd_jax.data import label_shards as ls
 from hgd_jax.data.generate import GeometricLabeller, MujocoLabeller
+from hgd_jax.shapes import CompoundObject, Primitive
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # five quick-to-sample procedural objects as a tiny world: K=2 -> shards {0, 1}, {2, 3}, {4}
@@ -213,7 +215,7 @@ def test_padding_objects_fix_the_layout_and_differ_everywhere():
     assert sim.Layout.of(a) == sim.Layout.of(b) == sim.Layout((2, 1, 3, 4))
     assert a.density != b.density and a.friction != b.friction
     assert all(pa.pos != pb.pos for pa, pb in zip(a.primitives, b.primitives))
-    lab = ls.PaddedSimLabeller(sim.default_config(chunk_size=8), objects_per_call=4, layout=(2, 1, 3, 4))
+    lab = ls.PaddedSimLabeller(sim.default_config(chunk_size=8), objects_per_call=4, layouts=(2, 1, 3, 4))
     objs = lab.checker_objects([tiny_world().make(s) for s in tiny_world().object_specs("train")[:1]])
     assert len(objs) == 6 and sim.Layout.union(objs) == sim.Layout((2, 1, 3, 4))
     with pytest.raises(ValueError, match="layout"):
@@ -295,3 +297,71 @@ def test_device_label_stage_runs_make_dataset_and_records_the_rate(tmp_path):
     s = json.loads((tmp_path / "out" / "label.json").read_text())
     assert s["shards_labelled"] == [1, 2] and s["shards_skipped"] == 1 and s["trials_per_s"] > 0
     assert ls.read_label_manifest(tmp_path / "out" / "labels" / ls.MANIFEST)["num_shards"] == 2
+
+
+def test_ladder_layout_picks_the_first_layout_that_holds_the_object():
+    ladder = ((0, 0, 0, 2), (1, 1, 2, 4), (2, 1, 4, 8))
+    assert ls.ladder_layout((0, 0, 0, 1), ladder) == (0, 0, 0, 2)
+    assert ls.ladder_layout((1, 0, 0, 0), ladder) == (1, 1, 2, 4)  # one box: not in the hull-only layout
+    assert ls.ladder_layout((0, 0, 3, 1), ladder) == (2, 1, 4, 8)
+    assert ls.ladder_layout((0, 3, 0, 9), ladder) == (2, 3, 4, 9)  # beyond the last: grown kind by kind
+    assert ls.parse_ladder("0,0,0,2/1,1,2,4") == ladder[:2]
+    for bad in ("1,2,3", "a,b,c,d", "", "0,0,0,0"):
+        with pytest.raises(ValueError, match="layout"):
+            ls.parse_ladder(bad)
+
+
+class _FakeChecker:
+    """Stands in for the MJX checker: a grasp's outcome is its object's position in the stack
+    (so a wrong object index shows) plus 10 x the x-position's sign of the pose."""
+
+    def __init__(self, objs, calls):
+        self.objs = objs
+        calls.append(objs)
+
+    def check(self, idx, poses, prescreen=True):
+        assert not prescreen and len(idx) % 8 == 0  # padded to the chunk
+        names = np.array([hash(self.objs[i].name) % 97 for i in idx])
+        return types.SimpleNamespace(outcome=names + 10 * (poses[:, 0, 3] > 0))
+
+
+def test_the_ladder_labeller_checks_each_object_in_its_layout_and_returns_outcomes_in_order(monkeypatch):
+    import hgd_jax.sim as sim
+
+    objs = [tiny_world().make(s) for s in tiny_world().object_specs("train")]
+    lay = [sim.Layout.of(o).counts for o in objs]
+    small = tuple(int(c) for c in np.max(lay, axis=0))
+    ladder = (small, tuple(c + 1 for c in small))
+    big = CompoundObject("big", "x", tuple(Primitive("sphere", (0.01,), (0.01 * k, 0, 0)) for k in range(small[1] + 1)))
+    objs = objs + [big]
+    lab = ls.PaddedSimLabeller(sim.default_config(chunk_size=8), objects_per_call=2, layouts=ladder)
+    calls = []
+    monkeypatch.setattr(lab.sim, "make_checker", lambda o, cfg: _FakeChecker(o, calls))
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(objs), 41)
+    poses = np.tile(np.eye(4), (41, 1, 1))
+    poses[:, 0, 3] = rng.normal(size=41)
+    out = lab(objs, idx, poses)
+    want = np.array([hash(objs[i].name) % 97 for i in idx]) + 10 * (poses[:, 0, 3] > 0)
+    np.testing.assert_array_equal(out, want)
+    # every checker: at most objects_per_call real objects, then its layout's padding; one layout each
+    for stack in calls:
+        real = [o for o in stack if o.category != "padding"]
+        assert 1 <= len(real) <= 2 and len(stack) == 2 + 2
+        layout = sim.Layout.union(stack).counts
+        assert all(lab.layout_of(o) == layout for o in real)
+    assert {c[0] for c in lab.calls} == {ladder[1]} | {lab.layout_of(o) for o in objs[:-1]}
+    assert lab.layout_of(big) == ladder[1] and lab.layout_of(objs[0]) == small
+
+
+def test_shards_labelled_in_rounds_equal_shards_labelled_one_by_one(labelled, tmp_path):
+    root, _, run = labelled  # 5 objects in shards of 2: 3 shards
+    lab = Counting()
+    r = ls.label_split(tmp_path, "train", lab, CONFIG, world=tiny_world(), progress=False, round_shards=2)
+    assert r.labelled == run.labelled == [0, 1, 2]
+    ids = [s.object_id for s in tiny_world().object_specs("train")]
+    assert lab.calls == [ids[:4], ids[4:]]  # two rounds: 4 objects, then 1
+    for a, b in zip(run.manifest["shards"], r.manifest["shards"]):
+        assert a["content_sha256"] == b["content_sha256"] and a["num_grasps"] == b["num_grasps"]
+    with pytest.raises(ValueError, match="round_shards"):
+        ls.label_split(tmp_path / "x", "train", lab, CONFIG, world=tiny_world(), progress=False, round_shards=0)

@@ -427,31 +427,48 @@ def prepare_spec(world_kind: str, spec, config: LabelConfig) -> tuple[CompoundOb
     return obj, object_candidates(obj, spec.object_id, config)
 
 
-def label_one_shard(split: str, index: int, specs: Sequence, prepared: Sequence, labeller, settings: dict,
-                    world: WorldSource) -> LabelShard:
-    """Label the prepared (object, candidates) of one shard's ``specs`` in one labeller call.
+def label_shards(split: str, indices: Sequence[int], groups: Sequence[Sequence], prepared: Sequence[Sequence],
+                 labeller, settings: dict, world: WorldSource) -> list:
+    """Label the prepared (object, candidates) of several shards in one labeller call ->
+    [LabelShard per index].
 
-    The candidates are rounded to the stored precision first and the labeller sees the rounded
-    poses, so the shard's poses are the labelled ones."""
-    objects = [o for o, _ in prepared]
-    cands = [c for _, c in prepared]
-    counts = [len(c) for c in cands]
-    grasp_object = np.repeat(np.arange(len(cands)), counts).astype(np.uint16)
+    ``groups[k]``: the specs of shard ``indices[k]``, ``prepared[k]`` their (object,
+    candidates).  The candidates are rounded to the stored precision first and the labeller
+    sees the rounded poses, so the shard's poses are the labelled ones.  One call over many
+    shards lets a layout-sorting labeller (:class:`PaddedSimLabeller`) fill its groups."""
+    objects = [o for prep in prepared for o, _ in prep]
+    cands = [c for prep in prepared for _, c in prep]
+    counts = np.array([len(c) for c in cands], np.int64)
     all_poses = np.concatenate([c.poses for c in cands]) if cands else np.zeros((0, 4, 4))
     position, quat = encode_poses(all_poses)
     poses = decode_poses(position, quat)
+    index = np.repeat(np.arange(len(cands)), counts)
     if len(poses) == 0:
         outcome = np.zeros(0, np.int64)
     else:
-        outcome = np.asarray(run_labeller(labeller, objects, grasp_object.astype(np.int64), poses, cands))
+        outcome = np.asarray(run_labeller(labeller, objects, index, poses, cands))
     if outcome.shape != (len(poses),):
         raise ValueError(f"labeller returned shape {outcome.shape} for {len(poses)} grasps")
-    return LabelShard(split=split, index=int(index), object_ids=tuple(s.object_id for s in specs),
-                      object_families=tuple(s.family for s in specs),
-                      object_seeds=np.array([int(s.seed) for s in specs], np.int64), grasp_object=grasp_object,
-                      position=position, quat=quat, outcome=outcome.astype(np.uint8),
-                      outcome_names=tuple(labeller.outcome_names), success_code=int(labeller.success_code),
-                      settings_hash=config_hash(settings), world=world.name, world_version=world.version)
+    out, o0, g0 = [], 0, 0
+    for i, specs, prep in zip(indices, groups, prepared):
+        n_obj = len(prep)
+        n = int(counts[o0:o0 + n_obj].sum())
+        grasp_object = (index[g0:g0 + n] - o0).astype(np.uint16)
+        out.append(LabelShard(
+            split=split, index=int(i), object_ids=tuple(s.object_id for s in specs),
+            object_families=tuple(s.family for s in specs),
+            object_seeds=np.array([int(s.seed) for s in specs], np.int64), grasp_object=grasp_object,
+            position=position[g0:g0 + n], quat=quat[g0:g0 + n], outcome=outcome[g0:g0 + n].astype(np.uint8),
+            outcome_names=tuple(labeller.outcome_names), success_code=int(labeller.success_code),
+            settings_hash=config_hash(settings), world=world.name, world_version=world.version))
+        o0, g0 = o0 + n_obj, g0 + n
+    return out
+
+
+def label_one_shard(split: str, index: int, specs: Sequence, prepared: Sequence, labeller, settings: dict,
+                    world: WorldSource) -> LabelShard:
+    """:func:`label_shards` of one shard."""
+    return label_shards(split, [index], [specs], [prepared], labeller, settings, world)[0]
 
 
 # --------------------------------------------------------------------------- the labelling run
@@ -482,7 +499,7 @@ def _next_fits(durations: list, elapsed: float, budget_s: float | None) -> bool:
 def label_split(root, split: str, labeller, config: LabelConfig | None = None, *, world: WorldSource | None = None,
                 process_index: int = 0, process_count: int = 1, budget_s: float | None = None,
                 skip: Sequence = (), max_shards: int | None = None, workers: int = 1, progress: bool = True,
-                clock: Callable[[], float] = time.monotonic) -> LabelRun:
+                round_shards: int = 1, clock: Callable[[], float] = time.monotonic) -> LabelRun:
     """Label this process's unfinished shards of ``split`` into ``root``.
 
     Process ``process_index`` of ``process_count`` takes the shards ``i`` with ``i %
@@ -491,13 +508,18 @@ def label_split(root, split: str, labeller, config: LabelConfig | None = None, *
     each new shard, then its entry into ``root/manifest-p<process_index>.json``.  ``budget_s``
     (seconds from the call): no new shard starts when the mean shard time so far says it would
     end after the budget (the shard under way is finished); ``max_shards`` caps the shards
-    labelled.  ``workers`` > 1 prepares the next shard's candidates in that many processes
-    while the labeller runs.  ``clock``: seconds, monotonic.
+    labelled.  ``round_shards``: shards labelled together in one labeller call (a round; the
+    budget, the manifest and the progress advance per round, each shard still written and
+    listed on its own), e.g. 8 for :class:`PaddedSimLabeller`'s layout groups.  ``workers`` > 1
+    prepares the next round's candidates in that many processes while the labeller runs.
+    ``clock``: seconds, monotonic.
     """
     config = config or default_config()
     world = world or resolve_world(config.world)
     if not 0 <= process_index < process_count:
         raise ValueError(f"process_index must be in [0, {process_count}), got {process_index}")
+    if int(round_shards) < 1:
+        raise ValueError(f"round_shards must be >= 1, got {round_shards}")
     t0 = clock()
     root = os.fspath(root)
     os.makedirs(os.path.join(root, "shards"), exist_ok=True)
@@ -522,7 +544,9 @@ def label_split(root, split: str, labeller, config: LabelConfig | None = None, *
     pool = (concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
             if workers > 1 and todo else None)
     remote = functools.partial(prepare_spec, world.name, config=config)  # workers resolve the world by name
-    submit = lambda i: [pool.submit(remote, s) for s in shard_specs(specs, i, config.shard_objects)]  # noqa: E731
+    rounds = [todo[k:k + int(round_shards)] for k in range(0, len(todo), int(round_shards))]
+    submit = lambda rnd: [[pool.submit(remote, s) for s in shard_specs(specs, i, config.shard_objects)]  # noqa: E731
+                          for i in rnd]
 
     def prep(spec):
         obj = world.make(spec)
@@ -535,36 +559,40 @@ def label_split(root, split: str, labeller, config: LabelConfig | None = None, *
         total = sum(len(shard_specs(specs, i, config.shard_objects)) for i in todo) * config.candidates_per_object
         bar = tqdm(total=total, desc=f"label {split} p{process_index}", unit="grasp", unit_scale=True, smoothing=0.1)
     try:
-        ahead = submit(todo[0]) if pool and todo else None
-        for k, i in enumerate(todo):
+        ahead = submit(rounds[0]) if pool and rounds else None
+        for k, rnd in enumerate(rounds):
             if not _next_fits(durations, clock() - t0, budget_s):
                 stopped = True
-                later = todo[k:] + later
+                later = [i for r in rounds[k:] for i in r] + later
                 break
             start = clock()
-            group = shard_specs(specs, i, config.shard_objects)
+            groups = [shard_specs(specs, i, config.shard_objects) for i in rnd]
             if pool:
-                prepared = [f.result() for f in ahead]
-                ahead = submit(todo[k + 1]) if k + 1 < len(todo) else None
+                prepared = [[f.result() for f in fs] for fs in ahead]
+                ahead = submit(rounds[k + 1]) if k + 1 < len(rounds) else None
             else:
-                prepared = [prep(s) for s in group]
+                prepared = [[prep(s) for s in group] for group in groups]
             l0 = clock()
-            shard = label_one_shard(split, i, group, prepared, labeller, settings, world)
+            shards = label_shards(split, rnd, groups, prepared, labeller, settings, world)
             l1 = clock() - l0
             label_s += l1
-            rel = shard_file(split, i)
-            sha, content = save_label_shard(os.path.join(root, rel), shard)
+            for i, group, shard in zip(rnd, groups, shards):
+                rel = shard_file(split, i)
+                sha, content = save_label_shard(os.path.join(root, rel), shard)
+                mine[(split, i)] = dict(split=split, index=i, file=rel, sha256=sha, content_sha256=content,
+                                        num_objects=len(group), num_grasps=len(shard),
+                                        num_success=int(shard.success.sum()),
+                                        bytes=os.path.getsize(os.path.join(root, rel)),
+                                        first_object=group[0].object_id, last_object=group[-1].object_id,
+                                        seconds=round((clock() - start) / len(rnd), 3),
+                                        label_seconds=round(l1 / len(rnd), 3), process_index=process_index)
+                manifest = write()
+                labelled.append(i)
+                grasps += len(shard)
+                if bar is not None:
+                    bar.update(len(shard))
             durations.append(clock() - start)
-            mine[(split, i)] = dict(split=split, index=i, file=rel, sha256=sha, content_sha256=content,
-                                    num_objects=len(group), num_grasps=len(shard), num_success=int(shard.success.sum()),
-                                    bytes=os.path.getsize(os.path.join(root, rel)), first_object=group[0].object_id,
-                                    last_object=group[-1].object_id, seconds=round(durations[-1], 3),
-                                    label_seconds=round(l1, 3), process_index=process_index)
-            manifest = write()
-            labelled.append(i)
-            grasps += len(shard)
             if bar is not None:
-                bar.update(len(shard))
                 bar.set_postfix(shards=f"{len(labelled)}/{len(todo)}", labelled=grasps,
                                 success=f"{manifest['num_success'] / max(1, manifest['num_grasps']):.2f}")
     finally:
@@ -626,46 +654,121 @@ def padding_objects(layout: Sequence[int] = (5, 1, 12, 16), hull_vertices: int =
     return tuple(out)
 
 
+# Geoms per kind (box, sphere, capsule, convex) of the padded layouts, smallest first: over 556
+# random non-blob `train` objects of the world 18 % fit the first, 40 % the second, 20 % the
+# third and 21 % the fourth (docs/labels.md); an object beyond the last gets its own layout.
+DEFAULT_LADDER = ((0, 0, 0, 2), (1, 1, 2, 4), (2, 1, 4, 8), (5, 2, 12, 16))
+
+
+def parse_ladder(text: str) -> tuple:
+    """``"0,0,0,2/1,1,2,4"`` -> ((0, 0, 0, 2), (1, 1, 2, 4)); ValueError on a bad ladder."""
+    try:
+        ladder = tuple(tuple(int(c) for c in step.split(",")) for step in text.split("/") if step.strip())
+    except ValueError:
+        raise ValueError(f"a layout ladder is '/'-separated box,sphere,capsule,convex counts, got {text!r}") from None
+    return check_ladder(ladder)
+
+
+def check_ladder(ladder) -> tuple:
+    ladder = tuple(tuple(int(c) for c in step) for step in ladder)
+    if not ladder:
+        raise ValueError("a layout ladder needs at least one layout")
+    for step in ladder:
+        if len(step) != 4 or min(step) < 0 or max(step) == 0:
+            raise ValueError(f"layout must be 4 non-negative counts (box, sphere, capsule, convex), got {step}")
+    return ladder
+
+
+def ladder_layout(counts: Sequence[int], ladder: Sequence[Sequence[int]]) -> tuple:
+    """The first layout of ``ladder`` that holds an object of geom ``counts`` (per kind), else
+    the kind-wise maximum of the last layout and ``counts`` (a layout of its own)."""
+    counts = tuple(int(c) for c in counts)
+    for step in ladder:
+        if all(c <= s for c, s in zip(counts, step)):
+            return tuple(step)
+    return tuple(max(c, s) for c, s in zip(counts, ladder[-1]))
+
+
 class PaddedSimLabeller(SimLabeller):
     """The MJX labeller (same outcomes as :class:`~hgd_jax.data.generate.SimLabeller`) shaped so
-    that every shard runs one compiled function.
+    that a whole labelling run compiles a few functions, one per layout of a ladder.
 
-    Each call's checker holds the shard's objects, then :func:`padding_objects` (never grasped)
-    repeated up to ``objects_per_call`` + 2 objects, so geom layout, hull array shapes and the
-    stacked object count are the same for every shard (an object beyond ``layout`` grows it
-    and compiles once more); the batch is padded (its last grasp repeated) to a multiple of
-    ``config.chunk_size`` and checked without the collision prescreen, so every chunk has one
-    length.  The antipodal sampler already drops most colliding candidates, so the prescreen
-    would save little here."""
+    Each object goes to the first layout of ``layouts`` that holds its geoms
+    (:func:`ladder_layout`; an object beyond the last grows it and compiles once more); the
+    objects of one layout are checked in groups of ``objects_per_call``, each group's checker
+    holding them and then that layout's :func:`padding_objects` (never grasped) repeated up to
+    ``objects_per_call`` + 2 objects, so geom layout, hull array shapes and the stacked object
+    count are the same for every group of the layout.  Each group's batch is padded (its last
+    grasp repeated) to a multiple of ``config.chunk_size`` and checked without the collision
+    prescreen, so every chunk has one length.  The antipodal sampler already drops most
+    colliding candidates, so the prescreen would save little here.  Every grasp pays the contact
+    pairs of its layout's geoms at every step, so small objects in small layouts are checked
+    many times faster than in one layout for all (docs/labels.md).  A call may hold the objects
+    of several shards (:func:`label_split`'s ``round_shards``), so that every layout gets full
+    groups.  ``layouts`` is one layout (4 counts) or a ladder of them."""
 
     name = "mjx"
 
-    def __init__(self, config=None, objects_per_call: int = 16, layout: Sequence[int] = (5, 1, 12, 16),
+    def __init__(self, config=None, objects_per_call: int = 16, layouts: Sequence = DEFAULT_LADDER,
                  hull_vertices: int = 42):
         super().__init__(config)
+        if int(objects_per_call) < 1:
+            raise ValueError(f"objects_per_call must be >= 1, got {objects_per_call}")
         self.objects_per_call = int(objects_per_call)
-        self.layout = tuple(int(c) for c in layout)
-        self.padding = padding_objects(self.layout, hull_vertices)
+        if len(layouts) and np.ndim(layouts[0]) == 0:
+            layouts = (layouts,)
+        self.layouts = check_ladder(layouts)
+        self.hull_vertices = int(hull_vertices)
+        self._padding: dict = {}
+        self.calls: list = []  # (layout, objects, grasps) of every checker call, in order
 
-    def checker_objects(self, objects: Sequence[CompoundObject]) -> list:
-        objs = list(objects) + list(self.padding)
-        while len(objs) < self.objects_per_call + len(self.padding):
-            objs.append(self.padding[len(objs) % len(self.padding)])
+    def padding(self, layout: Sequence[int]) -> tuple:
+        layout = tuple(layout)
+        if layout not in self._padding:
+            self._padding[layout] = padding_objects(layout, self.hull_vertices)
+        return self._padding[layout]
+
+    def layout_of(self, obj: CompoundObject) -> tuple:
+        return ladder_layout(self.sim.Layout.of(obj).counts, self.layouts)
+
+    def checker_objects(self, objects: Sequence[CompoundObject], layout: Sequence[int] | None = None) -> list:
+        """``objects`` then the padding of ``layout`` (default: the layout of the largest of them)
+        up to ``objects_per_call`` + 2 objects."""
+        if layout is None:
+            layout = ladder_layout(self.sim.Layout.union(objects).counts, self.layouts)
+        pad = self.padding(layout)
+        objs = list(objects) + list(pad)
+        while len(objs) < self.objects_per_call + len(pad):
+            objs.append(pad[len(objs) % len(pad)])
         return objs
 
     def __call__(self, objects: Sequence[CompoundObject], obj_index, poses) -> np.ndarray:
         idx, poses = np.asarray(obj_index, np.int64), np.asarray(poses, np.float64)
         n, chunk = len(poses), int(self.config.chunk_size)
+        out = np.full(n, -1, np.int64)
         if n == 0:
-            return np.zeros(0, np.int64)
-        fill = -n % chunk
-        idx = np.concatenate([idx, np.repeat(idx[-1:], fill)])
-        poses = np.concatenate([poses, np.repeat(poses[-1:], fill, 0)])
-        checker = self.sim.make_checker(self.checker_objects(objects), self.config)
-        return np.asarray(checker.check(idx, poses, prescreen=False).outcome, np.int64)[:n]
+            return out
+        by_layout: dict = {}
+        for i in np.unique(idx):
+            by_layout.setdefault(self.layout_of(objects[i]), []).append(int(i))
+        for layout in sorted(by_layout, key=lambda lay: (sum(lay), lay)):
+            members = by_layout[layout]
+            for g in range(0, len(members), self.objects_per_call):
+                group = members[g:g + self.objects_per_call]
+                rows = np.flatnonzero(np.isin(idx, group))
+                local = np.searchsorted(np.asarray(group), idx[rows])  # group is sorted
+                fill = -len(rows) % chunk
+                li = np.concatenate([local, np.repeat(local[-1:], fill)])
+                lp = np.concatenate([poses[rows], np.repeat(poses[rows[-1:]], fill, 0)])
+                checker = self.sim.make_checker(self.checker_objects([objects[i] for i in group], layout),
+                                                self.config)
+                out[rows] = np.asarray(checker.check(li, lp, prescreen=False).outcome, np.int64)[:len(rows)]
+                self.calls.append((layout, len(group), len(rows)))
+        return out
 
 
-__all__ = ["BYTES_PER_GRASP", "LabelConfig", "LabelRun", "LabelShard", "PaddedSimLabeller", "WorldSource",
-           "decode_poses", "default_config", "encode_poses", "folder_manifests", "label_settings", "label_split",
-           "load_label_shard", "merge", "iter_label_shards", "owner", "padding_objects", "read_label_manifest",
-           "resolve_world", "save_label_shard", "shard_file", "shard_specs"]
+__all__ = ["BYTES_PER_GRASP", "DEFAULT_LADDER", "LabelConfig", "LabelRun", "LabelShard", "PaddedSimLabeller",
+           "WorldSource", "decode_poses", "default_config", "encode_poses", "folder_manifests", "label_settings",
+           "label_shards", "label_split", "ladder_layout", "load_label_shard", "merge", "iter_label_shards", "owner",
+           "padding_objects", "parse_ladder", "read_label_manifest", "resolve_world", "save_label_shard",
+           "shard_file", "shard_specs"]
