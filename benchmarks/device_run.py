@@ -262,7 +262,8 @@ def stage_latency(ctx: StageContext) -> None:
 def stage_latency_fewstep(ctx: StageContext) -> None:
     ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit",
                 "--schedule", *shlex.split(ctx.opt("schedules")),
-                "--grasps", ctx.opt("grasps"), "--objects", "", "--out", ctx.path("latency-fewstep.json")),
+                "--grasps", ctx.opt("grasps"), "--objects", "", "--compute-dtype", ctx.opt("dtype"),
+                "--out", ctx.path("latency-fewstep.json")),
             "latency-fewstep.log")
 
 
@@ -275,7 +276,8 @@ def stage_latency_pallas(ctx: StageContext) -> None:
 def stage_latency_objects(ctx: StageContext) -> None:
     ctx.run(_py("benchmarks.latency", "--model", "paper", "--backbone", "dit",
                 "--schedule", *shlex.split(ctx.opt("schedules")),
-                "--grasps", "", "--objects", ctx.opt("objects"), "--out", ctx.path("latency-dit-objects.json")),
+                "--grasps", "", "--objects", ctx.opt("objects"), "--compute-dtype", ctx.opt("dtype"),
+                "--out", ctx.path("latency-dit-objects.json")),
             "latency-objects.log")
 
 
@@ -539,12 +541,12 @@ STAGES: dict = {
                      {"grasps": "1,10,100,1000", "objects": "32x100", "mlp_grasps": "1,100"}),
     "latency_fewstep": Stage(stage_latency_fewstep, 120, "the DiT with the paper's Langevin schedule and the few-step "
                              "probability-flow sampler, same run, speed-up per case",
-                             {"schedules": "paper,flow,flow-unrolled", "grasps": "1,10,100"}),
+                             {"schedules": "paper,flow,flow-unrolled", "grasps": "1,10,100", "dtype": "float32"}),
     "latency_pallas": Stage(stage_latency_pallas, 100, "the DiT with the fused Pallas kernel (kernel=both: and XLA's, same run)",
                             {"kernel": "pallas", "grasps": "1,10,100"}),
     "latency_objects": Stage(stage_latency_objects, 60, "the DiT at 32 objects x 100 grasps in one call "
                              "(schedules: benchmarks.latency --schedule, e.g. paper,flow)",
-                             {"objects": "32x100", "schedules": "paper"}),
+                             {"objects": "32x100", "schedules": "paper", "dtype": "float32"}),
     "latency_cmdbuf": Stage(stage_latency_cmdbuf, 110, "the DiT plain, then with XLA command buffers; ratio on one card "
                             "(schedules: benchmarks.latency --schedule, e.g. flow-unrolled)",
                             {"grasps": "1,100", "schedules": "paper"}),

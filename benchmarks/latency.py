@@ -250,6 +250,9 @@ def main(argv=None):
                          "(one argument each; names without ':' may be comma-separated)")
     ap.add_argument("--kernel", choices=["xla", "pallas", "both"], default="xla",
                     help="DiT forward: XLA's kernels or the fused Pallas kernel (hgd_jax.nn.fused_dit)")
+    ap.add_argument("--compute-dtype", choices=["float32", "bfloat16", "both"], default="float32",
+                    help="the DiT's token path (ModelConfig.compute_dtype): float32, or bfloat16 matmuls with "
+                         "float32 parameters cast once (XLA kernels only)")
     ap.add_argument("--out", default=None, help="JSON path (default runs/latency/latency-<device>.json)")
     ap.add_argument("--into", default=None,
                     help="also put the run into this card file (e.g. benchmarks/results/latency-h100.json): one "
@@ -300,10 +303,12 @@ def main(argv=None):
         atomic.atomic_write_text(out, json.dumps(record(), indent=1))
 
     kernels = ["xla", "pallas"] if args.kernel == "both" else [args.kernel]
-    variants = [(bb, kn) for bb in backbones for kn in kernels if bb == "dit" or kn == "xla"]
-    for bb, kern in variants:
+    dtypes = ["float32", "bfloat16"] if args.compute_dtype == "both" else [args.compute_dtype]
+    variants = [(bb, kn, dt) for bb in backbones for kn in kernels for dt in dtypes
+                if (bb == "dit" or kn == "xla") and (kn == "xla" or dt == "float32")]
+    for bb, kern, dt in variants:
         cfg = model_lib.ModelConfig(backbone=bb) if args.model == "paper" else model_lib.small_config(backbone=bb)
-        cfg = dataclasses.replace(cfg, kernel=kern)
+        cfg = dataclasses.replace(cfg, kernel=kern, compute_dtype=dt)
         params = model_lib.init(key, cfg)
         cases = [(1, int(g)) for g in args.grasps.split(",") if g]
         if args.objects:
@@ -333,21 +338,23 @@ def main(argv=None):
             calls = sampling.num_calls(sc)
             flops = None if fl is None else n_obj * (fl[0] * calls + fl[1])
             row = {
-                "backbone": bb, "kernel": kern, "schedule": sname, "network_calls": calls,
+                "backbone": bb, "kernel": kern, "compute_dtype": dt, "schedule": sname, "network_calls": calls,
                 "objects": n_obj, "grasps": n_grasp, "median_s": med,
                 "p10_s": float(np.percentile(times, 10)), "p90_s": float(np.percentile(times, 90)),
                 "min_s": min(times), "compile_s": compile_s, "flops": flops,
                 "xla_whole_call_flops": _flops(compiled),
                 "tflops_per_s": None if flops is None else flops / med / 1e12,
             }
-            row.update(reference_ratios(args.model, sname, args.points, on_cpu, bb, n_obj, n_grasp, med, calls))
-            first = [r for r in rows if r["schedule"] == names[0] and (r["backbone"], r["kernel"], r["objects"],
-                                                                        r["grasps"]) == (bb, kern, n_obj, n_grasp)]
+            if dt == "float32":  # the references time float32 networks
+                row.update(reference_ratios(args.model, sname, args.points, on_cpu, bb, n_obj, n_grasp, med, calls))
+            first = [r for r in rows if r["schedule"] == names[0] and (r["backbone"], r["kernel"], r["compute_dtype"],
+                                                                        r["objects"], r["grasps"])
+                     == (bb, kern, dt, n_obj, n_grasp)]
             if sname != names[0] and first:
                 row[f"speedup_over_{names[0]}"] = first[0]["median_s"] / med
             rows.append(row)
             write_json()
-            print(f"{bb:4s} {kern:6s} {sname:6s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
+            print(f"{bb:4s} {kern:6s} {dt:8s} {sname:6s} {n_obj:3d} obj x {n_grasp:5d} grasps: median {med*1e3:9.2f} ms "
                   f"(p10 {row['p10_s']*1e3:.2f}, p90 {row['p90_s']*1e3:.2f}), compile {compile_s:.1f} s", flush=True)
 
     desc = ", ".join(f"{n} ({sampling.num_calls(c)} network calls)" for n, c in schedules.items())
@@ -357,10 +364,10 @@ def main(argv=None):
                for bb in backbones for g in (1, 10, 100) for n, c in schedules.items()):
         print(f"(no reference ratios: the paper's and the authors' times are for --model paper --schedule paper "
               f"--points {REFERENCE_POINTS})")
-    hdr = (f"| backbone | kernel | schedule | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | "
+    hdr = (f"| backbone | kernel | dtype | schedule | objects x grasps | median ms | p10-p90 ms | compile s | GFLOP/call | "
            f"TFLOP/s | {names[0]} / this | paper/ours |")
     print(hdr)
-    print("|" + "---|" * 11)
+    print("|" + "---|" * 12)
     for r in rows:
         ratio = r.get("paper_1_grasp_over_ours") or r.get("paper_100_grasps_over_ours")
         extra = f"{ratio:.2f}x" if ratio else "-"
@@ -371,7 +378,7 @@ def main(argv=None):
         tf = "-" if r["tflops_per_s"] is None else f"{r['tflops_per_s']:.2f}"
         sp = r.get(f"speedup_over_{names[0]}")
         sp = f"{sp:.2f}x" if sp else "-"
-        print(f"| {r['backbone']} | {r['kernel']} | {r['schedule']} | {r['objects']} x {r['grasps']} | "
+        print(f"| {r['backbone']} | {r['kernel']} | {r.get('compute_dtype', 'float32')} | {r['schedule']} | {r['objects']} x {r['grasps']} | "
               f"{r['median_s']*1e3:.2f} | {r['p10_s']*1e3:.2f}-{r['p90_s']*1e3:.2f} | {r['compile_s']:.1f} | {gf} | {tf} | "
               f"{sp} | {extra} |")
     write_json()
