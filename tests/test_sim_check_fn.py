@@ -146,3 +146,27 @@ def test_check_grasps_validates_before_building(monkeypatch):
         sim.check_grasps(BOX, np.zeros((2, 3, 4)))
     with pytest.raises(ValueError, match="rigid"):
         sim.check_grasps(BOX, np.zeros((2, 4, 4)))
+
+
+def test_the_start_state_does_not_depend_on_the_model_that_seeded_d0():
+    # _Scene seeds d0 with its last model (so padded checkers share one compiled forward); every
+    # object's start state must be what it is when d0 comes from that object's own model
+    from hgd_jax.shapes import CompoundObject, Primitive
+    from hgd_jax.sim import mjx_adapter, protocol
+
+    rng = np.random.default_rng(0)
+    hulls = [CompoundObject(f"hull{k}", "test", (Primitive("convex", (), (0.0, 0.0, 0.0),
+                                                           vertices=rng.uniform(-0.03, 0.03, (12, 3))),),
+                            density=300.0 + 200 * k) for k in range(2)]
+    scene = protocol._Scene(hulls, sim.default_config(chunk_size=8))
+    mx = [mjx_adapter.put_model(m) for m in scene.mj_models]
+    start = jax.jit(protocol._start_state, static_argnums=2)
+    pos, quat = jnp.array([0.0, 0.0, 0.1]), jnp.array([0.9, 0.1, 0.3, 0.3]) / jnp.linalg.norm(
+        jnp.array([0.9, 0.1, 0.3, 0.3]))
+    for i, m in enumerate(mx):
+        own = jax.jit(protocol.mjx.forward)(m, mjx_adapter.make_data(m))
+        a, pa = start(m, scene.d0, scene.index, pos, quat)
+        b, pb = start(m, own, scene.index, pos, quat)
+        np.testing.assert_array_equal(pa, pb)
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(x, y)

@@ -256,6 +256,9 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
     )
 
 
+_forward = jax.jit(mjx.forward)  # one jit object: its cache serves every scene
+
+
 class _ChunkStatic:
     """The static part of a check's traced function (config, scene addresses, which model
     leaves vary per object), hashable by value: checkers of objects with one layout share one
@@ -346,8 +349,12 @@ class _Scene:
         self.index = SceneIndex(self.mj_models[0])
         mx = [mjx_adapter.put_model(m) for m in self.mj_models]
         self.model, varies = stack_models(mx)
-        template = mx[0]
-        d0 = jax.jit(mjx.forward)(template, mjx_adapter.make_data(template))
+        # d0 only seeds _start_state (which sets qpos and ctrl and runs forward with each object's
+        # own model), so any model of the layout serves; the last one, because a labeller's
+        # checkers all end with the same padding object (label_shards.PaddedSimLabeller), whose
+        # static model fields then hit the compiled forward instead of compiling it per checker.
+        template = mx[-1]
+        d0 = _forward(template, mjx_adapter.make_data(template))
         geom = np.asarray(mjx_adapter.contact_geom(d0))
         self.n_contacts = geom.shape[0]
         in_l = np.isin(geom, self.index.left_geoms).any(1)
