@@ -510,6 +510,8 @@ def stage_label(ctx: StageContext) -> None:
             "--pad-layout", ctx.opt("pad_layout"), "--round-shards", ctx.opt("round_shards"), "--budget-s", f"{budget:.0f}", *_given(sim_chunk_size=ctx.opt("chunk"), max_shards=ctx.opt("max_shards"))]
     if skip and (Path(skip).is_file() or (REPO / skip).is_file()):
         args += ["--skip-manifest", skip]
+    if ctx.opt("sim_set"):  # e.g. "max_geom_pairs=8 max_contact_points=48": SimConfig fields
+        args += ["--sim-set", *shlex.split(ctx.opt("sim_set"))]
     ctx.run(_py("experiments.make_dataset", *args, "--out", ctx.path("labels/"), "--stats-out", ctx.path("label.json")),
             "label.log", env=_jax_cache_env())
     if not ctx.dry_run:
@@ -583,7 +585,7 @@ STAGES: dict = {
     "label": Stage(stage_label, 480, "world shards MJX-labelled into labels/ to the stage's end (skip: a carried manifest)",
                    {"split": "train", "shard_objects": "16", "candidates": "1024", "labeller": "mjx",
                     "world_source": "auto", "workers": "14", "chunk": "8192",
-                    "pad_layout": "0,0,0,2/1,1,2,4/2,1,4,8/5,2,12,16", "round_shards": "4",
+                    "pad_layout": "0,0,0,2/1,1,2,4/2,1,4,8/5,2,12,16", "round_shards": "4", "sim_set": "",
                     "max_shards": "", "skip": "data/labels/manifest.json"}),
     "jax_cache": Stage(stage_jax_cache, 30, "save the persistent compilation cache to jax_cache.tgz (list it last)",
                        {"max_mb": "15"}),

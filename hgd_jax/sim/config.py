@@ -49,6 +49,12 @@ class SimConfig:
     lift + shake counts as slipped even if both fingers still touch it (set them to inf
     for ACRONYM's plain "still between the fingers"); ``max_speed`` m/s flags unstable runs.  ``substeps`` physics steps
     make one scan tick; ``chunk_size`` grasps run per vmapped call.
+    MJX contact budget (the MJCF's ``max_geom_pairs`` / ``max_contact_points`` custom numerics,
+    read by MJX only; -1: no cap): ``max_geom_pairs`` keeps, per collision function (geom type
+    pair), the pairs nearest by bounding sphere before the narrow phase; ``max_contact_points``
+    keeps, per condim, the deepest contacts.  Every trial otherwise pays the contact slots of
+    every hand-object geom pair of its layout at every step (docs/labels.md); a cap changes
+    which contacts exist, so check it against the plain-MuJoCo reference before labelling.
     """
 
     timestep: float = 0.004
@@ -84,6 +90,8 @@ class SimConfig:
     slip_angle: float = 0.785
     max_speed: float = 20.0
     max_hull_vertices: int = 32
+    max_geom_pairs: int = -1
+    max_contact_points: int = -1
     chunk_size: int = 256
 
     def __post_init__(self):
@@ -105,6 +113,10 @@ class SimConfig:
         for k in ("substeps", "solver_iterations", "ls_iterations", "chunk_size", "max_hull_vertices"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1")
+        for k in ("max_geom_pairs", "max_contact_points"):
+            v = getattr(self, k)
+            if int(v) != v or not (v == -1 or v >= 1):
+                raise ValueError(f"SimConfig.{k} must be -1 (no cap) or an integer >= 1, got {v!r}")
         if not (np.isfinite(self.min_mass) and self.min_mass >= 0):
             raise ValueError(f"SimConfig.min_mass must be finite and >= 0, got {self.min_mass!r}")
         g = np.asarray(self.gravity_dir, float)

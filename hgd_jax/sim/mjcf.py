@@ -72,6 +72,15 @@ def hand_xml(cfg: SimConfig) -> str:
     </body>"""
 
 
+def _contact_budget_xml(cfg: SimConfig) -> str:
+    """MJX's contact caps as custom numerics (plain MuJoCo keeps them as data only)."""
+    caps = [(k, int(getattr(cfg, k))) for k in ("max_geom_pairs", "max_contact_points") if getattr(cfg, k) != -1]
+    if not caps:
+        return ""
+    rows = "".join(f'\n    <numeric name="{k}" data="{v}"/>' for k, v in caps)
+    return f"\n  <custom>{rows}\n  </custom>"
+
+
 def scene_xml(cfg: SimConfig, object_assets: str, object_body: str) -> str:
     """Full MJCF: options, hand, one free object body (gravity is applied by the protocol)."""
     return f"""<mujoco model="hgd_grasp_check">
@@ -81,7 +90,7 @@ def scene_xml(cfg: SimConfig, object_assets: str, object_body: str) -> str:
     <flag warmstart="enable" multiccd="{'enable' if cfg.multiccd else 'disable'}"/>
   </option>
   <asset>{object_assets}
-  </asset>
+  </asset>{_contact_budget_xml(cfg)}
   <worldbody>{hand_xml(cfg)}{object_body}
   </worldbody>
   <actuator>

@@ -190,7 +190,8 @@ def contact_pos(d) -> jax.Array:
 
 
 def contact_geom(d) -> jax.Array:
-    """Geom id pairs (ncon, 2) of the contact buffer's slots (fixed per model)."""
+    """Geom id pairs (ncon, 2) of the contact buffer's slots (fixed per model, unless
+    ``SimConfig.max_geom_pairs`` / ``max_contact_points`` cap them: then chosen per step)."""
     return d._impl.contact.geom
 
 

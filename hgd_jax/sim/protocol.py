@@ -175,7 +175,17 @@ def _start_state(m, d0, idx: SceneIndex, obj_pos, obj_quat):
 
 def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_quat, gdir):
     """Run the protocol for one grasp; returns the per-grasp result fields (traced)."""
-    left_mask, right_mask = masks
+    capped = cfg.max_geom_pairs != -1 or cfg.max_contact_points != -1
+
+    def finger_masks(d):
+        """Which contact slots are the left / right finger's: fixed per model, unless a contact
+        cap picks the slots' geom pairs anew at every step."""
+        if not capped:
+            return masks
+        geom = mjx_adapter.contact_geom(d)  # (ncon, 2)
+        return (jnp.isin(geom, jnp.asarray(idx.left_geoms)).any(1),
+                jnp.isin(geom, jnp.asarray(idx.right_geoms)).any(1))
+
     hq, hd = jnp.asarray(idx.hand_qpos), jnp.asarray(idx.hand_dof)
     d, penetration = _start_state(m, d0, idx, obj_pos, obj_quat)
     com0, quat0 = d.xipos[idx.obj_body], d.xquat[idx.obj_body]
@@ -183,6 +193,7 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
 
     def touches(d):
         dist = mjx_adapter.contact_dist(d)
+        left_mask, right_mask = finger_masks(d)
         dl = jnp.min(jnp.where(left_mask, dist, jnp.inf))
         dr = jnp.min(jnp.where(right_mask, dist, jnp.inf))
         return (dl < cfg.touch_dist) & (dr < cfg.touch_dist)
@@ -216,6 +227,7 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
 
     def finger_contact(d):
         """Any finger geom in penetrating contact with the object (last step's contacts)."""
+        left_mask, right_mask = finger_masks(d)
         return jnp.any((left_mask | right_mask) & (mjx_adapter.contact_dist(d) < 0.0))
 
     d1, v1, touched = run_phase(d, cfg.n_ticks(cfg.close_time), 0.0, False)
