@@ -21,7 +21,6 @@ and antipodal candidates on thin procedural objects (``--agree-thin``), reported
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -210,7 +209,7 @@ def main(argv=None):
           f" steps of {cfg.timestep * 1e3:g} ms per trial", flush=True)
     report = dict(device=dev, device_str=str(jax.devices()[0]), jax=jax.__version__, mujoco=mujoco.__version__,
                   python=platform.python_version(), cpu_count=os.cpu_count(),
-                  config=dataclasses.asdict(cfg))
+                  config=sim.config_record(cfg))
     save = lambda: atomic.atomic_write_text(out, json.dumps(report, indent=1))  # after each part
     if not args.skip_throughput:
         def save_part(part):

@@ -61,6 +61,7 @@ from hgd_jax.demos import cases as cases_lib
 from hgd_jax.demos import scoring
 from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.sim.config import config_record as sim_config_record
 
 SMALL_CATEGORIES = ("knife", "mug", "bottle")
 
@@ -185,7 +186,7 @@ def run_benchmark(args, sink=lambda res: None) -> dict:
                     "select_knobs": {k: float(v) for k, v in select_knobs._asdict().items()},
                     "keys": "fold_in(PRNGKey(seed), crc32(method)), split per case",
                     "sampler": dataclasses.asdict(sampler_cfg), "knobs": knobs_dict(knobs), "sim": args.sim,
-                    "sim_config": dataclasses.asdict(sim_cfg),
+                    "sim_config": sim_config_record(sim_cfg),
                     "num_points": args.num_points, "mano": args.mano,
                     "demo_set": demo_meta,
                     "num_cases": len(cases), "categories": sorted(set(cats_of)),

@@ -155,7 +155,7 @@ def run_settings(args):
     objs = [make_object(c, s) for c, s in inst]
     sim_cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(args.sim_set))
     settings = {"split": args.split, "checkpoint": os.path.relpath(path), "checkpoint_sha256": file_sha256(path),
-                "labeller": "mujoco", "sim_config": dataclasses.asdict(sim_cfg), "grasps_per_object": args.grasps,
+                "labeller": "mujoco", "sim_config": sim.config_record(sim_cfg), "grasps_per_object": args.grasps,
                 "points": args.points, "objects": [f"{c}_{s}" for c, s in inst],
                 "demo_set": None, "demo_seed": args.demo_seed}
     if args.demos:

@@ -33,7 +33,6 @@ The test split is never used for training or tuning.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import functools
 import json
@@ -60,6 +59,7 @@ from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.objects import make_object, object_split, sample_surface
 from hgd_jax.objects.mesh_io import UNIT_SCALE
 from hgd_jax.sim import cpu_deadlock
+from hgd_jax.sim.config import config_record as sim_config_record
 
 PAPER = {"dit": 80.65, "mlp": 71.35}
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
@@ -197,7 +197,7 @@ def main(argv=None) -> int:
     check, labeller = make_check(objs, args.labeller, sim_cfg)
     print(f"{len(objs)} test objects x {args.grasps} grasps; labeller {labeller}; device {jax.devices()[0].device_kind}",
           file=sys.stderr)
-    results = {"device": jax.devices()[0].device_kind, "labeller": labeller, "sim_config": dataclasses.asdict(sim_cfg),
+    results = {"device": jax.devices()[0].device_kind, "labeller": labeller, "sim_config": sim_config_record(sim_cfg),
                "grasps_per_object": args.grasps,
                "objects": [f"{c}_{s}" for c, s in inst], "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
                "backbones": {}}
@@ -534,7 +534,7 @@ def run_meshes(args) -> int:
     check, labeller = make_object_check(args.labeller, sim_cfg)
     settings = {"format": 1, "params_sha256": file_sha256(params_path), "grasps": args.grasps, "points": points,
                 "seed": args.seed, "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
-                "labeller": labeller, "sim_config": dataclasses.asdict(sim_cfg), "scale": args.scale,
+                "labeller": labeller, "sim_config": sim_config_record(sim_cfg), "scale": args.scale,
                 "units": args.units, "cache_dir": args.cache_dir, "mode": "real_val" if args.real_val else "meshes"}
     work = os.path.join(args.work_dir, config_hash(settings)[:16])
     rows, todo = {}, []

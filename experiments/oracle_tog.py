@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import json
 import os
 import sys
@@ -34,6 +33,7 @@ from hgd_jax.demos import cases as cases_lib, scoring
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.metrics import task_compliance
 from hgd_jax.objects.antipodal import sample_antipodal
+from hgd_jax.sim.config import config_record as sim_config_record
 
 
 def oracle(cases, num_candidates: int, sim_per_demo: int, sim: str, seed: int, progress: bool = True,
@@ -128,7 +128,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     rows = oracle(cases, args.num_candidates, args.sim_per_demo, args.sim, args.seed, progress=not args.quiet,
                   sim_cfg=sim_cfg)
-    meta = {"split": args.split, "sim": args.sim, "sim_config": dataclasses.asdict(sim_cfg), "num_candidates": args.num_candidates,
+    meta = {"split": args.split, "sim": args.sim, "sim_config": sim_config_record(sim_cfg), "num_candidates": args.num_candidates,
             "sim_per_demo": args.sim_per_demo, "seed": args.seed, "backend": jax.default_backend(),
             "seconds": time.perf_counter() - t0, "argv": sys.argv[1:] if argv is None else list(argv),
             "demo_set": cases_lib.demo_set_meta(args.demos)}

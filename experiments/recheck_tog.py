@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import json
 import sys
 import time
@@ -30,6 +29,7 @@ from hgd_jax.demos import cases as cases_lib
 from hgd_jax.demos import scoring
 from hgd_jax.hand import loader as hand_loader
 from hgd_jax.hand.builtin import builtin_hand
+from hgd_jax.sim.config import config_record as sim_config_record
 
 # per-case keys that summarize_method writes itself; the rest are the method's extras
 _OWN_KEYS = {"object", "task", "part", "outcome", "compliant", "time", "demo_region_on_part", "region_ok",
@@ -108,7 +108,7 @@ def recheck(res: dict, cases, sim: str, methods=None, chunk_size: int | None = N
     out = copy.deepcopy(res)
     out["meta"]["sim"] = sim
     out["meta"]["rechecked_from"] = {"sim": res["meta"]["sim"], "seconds_sim": t_sim}
-    out["meta"]["sim_config"] = dataclasses.asdict(sim_cfg)
+    out["meta"]["sim_config"] = sim_config_record(sim_cfg)
     out["methods"] = {}
     for mi, m in enumerate(methods):
         old = res["methods"][m]

@@ -38,6 +38,7 @@ from hgd_jax.demos import cases as cases_lib
 from hgd_jax.demos import scoring
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.sim import OUTCOME_NAMES, SUCCESS
+from hgd_jax.sim.config import config_record as sim_config_record
 
 SPLIT = "val"
 
@@ -121,7 +122,7 @@ def main(argv=None) -> dict:
     rules = choose(loss, pen, args.clear_mm * 1e-3)
     held = outcome == SUCCESS
     res = {"meta": {"split": SPLIT, "backend": jax.default_backend(), "device": str(jax.devices()[0]),
-                    "params": src, "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim, "sim_config": dataclasses.asdict(sim_cfg),
+                    "params": src, "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim, "sim_config": sim_config_record(sim_cfg),
                     "num_grasps": N, "num_cases": C, "clear_mm": args.clear_mm, "seed": args.seed,
                     "demo_set": cases_lib.demo_set_meta(args.demos), "seconds": {"sample": t_sample, "sim": t_sim},
                     "argv": sys.argv[1:] if argv is None else list(argv)},

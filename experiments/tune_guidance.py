@@ -38,6 +38,7 @@ from hgd_jax.demos import dataset as demo_data
 from hgd_jax.demos import scoring
 from hgd_jax.hand.builtin import builtin_hand
 from hgd_jax.sim import OUTCOME_NAMES
+from hgd_jax.sim.config import config_record as sim_config_record
 
 # The swept knobs: (knob field, --option dest, key tag, always in the key, report column).  Optional
 # tags enter a setting's key only when that knob is off its default, so older keys stay valid.
@@ -227,7 +228,7 @@ def main(argv=None) -> dict:
     cats = sorted({c.record.spec.category for c in cases})
     meta = {"split": SPLIT, "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
             "params": src, "model": cfg.to_dict(), "sampler": dataclasses.asdict(sampler_cfg), "sim": args.sim,
-            "sim_config": dataclasses.asdict(sim_cfg),
+            "sim_config": sim_config_record(sim_cfg),
             "num_points": args.num_points, "seed": args.seed, "method": args.method,
             "demo_set": cases_lib.demo_set_meta(args.demos),
             "num_cases": len(cases), "categories": cats, "tasks": sorted({c.record.spec.task for c in cases}),

@@ -12,7 +12,7 @@ import pytest
 
 from hgd_jax import files
 from hgd_jax.data import label_shards as ls
-from hgd_jax.data.generate import GeometricLabeller, MujocoLabeller
+from hgd_jax.data.generate import GeometricLabeller, MujocoLabeller, SimLabeller
 from hgd_jax.shapes import CompoundObject, Primitive
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -365,3 +365,16 @@ def test_shards_labelled_in_rounds_equal_shards_labelled_one_by_one(labelled, tm
         assert a["content_sha256"] == b["content_sha256"] and a["num_grasps"] == b["num_grasps"]
     with pytest.raises(ValueError, match="round_shards"):
         ls.label_split(tmp_path / "x", "train", lab, CONFIG, world=tiny_world(), progress=False, round_shards=0)
+
+
+def test_the_contact_budget_enters_the_settings_only_when_it_is_set():
+    # label shards and results recorded before the budget fields existed keep their hashes
+    import hgd_jax.sim as sim
+    from hgd_jax.data.dataset import config_hash
+
+    world = tiny_world()
+    plain = ls.label_settings(CONFIG, SimLabeller(sim.default_config()), world)
+    capped = ls.label_settings(CONFIG, SimLabeller(sim.default_config(max_contact_points=48)), world)
+    assert "max_contact_points" not in plain["sim"] and "max_geom_pairs" not in plain["sim"]
+    assert capped["sim"]["max_contact_points"] == 48 and "max_geom_pairs" not in capped["sim"]
+    assert config_hash(plain) != config_hash(capped)

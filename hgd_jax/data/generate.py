@@ -36,7 +36,7 @@ class SimLabeller:
         self.success_code = int(sim.SUCCESS)
 
     def settings(self) -> dict:
-        return {"labeller": self.name, "sim": dataclasses.asdict(self.config)}
+        return {"labeller": self.name, "sim": self.sim.config_record(self.config)}
 
     def __call__(self, objects: Sequence[CompoundObject], obj_index, poses) -> np.ndarray:
         checker = self.sim.make_checker(list(objects), self.config)

@@ -46,7 +46,7 @@ checker), ``reference`` (plain MuJoCo), ``objects`` / ``mjcf`` (scene building),
 Protocol and design notes: ``docs/sim.md``.
 """
 from hgd_jax.sim.config import (COLLISION, NO_CONTACT, OUTCOME_NAMES, SLIPPED, SUCCESS, UNSTABLE, GraspResult,
-                                SimConfig, default_config, parse_override, parse_overrides)
+                                SimConfig, config_record, default_config, parse_override, parse_overrides)
 from hgd_jax.sim.mjx_adapter import UnsupportedMJXError
 from hgd_jax.sim.decomposition import DecompositionConfig, decompose
 from hgd_jax.sim.objects import Layout, from_trimesh
@@ -54,5 +54,5 @@ from hgd_jax.sim.protocol import GraspChecker, check_grasps, make_check_fn, make
 from hgd_jax.sim.reference import reference_check
 
 __all__ = ["COLLISION", "NO_CONTACT", "OUTCOME_NAMES", "SLIPPED", "SUCCESS", "UNSTABLE", "GraspResult", "SimConfig",
-           "default_config", "Layout", "from_trimesh", "DecompositionConfig", "decompose", "GraspChecker", "check_grasps", "make_check_fn",
+           "config_record", "default_config", "Layout", "from_trimesh", "DecompositionConfig", "decompose", "GraspChecker", "check_grasps", "make_check_fn",
            "make_checker", "reference_check", "UnsupportedMJXError", "parse_override", "parse_overrides"]

@@ -144,6 +144,21 @@ def default_config(**overrides) -> SimConfig:
     return SimConfig(**overrides)
 
 
+# Fields a record leaves out while they hold these values (their "off"), so that results and
+# label shards recorded before the fields existed keep their settings and hashes.
+_RECORDED_WHEN_SET = {"max_geom_pairs": -1, "max_contact_points": -1}
+
+
+def config_record(cfg: SimConfig) -> dict:
+    """``dataclasses.asdict(cfg)`` without the contact-budget fields while they are off: what
+    results, manifests and settings hashes record of a check's config."""
+    out = dataclasses.asdict(cfg)
+    for k, off in _RECORDED_WHEN_SET.items():
+        if out.get(k) == off:
+            del out[k]
+    return out
+
+
 class OverrideError(ValueError):
     """A bad ``FIELD=VALUE`` override of a :class:`SimConfig` field."""
 
