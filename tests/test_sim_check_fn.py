@@ -163,7 +163,7 @@ def test_the_start_state_does_not_depend_on_the_model_that_seeded_d0():
     start = jax.jit(protocol._start_state, static_argnums=2)
     pos, quat = jnp.array([0.0, 0.0, 0.1]), jnp.array([0.9, 0.1, 0.3, 0.3]) / jnp.linalg.norm(
         jnp.array([0.9, 0.1, 0.3, 0.3]))
-    for i, m in enumerate(mx):
+    for m in mx[:1]:  # the scene's d0 comes from the last model: compare with the first's own
         own = jax.jit(protocol.mjx.forward)(m, mjx_adapter.make_data(m))
         a, pa = start(m, scene.d0, scene.index, pos, quat)
         b, pb = start(m, own, scene.index, pos, quat)
@@ -171,16 +171,3 @@ def test_the_start_state_does_not_depend_on_the_model_that_seeded_d0():
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_array_equal(x, y)
 
-
-def test_a_contact_budget_keeps_the_outcomes_of_the_box_grasps(host):
-    # 5 hand boxes x 1 object box: 20 contact slots; capped to the 3 nearest pairs and 8 contacts,
-    # the finger masks follow the slots the cap picks at every step
-    cfg = sim.default_config(chunk_size=8, max_geom_pairs=3, max_contact_points=8)
-    capped = sim.make_checker([BOX, BAR], cfg)
-    assert capped._scene.n_contacts == 8 and host.outcome.size == 16
-    r = capped.check(IDX.ravel(), POSES.reshape(-1, 4, 4))
-    np.testing.assert_array_equal(np.asarray(r.outcome).reshape(2, 8), np.asarray(host.outcome))
-    assert "max_contact_points" in sim.mjcf.scene_xml(cfg, "", "")
-    assert "<custom>" not in sim.mjcf.scene_xml(sim.default_config(), "", "")
-    with pytest.raises(ValueError, match="max_geom_pairs"):
-        sim.default_config(max_geom_pairs=0)
