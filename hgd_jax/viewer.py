@@ -558,13 +558,16 @@ def screenshot(url: str, path, *, size=(1280, 800), wait_for_text: str | None = 
                                 f"{', '.join(CHROMIUM_NAMES)} on PATH); on Debian: apt-get install -y chromium")
     w, h = (int(x) for x in size)
     deadline = time.monotonic() + timeout_s
-    with tempfile.TemporaryDirectory(prefix="hgd-chromium-") as tmp:
+    # Chromium's helpers may still touch the profile for a moment after the group is stopped:
+    # a leftover temporary folder is no reason to lose the screenshot
+    with tempfile.TemporaryDirectory(prefix="hgd-chromium-", ignore_cleanup_errors=True) as tmp:
         cmd = [exe, "--headless", "--no-sandbox", "--disable-dev-shm-usage", "--hide-scrollbars",
                "--use-gl=swiftshader", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                "--ignore-gpu-blocklist", "--no-first-run", "--no-default-browser-check", "--mute-audio",
                "--remote-debugging-port=0", f"--user-data-dir={os.path.join(tmp, 'profile')}",
                f"--window-size={w},{h}", "about:blank"]
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)  # its own process group: helpers stop with it
         lines = []
         try:
             ws_url = None
@@ -607,13 +610,24 @@ def screenshot(url: str, path, *, size=(1280, 800), wait_for_text: str | None = 
             finally:
                 dev.close()
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            _stop_group(proc)
     return atomic_write(path, lambda f: f.write(data))
+
+
+def _stop_group(proc: subprocess.Popen) -> None:
+    """SIGTERM to the process group of ``proc`` (Chromium and its helpers), SIGKILL after 10 s."""
+    import signal
+
+    for sig, wait_s in ((signal.SIGTERM, 10), (signal.SIGKILL, None)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=wait_s)
+            break
+        except subprocess.TimeoutExpired:
+            continue
 
 
 def serve(scene: ViewerScene, *, host: str = "127.0.0.1", port: int = 8080, frame: int = -1,

@@ -149,25 +149,19 @@ def test_check_grasps_validates_before_building(monkeypatch):
 
 
 def test_the_start_state_does_not_depend_on_the_model_that_seeded_d0():
-    # _Scene seeds d0 with its last model (so padded checkers share one compiled forward); every
-    # object's start state must be what it is when d0 comes from that object's own model
-    from hgd_jax.shapes import CompoundObject, Primitive
+    # _Scene seeds d0 with its last model (so padded checkers share one compiled forward); the
+    # first object's start state must be what it is when d0 comes from its own model
     from hgd_jax.sim import mjx_adapter, protocol
 
-    rng = np.random.default_rng(0)
-    hulls = [CompoundObject(f"hull{k}", "test", (Primitive("convex", (), (0.0, 0.0, 0.0),
-                                                           vertices=rng.uniform(-0.03, 0.03, (12, 3))),),
-                            density=300.0 + 200 * k) for k in range(2)]
-    scene = protocol._Scene(hulls, sim.default_config(chunk_size=8))
-    mx = [mjx_adapter.put_model(m) for m in scene.mj_models]
+    scene = protocol._Scene([BOX, BAR], sim.default_config(chunk_size=8))
+    m = mjx_adapter.put_model(scene.mj_models[0])
+    own = protocol._forward(m, mjx_adapter.make_data(m))
     start = jax.jit(protocol._start_state, static_argnums=2)
-    pos, quat = jnp.array([0.0, 0.0, 0.1]), jnp.array([0.9, 0.1, 0.3, 0.3]) / jnp.linalg.norm(
-        jnp.array([0.9, 0.1, 0.3, 0.3]))
-    for m in mx[:1]:  # the scene's d0 comes from the last model: compare with the first's own
-        own = jax.jit(protocol.mjx.forward)(m, mjx_adapter.make_data(m))
-        a, pa = start(m, scene.d0, scene.index, pos, quat)
-        b, pb = start(m, own, scene.index, pos, quat)
-        np.testing.assert_array_equal(pa, pb)
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            np.testing.assert_array_equal(x, y)
-
+    q = np.array([0.9, 0.1, 0.3, 0.3])
+    pos, quat = jnp.array([0.0, 0.0, 0.1]), jnp.asarray(q / np.linalg.norm(q))
+    a, pa = start(m, scene.d0, scene.index, pos, quat)
+    b, pb = start(m, own, scene.index, pos, quat)
+    assert not np.array_equal(np.asarray(scene.d0.qacc), np.asarray(own.qacc))  # the two seeds differ
+    np.testing.assert_array_equal(pa, pb)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
