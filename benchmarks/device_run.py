@@ -37,13 +37,14 @@ import json
 import os
 import shlex
 import shutil
-import signal
 import subprocess
 import sys
 import tarfile
 import time
 from pathlib import Path
 from typing import Callable, Mapping, NamedTuple
+
+from hgd_jax.processes import stop_group
 
 REPO = Path(__file__).resolve().parent.parent
 # The carried cp312 wheels: what the lent machine's Python 3.12 lacks (JAX, numpy, scipy, optax
@@ -166,7 +167,7 @@ class StageContext:
                 r.returncode = p.wait(timeout=max(0.0, t0 + limit - time.monotonic()))
                 r.timed_out = False
             except subprocess.TimeoutExpired:
-                _kill_group(p)
+                stop_group(p, kill_wait_s=5)
             r.seconds = time.monotonic() - t0
             _print_tail(self.out_dir / r.log)
         self.commands += records
@@ -183,20 +184,6 @@ class Stage:
 
 def _log(msg: str) -> None:
     print(msg, flush=True)
-
-
-def _kill_group(p: subprocess.Popen) -> None:
-    """End the process group this runner started for ``p`` (TERM, then KILL after 10 s)."""
-    for sig, wait_s in ((signal.SIGTERM, 10), (signal.SIGKILL, 5)):
-        try:
-            os.killpg(p.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            p.wait(timeout=wait_s)
-            return
-        except subprocess.TimeoutExpired:
-            continue
 
 
 def _print_tail(path: Path, lines: int = 8, width: int = 300) -> None:

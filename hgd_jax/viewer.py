@@ -43,6 +43,7 @@ import numpy as np
 
 from hgd_jax import gripper, viz
 from hgd_jax.atomic import atomic_write
+from hgd_jax.processes import stop_group
 
 NOT_CHECKED = -1  # outcome code of a grasp whose simulated check did not run
 SCENE_FILE_VERSION = 1
@@ -610,24 +611,8 @@ def screenshot(url: str, path, *, size=(1280, 800), wait_for_text: str | None = 
             finally:
                 dev.close()
         finally:
-            _stop_group(proc)
+            stop_group(proc)
     return atomic_write(path, lambda f: f.write(data))
-
-
-def _stop_group(proc: subprocess.Popen) -> None:
-    """SIGTERM to the process group of ``proc`` (Chromium and its helpers), SIGKILL after 10 s."""
-    import signal
-
-    for sig, wait_s in ((signal.SIGTERM, 10), (signal.SIGKILL, None)):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            proc.wait(timeout=wait_s)
-            break
-        except subprocess.TimeoutExpired:
-            continue
 
 
 def serve(scene: ViewerScene, *, host: str = "127.0.0.1", port: int = 8080, frame: int = -1,
