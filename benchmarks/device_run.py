@@ -481,12 +481,18 @@ def stage_soak(ctx: StageContext) -> None:
 
 
 LABEL_MARGIN_S = 25  # the labeller's start (imports, the world's first objects) before its budget counts
+# plain-MuJoCo labellers: one core each, no GPU (each JAX process would otherwise take its share of GPU memory)
+CPU_LABEL_ENV = {"JAX_PLATFORMS": "cpu", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                 "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
 
 
 def stage_label(ctx: StageContext) -> None:
     """World shards labelled into labels/ until the stage's end (experiments.make_dataset --world);
     shards listed in the carried manifest ``skip`` (if present) are left out; counts and label rate
-    in label.json."""
+    in label.json.  ``processes`` > 1: that many labellers at once, ids ``process_offset`` + i of
+    ``process_count`` (default: ``processes``), each taking the shards i % count (so labellers on
+    other machines can take the other ids), writing its manifest part and label-p<i>.json; with
+    ``labeller=mujoco`` each runs on one CPU core with JAX on the CPU."""
     skip = ctx.opt("skip")
     budget = ctx.remaining() - LABEL_MARGIN_S
     if budget < 10 and not ctx.dry_run:
@@ -499,8 +505,20 @@ def stage_label(ctx: StageContext) -> None:
         args += ["--skip-manifest", skip]
     if ctx.opt("sim_set"):  # e.g. "max_geom_pairs=8 max_contact_points=48": SimConfig fields
         args += ["--sim-set", *shlex.split(ctx.opt("sim_set"))]
-    ctx.run(_py("experiments.make_dataset", *args, "--out", ctx.path("labels/"), "--stats-out", ctx.path("label.json")),
-            "label.log", env=_jax_cache_env())
+    procs = ctx.opt_int("processes")
+    if procs <= 1:
+        ctx.run(_py("experiments.make_dataset", *args, "--out", ctx.path("labels/"), "--stats-out", ctx.path("label.json")),
+                "label.log", env=_jax_cache_env())
+    else:  # process_offset + i of process_count each take their own shards (i % count), writing their own manifests
+        count = ctx.opt_int("process_count") if ctx.opt("process_count") else procs
+        first = ctx.opt_int("process_offset")
+        if first < 0 or first + procs > count:
+            raise StageError(f"label: processes {first}..{first + procs - 1} do not fit process_count {count}")
+        env = {**_jax_cache_env(), **(CPU_LABEL_ENV if ctx.opt("labeller") == "mujoco" else {})}
+        ctx.run_parallel([(_py("experiments.make_dataset", *args, "--process-id", str(first + i),
+                               "--num-processes", str(count), "--out", ctx.path("labels/"),
+                               "--stats-out", ctx.path(f"label-p{first + i}.json")), f"label-p{first + i}.log")
+                          for i in range(procs)], env=env)
     if not ctx.dry_run:
         parts = pack_parts(Path(ctx.path("labels/")), ctx.out_dir, "labels")
         _log(f"  label: {len(parts)} part(s) {[p.name for p in parts]}")
@@ -569,11 +587,14 @@ STAGES: dict = {
     "soak": Stage(stage_soak, 500, "benchmarks.soak's guided-sampling and simulator stages to the stage's end, "
                   "resumable (resume: a carried soak JSON)",
                   {"stages": "sample,sim", "resume": "runs/soak/soak-gpu.json", "args": "--sim-chunk-size 32768"}),
-    "label": Stage(stage_label, 480, "world shards MJX-labelled into labels/ to the stage's end (skip: a carried manifest)",
+    "label": Stage(stage_label, 480, "world shards labelled into labels/ to the stage's end (labeller mjx: the GPU; "
+                   "mujoco: plain MuJoCo, one CPU core per process; processes: parallel labellers, "
+                   "process_offset / process_count: their ids; skip: a carried manifest)",
                    {"split": "train", "shard_objects": "16", "candidates": "1024", "labeller": "mjx",
                     "world_source": "auto", "workers": "14", "chunk": "8192",
                     "pad_layout": "0,0,0,2/1,1,2,4/2,1,4,8/5,2,12,16", "round_shards": "4", "sim_set": "",
-                    "max_shards": "", "skip": "data/labels/manifest.json"}),
+                    "max_shards": "", "skip": "data/labels/manifest.json",
+                    "processes": "1", "process_count": "", "process_offset": "0"}),
     "jax_cache": Stage(stage_jax_cache, 30, "save the persistent compilation cache to jax_cache.tgz (list it last)",
                        {"max_mb": "15"}),
 }

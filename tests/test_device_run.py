@@ -250,6 +250,33 @@ def test_soak_stage_continues_a_carried_file_and_shares_its_time(tmp_path):
         device_run.stage_soak(Recording("soak", out, time.monotonic() + 30, opts, {}))
 
 
+def test_label_stage_runs_disjoint_processes_with_their_own_ids_and_cpu_env(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    jobs = []
+
+    class Recording(device_run.StageContext):
+        def run_parallel(self, js, **kw):
+            jobs.append((js, kw["env"]))
+
+    import time
+    opts = {**device_run.STAGES["label"].options, "labeller": "mujoco", "processes": "3", "process_count": "5",
+            "process_offset": "2", "skip": ""}
+    device_run.stage_label(Recording("label", out, time.monotonic() + 300, opts, {}))
+    (js, env), = jobs
+    argvs = [a for a, _ in js]
+    assert [a[a.index("--process-id") + 1] for a in argvs] == ["2", "3", "4"]
+    assert {a[a.index("--num-processes") + 1] for a in argvs} == {"5"}
+    assert len({a[a.index("--stats-out") + 1] for a in argvs}) == 3 and len({log for _, log in js}) == 3
+    assert {a[a.index("--out") + 1] for a in argvs} == {str(out / "labels/")}  # one folder, a manifest part each
+    assert env["JAX_PLATFORMS"] == "cpu" and env["OMP_NUM_THREADS"] == "1"
+    jobs.clear()
+    device_run.stage_label(Recording("label", out, time.monotonic() + 300, {**opts, "labeller": "mjx"}, {}))
+    assert "JAX_PLATFORMS" not in jobs[0][1]  # the MJX labeller keeps the GPU
+    with pytest.raises(StageError, match="do not fit"):
+        device_run.stage_label(Recording("label", out, time.monotonic() + 300, {**opts, "process_offset": "3"}, {}))
+
+
 def test_download_command_pins_the_versions_tested_here():
     cmd = device_run.download_wheels_command("w")
     assert cmd[cmd.index("-d") + 1] == "w" and "--no-deps" in cmd and "3.12" in cmd
