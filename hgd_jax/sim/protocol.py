@@ -174,7 +174,16 @@ def _start_state(m, d0, idx: SceneIndex, obj_pos, obj_quat):
 
 
 def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_quat, gdir):
-    """Run the protocol for one grasp; returns the per-grasp result fields (traced)."""
+    """Run the protocol for one grasp; returns the per-grasp result fields (traced).
+
+    One ``lax.scan`` over every substep of both phases (closing, then lift / shake / hold
+    with gravity on) and one more, so the traced program holds a single ``mjx.step``
+    (compiled once; no separate ``mjx.forward``).  ``mjx.step`` runs the forward pass
+    (kinematics, contacts) of the state it starts from before integrating, so the data it
+    returns carry the contacts and body poses of that start state: the start, the end of
+    closing and the end state are read from the steps that start there (the last step's
+    integration is discarded).  The hand joints are set to their trajectory before every
+    step, as in the plain-MuJoCo reference (:mod:`hgd_jax.sim.reference`)."""
     capped = cfg.max_geom_pairs != -1 or cfg.max_contact_points != -1
 
     def finger_masks(d):
@@ -187,9 +196,14 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
                 jnp.isin(geom, jnp.asarray(idx.right_geoms)).any(1))
 
     hq, hd = jnp.asarray(idx.hand_qpos), jnp.asarray(idx.hand_dof)
-    d, penetration = _start_state(m, d0, idx, obj_pos, obj_quat)
-    com0, quat0 = d.xipos[idx.obj_body], d.xquat[idx.obj_body]
+    fq = jnp.asarray(idx.finger_qpos)
+    qpos = d0.qpos.at[idx.obj_qpos:idx.obj_qpos + 3].set(obj_pos)
+    qpos = qpos.at[idx.obj_qpos + 3:idx.obj_qpos + 7].set(obj_quat)
+    d = d0.replace(qpos=qpos.at[fq].set(FINGER_OPEN), ctrl=-jnp.ones_like(d0.ctrl))
     mass = m.body_mass[idx.obj_body]
+    sub = cfg.substeps
+    k_close = cfg.n_ticks(cfg.close_time) * sub  # the first substep with gravity on
+    k_end = k_close + cfg.n_ticks(motion_time(cfg)) * sub  # one past the last substep
 
     def touches(d):
         dist = mjx_adapter.contact_dist(d)
@@ -198,43 +212,10 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
         dr = jnp.min(jnp.where(right_mask, dist, jnp.inf))
         return (dl < cfg.touch_dist) & (dr < cfg.touch_dist)
 
-    def obj_speed(d):
-        return jnp.linalg.norm(d.qvel[idx.obj_dof:idx.obj_dof + 3])
-
-    def run_phase(d, n_ticks, t0, gravity_on):
-        xfrc = jnp.zeros_like(d.xfrc_applied)
-        if gravity_on:
-            xfrc = xfrc.at[idx.obj_body, :3].set(mass * cfg.gravity * gdir)
-        d = d.replace(xfrc_applied=xfrc, ctrl=-jnp.ones_like(d.ctrl))
-
-        def substep(d, k):
-            t = t0 + k * cfg.timestep
-            if gravity_on:
-                pos, vel = hand_motion(t, -gdir, cfg, xp=jnp)
-            else:
-                pos, vel = jnp.zeros(6), jnp.zeros(6)
-            d = d.replace(qpos=d.qpos.at[hq].set(pos), qvel=d.qvel.at[hd].set(vel))
-            return mjx.step(m, d), None
-
-        def tick(carry, i):
-            d, vmax, ever = carry
-            ks = i * cfg.substeps + jnp.arange(cfg.substeps)
-            d, _ = jax.lax.scan(substep, d, ks)
-            return (d, jnp.maximum(vmax, obj_speed(d)), ever | finger_contact(d)), None
-
-        (d, vmax, ever), _ = jax.lax.scan(tick, (d, jnp.zeros(()), jnp.zeros((), bool)), jnp.arange(n_ticks))
-        return d, vmax, ever
-
     def finger_contact(d):
-        """Any finger geom in penetrating contact with the object (last step's contacts)."""
+        """Any finger geom in penetrating contact with the object (the step's start contacts)."""
         left_mask, right_mask = finger_masks(d)
         return jnp.any((left_mask | right_mask) & (mjx_adapter.contact_dist(d) < 0.0))
-
-    d1, v1, touched = run_phase(d, cfg.n_ticks(cfg.close_time), 0.0, False)
-    d1 = mjx.forward(m, d1)  # contacts at the final closing state
-    held_close = touches(d1)
-    opening = jnp.sum(d1.qpos[jnp.asarray(idx.finger_qpos)])
-    com1, quat1 = d1.xipos[idx.obj_body], d1.xquat[idx.obj_body]
 
     def rel(d):
         r_h, p_h = d.xmat[idx.hand_body], d.xpos[idx.hand_body]
@@ -242,19 +223,48 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
         q = se3.matrix_to_quat(r_h.T @ d.xmat[idx.obj_body])
         return com, q
 
-    rc1, rq1 = rel(d1)
-    d2, v2, _ = run_phase(d1, cfg.n_ticks(motion_time(cfg)), 0.0, True)
-    d2 = mjx.forward(m, d2)
-    held_end = touches(d2)
-    rc2, rq2 = rel(d2)
-    finite = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel)) & jnp.all(jnp.isfinite(d1.qpos))
-    fast = jnp.maximum(v1, v2) > cfg.max_speed
-    disp_shake, rot_shake = jnp.linalg.norm(rc2 - rc1), _quat_angle(rq1, rq2)
+    def read(d, qpos, qvel):
+        """What the protocol reads at a state: contacts and poses of ``d`` (as forwarded by
+        the step starting there), the finger opening and finiteness of the state it started from."""
+        com, q = rel(d)
+        return dict(com=d.xipos[idx.obj_body], quat=d.xquat[idx.obj_body], rel_com=com, rel_quat=q,
+                    touches=touches(d), opening=jnp.sum(qpos[fq]),
+                    finite=jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)),
+                    penetration=jnp.maximum(-jnp.min(mjx_adapter.contact_dist(d)), 0.0))
+
+    def obj_speed(d):
+        return jnp.linalg.norm(d.qvel[idx.obj_dof:idx.obj_dof + 3])
+
+    def substep(carry, k):
+        d, vmax, ever, snaps = carry
+        on = k >= k_close  # gravity and the hand's lift / shake / hold trajectory
+        pos, vel = hand_motion(jnp.maximum(k - k_close, 0) * cfg.timestep, -gdir, cfg, xp=jnp)
+        xfrc = jnp.zeros_like(d.xfrc_applied).at[idx.obj_body, :3].set(jnp.where(on, mass * cfg.gravity, 0.0) * gdir)
+        d = d.replace(qpos=d.qpos.at[hq].set(jnp.where(on, pos, 0.0)), qvel=d.qvel.at[hd].set(jnp.where(on, vel, 0.0)),
+                      xfrc_applied=xfrc)
+        qpos, qvel = d.qpos, d.qvel
+        d = mjx.step(m, d)  # (B,) data: contacts and poses of the state it started from
+        now = read(d, qpos, qvel)
+        snaps = tuple(jax.tree_util.tree_map(lambda new, old, at=at: jnp.where(k == at, new, old), now, snap)
+                      for snap, at in zip(snaps, (0, k_close, k_end)))
+        tick_end = (k % sub == sub - 1) & (k < k_end)
+        vmax = jnp.where(tick_end, jnp.maximum(vmax, obj_speed(d)), vmax)
+        ever = ever | (tick_end & (k < k_close) & finger_contact(d))
+        return (d, vmax, ever, snaps), None
+
+    blank = jax.tree_util.tree_map(lambda v: jnp.zeros(v.shape, v.dtype), jax.eval_shape(read, d, d.qpos, d.qvel))
+    carry = (d, jnp.zeros(()), jnp.zeros((), bool), (blank, blank, blank))
+    (_, vmax, touched, (s0, s1, s2)), _ = jax.lax.scan(substep, carry, jnp.arange(k_end + 1))
+    penetration, held_close, held_end = s0["penetration"], s1["touches"], s2["touches"]
+    finite = s1["finite"] & s2["finite"]
+    fast = vmax > cfg.max_speed
+    disp_shake, rot_shake = jnp.linalg.norm(s2["rel_com"] - s1["rel_com"]), _quat_angle(s1["rel_quat"], s2["rel_quat"])
     kept = held_end & (disp_shake <= cfg.slip_distance) & (rot_shake <= cfg.slip_angle)
     outcome = jnp.where(
         penetration > cfg.collision_depth, COLLISION,
         jnp.where(~finite | fast, UNSTABLE,
                   jnp.where(~held_close, jnp.where(touched, SLIPPED, NO_CONTACT), jnp.where(kept, SUCCESS, SLIPPED))))
+    com0, quat0, com1, quat1, opening = s0["com"], s0["quat"], s1["com"], s1["quat"], s1["opening"]
     sim = lambda x: jnp.where(outcome == COLLISION, 0.0, x)  # collisions are not simulated further
     return dict(
         outcome=outcome.astype(jnp.int32),
