@@ -73,11 +73,52 @@ def test_few_steps_land_on_the_known_poses(toy_samples):
     assert np.allclose(np.asarray(rot @ jnp.swapaxes(rot, -1, -2)), np.eye(3), atol=1e-4)
 
 
+def test_multistep_follows_the_exact_flow_of_a_gaussian_closer_than_euler_and_heun():
+    """A Gaussian N(mu, w^2) in the translation: the probability flow maps x(sigma_max) to
+    mu + (x - mu) sqrt((w^2 + sigma^2) / (w^2 + sigma_max^2)) at sigma.  DPM-Solver++(2M) is
+    second order with one call per step; Euler is first order."""
+    w, mu = 0.05, jnp.array([0.3, -0.2, 0.1])
+
+    def score(rot, trans, level):
+        st = -(trans - mu) / (w ** 2 + diffusion.sigma(level.t) ** 2)
+        return jnp.concatenate([st, jnp.zeros_like(st)], -1)
+    rot0, _ = sampler.prior_init(jax.random.PRNGKey(0), 32, 0.5)
+    errors = {}
+    for solver, n in (("euler", 8), ("multistep", 8), ("heun", 8), ("multistep", 4), ("multistep", 16)):
+        cfg = pf.FlowConfig(num_steps=n, solver=solver, denoise=False)
+        sig = pf.noise_levels(cfg)
+        x0 = mu + sig[0] * jax.random.normal(jax.random.PRNGKey(1), (32, 3))
+        exact = mu + (x0 - mu) * np.sqrt((w ** 2 + sig[-1] ** 2) / (w ** 2 + sig[0] ** 2))
+        rot, trans = pf.make_flow_sampler(cfg)(score, rot0, x0, jax.random.PRNGKey(2), sampler.default_knobs())
+        errors[solver, n] = float(jnp.abs(trans - exact).max())
+        np.testing.assert_allclose(np.asarray(rot), np.asarray(rot0), atol=1e-6)  # no rotation score: no turn
+    assert errors["multistep", 8] < errors["euler", 8] / 4, errors  # same calls, a quarter of the error
+    assert errors["multistep", 8] < errors["heun", 8] / 2, errors  # half the error with half the calls
+    # second order: halving the step size divides the error by about 4 (Euler's: by about 2)
+    assert errors["multistep", 16] < errors["multistep", 8] / 2.5 < errors["multistep", 4] / 2.5 ** 2, errors
+    assert pf.FlowConfig(num_steps=8, solver="multistep").num_calls == 8
+
+
+def test_multistep_reaches_the_known_poses_and_its_first_step_is_euler():
+    """On the toy mixture (rotations too) the multistep flow lands on the modes; with one
+    solver step (and the denoising step) it is Euler's step exactly."""
+    cfg = dataclasses.replace(FLOW, solver="multistep", num_steps=10)
+    rot, trans = jax.jit(lambda key: pf.make_flow_sampler(cfg)(
+        mixture_score, *sampler.prior_init(key, 96, 0.5), key, sampler.default_knobs()))(jax.random.PRNGKey(0))
+    k, ang, dist = _nearest_mode(rot, trans)
+    assert float(ang.max()) < 0.02 and float(dist.max()) < 0.01, (float(ang.max()), float(dist.max()))
+    assert set(np.asarray(k).tolist()) == {0, 1, 2}
+    init = sampler.prior_init(jax.random.PRNGKey(3), 8, 0.5)
+    one = [pf.make_flow_sampler(dataclasses.replace(cfg, num_steps=2, solver=s))(
+        mixture_score, *init, jax.random.PRNGKey(4), sampler.default_knobs()) for s in ("euler", "multistep")]
+    chex.assert_trees_all_close(one[0], one[1], atol=1e-6)
+
+
 def test_counted_network_calls_match_num_calls():
     calls = []
     for cfg in (FLOW, pf.FlowConfig(num_steps=4, denoise=False, refine_steps=3), pf.FlowConfig(num_steps=1),
                 pf.FlowConfig(num_steps=4, solver="euler", corrector_steps=2, corrector_from=1, corrector_to=3,
-                              refine_steps=1)):
+                              refine_steps=1), pf.FlowConfig(num_steps=5, solver="multistep", refine_steps=1)):
         n = [0]
 
         def counting(rot, trans, level):

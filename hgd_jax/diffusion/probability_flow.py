@@ -56,8 +56,17 @@ over the flow's refine steps (rows ``num_steps ..`` of the table, scaled by
 ``refine_guidance`` instead of ``guidance_gain``; with no refine steps they join the last
 flow step).  In this mode the refine steps' score carries no guidance of its own.
 
-Solver: ``solver="heun"`` (above; 2 network calls per step) or ``"euler"`` (the Euler
-proposal alone, 1 call per step: twice the levels for the same calls).
+Solver: ``solver="heun"`` (above; 2 network calls per step), ``"euler"`` (the Euler
+proposal alone, 1 call per step: twice the levels for the same calls) or ``"multistep"``
+(DPM-Solver++(2M), Lu et al. 2022, on the group; 1 call per step, second order).  Written
+with the denoised estimate ``D_i = Exp(sigma_i^2 s_i) H_i`` (the Tweedie pose, a tangent
+vector ``delta_i = sigma_i^2 s_i`` from H_i), an Euler step moves the share ``1 -
+sigma_{i+1} / sigma_i`` of the way to ``D_i``; the multistep step moves the same share of
+the way to the extrapolation ``(1 + c_i) delta_i - c_i Log_{H_i}(D_{i-1})``, with ``c_i =
+h_i / (2 h_{i-1})``, ``h_i = ln(sigma_i / sigma_{i+1})`` and ``Log_{H_i}(D_{i-1})`` the exact
+tangent vector from the current pose to the previous step's estimate (``[t_D' - t',
+Log(R_D R^T)]``, so churn noise and guidance sub-steps in between are accounted for).  Its
+first step and the final denoising step are Euler's; ``drift_gain`` scales the move.
 
 Drift gain (``drift_gain`` = lambda, static): the flow and denoising steps move by lambda
 times the probability-flow drift, ``dH/dsigma = -lambda sigma s``: for a Gaussian mode of
@@ -104,7 +113,7 @@ from hgd_jax.diffusion.langevin import SamplerKnobs, ScoreFn, langevin_move
 SIGMA_T_MAX = diffusion.sigma_static(1.0)  # 0.736: the largest trained noise level (t = 1)
 SIGMA_T_MIN = diffusion.sigma_static(diffusion.T_MIN_TRAIN)  # 0.00316: the smallest trained level
 SIGMA_PAPER_MIN = diffusion.sigma_static(diffusion.T_MIN_SAMPLE)  # 0.0316: the paper schedule's last level
-SOLVERS = ("heun", "euler")
+SOLVERS = ("heun", "euler", "multistep")
 
 
 def time_of_sigma(sig) -> np.ndarray:
@@ -130,7 +139,8 @@ class FlowConfig:
     guidance_substeps: 0: guidance in the drift of the flow steps; M > 0: M guidance-only
       gradient steps before each flow and refine step's network move, pushing as the paper's Langevin steps of that
       band (:func:`guidance_pushes`; no extra network calls).
-    solver: "heun" (2 network calls per step) or "euler" (1 call per step).
+    solver: "heun" (2 network calls per step), "euler" or "multistep" (1 call per step;
+      multistep: DPM-Solver++(2M), second order from the last step's denoised estimate).
     drift_gain: multiplies the drift of the flow and denoising steps (1: the probability flow; > 1: colder).
     corrector_steps: Langevin steps (the paper's noisy step, 1 network call each) at the level
       sigma_i before each flow step i in [corrector_from, corrector_to).
@@ -299,6 +309,25 @@ class FlowState(NamedTuple):
     key: jax.Array
 
 
+def multistep_coefficients(cfg: FlowConfig) -> tuple[np.ndarray, np.ndarray]:
+    """DPM-Solver++(2M)'s per-step numbers for the solver steps (the denoising step excluded):
+    ``frac_i = 1 - sigma_{i+1} / sigma_hat_i`` (the share of the way to the denoised estimate
+    a step goes) and ``c_i = 1 / (2 r_i)``, ``r_i = h_{i-1} / h_i`` with ``h_i = ln(sigma_hat_i
+    / sigma_{i+1})`` (0 at the first step, which is Euler's).  Two (num_steps,) float32 arrays."""
+    start, nxt = raised_levels(cfg), noise_levels(cfg)[1:]
+    frac = 1.0 - nxt / start
+    h = np.log(start / np.maximum(nxt, 1e-30))
+    coef = np.zeros_like(frac)
+    coef[1:] = 0.5 * h[1:] / h[:-1]
+    return frac.astype(np.float32), coef.astype(np.float32)
+
+
+def _tangent_to(rot, trans, rot_b, trans_b):
+    """The tangent 6-vectors v (B, 6) with ``_move(rot, trans, v) == (rot_b, trans_b)``:
+    [t_b' - t', Log(R_b R^T)]."""
+    return jnp.concatenate([trans_b - trans, se3.so3_log(rot_b @ jnp.swapaxes(rot, -1, -2))], -1)
+
+
 def _move(rot, trans, v):
     """(R, t') moved by the tangent 6-vectors v (B, 6): t' + v_trans, Exp(v_rot) R."""
     return se3.so3_exp(v[:, 3:]) @ rot, trans + v[:, :3]
@@ -323,6 +352,7 @@ def make_flow_sampler(cfg: FlowConfig):
     times = level_times(cfg)
     n = cfg.num_steps
     solver_steps = n - 1 if cfg.denoise else n
+    ms_frac, ms_coef = multistep_coefficients(cfg)
 
     def run(score_fn: ScoreFn, rot0, trans0, key, knobs: SamplerKnobs, guide=None):
         def guided(state: FlowState, i, gain=cfg.guidance_gain):
@@ -358,11 +388,26 @@ def make_flow_sampler(cfg: FlowConfig):
             state, _ = jax.lax.scan(langevin, state, None, length=cfg.corrector_steps)
             return state
 
+        def multistep_move(state: FlowState, prev, i):
+            """DPM-Solver++(2M) on the group (module docstring): the move from the pose towards the
+            extrapolated denoised estimate, and this step's denoised estimate (rot, trans)."""
+            s0 = jnp.asarray(start)[i]
+            level = diffusion.NoiseLevel(jnp.asarray(times)[2 * i], jnp.asarray(2 * i, jnp.int32))
+            delta = jnp.square(s0) * score_fn(state.rot, state.trans, level)  # (B, 6) to the denoised pose
+            est = _move(state.rot, state.trans, delta)
+            to_prev = _tangent_to(state.rot, state.trans, *prev)  # (B, 6) to the last step's estimate
+            c = jnp.asarray(ms_coef)[i]  # 0 at the first step: Euler
+            return cfg.drift_gain * jnp.asarray(ms_frac)[i] * ((1.0 + c) * delta - c * to_prev), est
+
         def solver_step(with_corrector):
-            def step(state: FlowState, i):
+            def step(carry, i):
+                state, prev = carry if cfg.solver == "multistep" else (carry, None)
                 if with_corrector:
                     state = corrected(state, i)
                 state = guided(churned(state, i), i)
+                if cfg.solver == "multistep":
+                    v, est = multistep_move(state, prev, i)
+                    return (FlowState(*_move(state.rot, state.trans, v), state.key), est), None
                 s0, s1 = jnp.asarray(start)[i], jnp.asarray(nxt)[i]
                 h = s1 - s0
                 d0 = drift(state.rot, state.trans, s0, 2 * i)
@@ -375,12 +420,14 @@ def make_flow_sampler(cfg: FlowConfig):
             return step
 
         state = FlowState(rot0, trans0, key)
+        carry = (state, (rot0, trans0)) if cfg.solver == "multistep" else state  # + the last denoised estimate
         lo_c, hi_c = (cfg.corrector_from, cfg.corrector_end) if cfg.corrector_steps else (0, 0)
         for lo, hi, with_corrector in ((0, lo_c, False), (lo_c, hi_c, True), (hi_c, n, False)):
             lo, hi = min(lo, solver_steps), min(hi, solver_steps)  # the denoising step comes after the loop
             if hi > lo:
-                state, _ = jax.lax.scan(solver_step(with_corrector), state, jnp.arange(lo, hi, dtype=jnp.int32),
+                carry, _ = jax.lax.scan(solver_step(with_corrector), carry, jnp.arange(lo, hi, dtype=jnp.int32),
                                         unroll=cfg.unroll)
+        state = carry[0] if cfg.solver == "multistep" else carry
         if cfg.denoise:  # Euler to sigma = 0: H + sigma^2 s
             i = n - 1
             if cfg.corrector_steps and cfg.corrector_from <= i < cfg.corrector_end:
