@@ -492,7 +492,10 @@ def stage_label(ctx: StageContext) -> None:
     in label.json.  ``processes`` > 1: that many labellers at once, ids ``process_offset`` + i of
     ``process_count`` (default: ``processes``), each taking the shards i % count (so labellers on
     other machines can take the other ids), writing its manifest part and label-p<i>.json; with
-    ``labeller=mujoco`` each runs on one CPU core with JAX on the CPU."""
+    ``labeller=mujoco`` each runs on one CPU core with JAX on the CPU, keeping each object's
+    outcomes under labels/partial/ as it finishes (returned with the shards); ``partial``: a
+    carried folder of such files (e.g. ``data/labels_mujoco/partial``, where ``--merge`` puts
+    them) copied in first, so shards cut by the last call's end continue where they stopped."""
     skip = ctx.opt("skip")
     budget = ctx.remaining() - LABEL_MARGIN_S
     if budget < 10 and not ctx.dry_run:
@@ -505,6 +508,17 @@ def stage_label(ctx: StageContext) -> None:
         args += ["--skip-manifest", skip]
     if ctx.opt("sim_set"):  # e.g. "max_geom_pairs=8 max_contact_points=48": SimConfig fields
         args += ["--sim-set", *shlex.split(ctx.opt("sim_set"))]
+    carried = ctx.opt("partial")  # per-object outcomes of shards under way, returned by an earlier call
+    if carried and not ctx.dry_run:
+        src = Path(carried) if Path(carried).is_dir() else REPO / carried
+        if src.is_dir():
+            dest = Path(ctx.path("labels/")) / "partial"
+            dest.mkdir(parents=True, exist_ok=True)
+            n = 0
+            for f in sorted(src.glob("*.npy")):
+                shutil.copy2(f, dest / f.name)
+                n += 1
+            _log(f"  label: {n} carried per-object file(s) from {carried}")
     procs = ctx.opt_int("processes")
     if procs <= 1:
         ctx.run(_py("experiments.make_dataset", *args, "--out", ctx.path("labels/"), "--stats-out", ctx.path("label.json")),
@@ -594,7 +608,7 @@ STAGES: dict = {
                     "world_source": "auto", "workers": "14", "chunk": "8192",
                     "pad_layout": "0,0,0,2/1,1,2,4/2,1,4,8/5,2,12,16", "round_shards": "4", "sim_set": "",
                     "max_shards": "", "skip": "data/labels/manifest.json",
-                    "processes": "1", "process_count": "", "process_offset": "0"}),
+                    "processes": "1", "process_count": "", "process_offset": "0", "partial": ""}),
     "jax_cache": Stage(stage_jax_cache, 30, "save the persistent compilation cache to jax_cache.tgz (list it last)",
                        {"max_mb": "15"}),
 }

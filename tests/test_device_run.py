@@ -260,9 +260,13 @@ def test_label_stage_runs_disjoint_processes_with_their_own_ids_and_cpu_env(tmp_
             jobs.append((js, kw["env"]))
 
     import time
+    carried = tmp_path / "partial"
+    carried.mkdir()
+    (carried / "obj-1234.npy").write_bytes(b"x")
     opts = {**device_run.STAGES["label"].options, "labeller": "mujoco", "processes": "3", "process_count": "5",
-            "process_offset": "2", "skip": ""}
+            "process_offset": "2", "skip": "", "partial": str(carried)}
     device_run.stage_label(Recording("label", out, time.monotonic() + 300, opts, {}))
+    assert (out / "labels" / "partial" / "obj-1234.npy").read_bytes() == b"x"  # carried in before the labellers start
     (js, env), = jobs
     argvs = [a for a, _ in js]
     assert [a[a.index("--process-id") + 1] for a in argvs] == ["2", "3", "4"]

@@ -143,6 +143,67 @@ def test_resume_skips_finished_shards_and_redoes_corrupt_or_missing_ones(labelle
         ls.load_label_shard(work / "bad.npz")
 
 
+class PerObject(Counting):
+    """A labeller of one object at a time (as the plain-MuJoCo one) that can be cut after N calls."""
+
+    per_object = True
+
+    def __init__(self, fail_at=None):
+        super().__init__()
+        object.__setattr__(self, "fail_at", fail_at)
+
+    def __call__(self, objects, obj_index, poses, candidates=None):
+        if self.fail_at is not None and len(self.calls) == self.fail_at:
+            raise KeyboardInterrupt("cut")
+        return super().__call__(objects, obj_index, poses, candidates=candidates)
+
+
+def _cut_run(folder):
+    """Label until the labeller is cut at its 4th object: shard 0 written, shard 1's first object kept."""
+    cut = PerObject(fail_at=3)
+    with pytest.raises(KeyboardInterrupt):
+        ls.label_split(folder, "train", cut, CONFIG, world=tiny_world(), progress=False)
+    return cut
+
+
+def test_a_run_cut_inside_a_shard_resumes_from_the_objects_it_finished(labelled, tmp_path):
+    """Each object's outcomes are kept under partial/ as it finishes: a run cut in the middle of
+    a shard labels only the rest on its rerun, with the same shards as an uninterrupted run, and
+    a written shard's objects leave partial/."""
+    _, _, first = labelled
+    want = {e["index"]: e["content_sha256"] for e in first.manifest["shards"]}
+    work = tmp_path / "work"
+    cut = _cut_run(work)
+    assert [len(c) for c in cut.calls] == [1, 1, 1]  # one object per labeller call
+    third = tiny_world().object_specs("train")[2].object_id
+    partial = os.listdir(work / ls.PARTIAL_DIR)
+    assert len(partial) == 1 and partial[0].startswith(third + "-")  # shard 0's objects are gone from it
+    again = PerObject()
+    run = ls.label_split(work, "train", again, CONFIG, world=tiny_world(), progress=False)
+    assert run.labelled == [1, 2] and [len(c) for c in again.calls] == [1, 1]  # objects 3 and 4 only
+    assert {e["index"]: e["content_sha256"] for e in run.manifest["shards"]} == want
+    assert os.listdir(work / ls.PARTIAL_DIR) == []
+    # a damaged partial file is labelled again, not trusted
+    other = tmp_path / "other"
+    _cut_run(other)
+    (name,) = os.listdir(other / ls.PARTIAL_DIR)
+    (other / ls.PARTIAL_DIR / name).write_bytes(b"junk")
+    again = PerObject()
+    run = ls.label_split(other, "train", again, CONFIG, world=tiny_world(), progress=False)
+    assert len(again.calls) == 3 and {e["index"]: e["content_sha256"] for e in run.manifest["shards"]} == want
+
+
+def test_merge_carries_the_partial_files_of_a_source(tmp_path):
+    src, dest = tmp_path / "returned", tmp_path / "merged"
+    _cut_run(src)
+    (name,) = os.listdir(src / ls.PARTIAL_DIR)
+    m = ls.merge(dest, [src])
+    assert m["num_shards"] == 1 and os.listdir(dest / ls.PARTIAL_DIR) == [name]
+    again = PerObject()
+    run = ls.label_split(dest, "train", again, CONFIG, world=tiny_world(), progress=False)
+    assert run.skipped == [0] and run.labelled == [1, 2] and len(again.calls) == 2  # the carried object is reused
+
+
 def test_budget_stops_before_a_shard_that_would_not_fit_and_a_rerun_finishes(tmp_path):
     t = [0.0]
 

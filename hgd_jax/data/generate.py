@@ -48,6 +48,7 @@ class MujocoLabeller(SimLabeller):
     one grasp at a time): no compilation, so it is the fast choice on a CPU."""
 
     name = "mujoco"
+    per_object = True  # labels one object at a time: world shards keep each object's outcomes as it finishes
 
     def __call__(self, objects: Sequence[CompoundObject], obj_index, poses) -> np.ndarray:
         idx, poses = np.asarray(obj_index, np.int64), np.asarray(poses)

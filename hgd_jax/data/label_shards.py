@@ -373,7 +373,9 @@ def merge(root, sources: Sequence = ()) -> dict:
 
     A source's shards are copied into ``root`` when their files hash to their entries (ones that
     do not are left out and listed under ``rejected``); the folder's own entries whose files are
-    missing or stale are dropped.  Every manifest must share one settings hash (ValueError)."""
+    missing or stale are dropped.  Every manifest must share one settings hash (ValueError).
+    A source's per-object files of shards under way (``partial/``) are copied too, so a run
+    resuming in ``root`` (or carrying its ``partial/``) continues them."""
     root = os.fspath(root)
     paths = folder_manifests(root) + [p for s in sources for p in folder_manifests(s)]
     if not paths:
@@ -394,6 +396,14 @@ def merge(root, sources: Sequence = ()) -> dict:
             shutil.copyfile(os.path.join(os.fspath(src), e["file"]), dest + ".tmp")
             os.replace(dest + ".tmp", dest)
             entries[k] = e
+        part = os.path.join(os.fspath(src), PARTIAL_DIR)  # objects of shards under way: kept for a resume
+        if os.path.isdir(part) and os.path.realpath(part) != os.path.realpath(os.path.join(root, PARTIAL_DIR)):
+            for name in sorted(os.listdir(part)):
+                dest = os.path.join(root, PARTIAL_DIR, name)
+                if name.endswith(".npy") and not name.startswith(".") and not os.path.exists(dest):
+                    os.makedirs(os.path.dirname(dest), exist_ok=True)
+                    shutil.copyfile(os.path.join(part, name), dest + ".tmp")
+                    os.replace(dest + ".tmp", dest)
     return write_label_manifest(os.path.join(root, MANIFEST), settings, list(entries.values()),
                                 sources=[os.fspath(s) for s in sources], rejected=rejected)
 
@@ -427,15 +437,68 @@ def prepare_spec(world_kind: str, spec, config: LabelConfig) -> tuple[CompoundOb
     return obj, object_candidates(obj, spec.object_id, config)
 
 
+PARTIAL_DIR = "partial"  # per-object outcomes of shards under way (labellers with ``per_object``)
+
+
+def _partial_file(partial_dir: str, settings_hash: str, object_id: str, poses: np.ndarray) -> str:
+    """Where one object's outcomes are kept until its shard is written: named by the object and
+    a hash of the settings and of the exact (rounded) poses, so stale files are never read."""
+    import hashlib
+
+    key = hashlib.sha256(settings_hash.encode() + object_id.encode() + np.ascontiguousarray(poses).tobytes())
+    return os.path.join(partial_dir, f"{object_id}-{key.hexdigest()[:20]}.npy")
+
+
+def _label_per_object(labeller, objects, object_ids, index, poses, cands, partial_dir, settings_hash) -> np.ndarray:
+    """Outcomes object by object, each saved (atomically) under ``partial_dir`` as it finishes
+    and read back instead of labelled again when it is there: a run cut inside a shard loses
+    at most the object under way."""
+    from hgd_jax.atomic import atomic_write
+
+    os.makedirs(partial_dir, exist_ok=True)
+    out = np.zeros(len(poses), np.int64)
+    for k, (obj, oid, cand) in enumerate(zip(objects, object_ids, cands)):
+        rows = np.flatnonzero(index == k)
+        path = _partial_file(partial_dir, settings_hash, oid, poses[rows])
+        got = None
+        if os.path.isfile(path):
+            try:
+                got = np.load(path, allow_pickle=False).astype(np.int64)
+            except (OSError, ValueError):
+                got = None
+            if got is not None and got.shape != (len(rows),):
+                got = None
+        if got is None:
+            got = np.asarray(run_labeller(labeller, [obj], np.zeros(len(rows), np.int64), poses[rows], [cand]),
+                             np.int64)
+            atomic_write(path, lambda f, a=got.astype(np.uint8): np.save(f, a, allow_pickle=False))
+        out[rows] = got
+    return out
+
+
+def remove_partial(root, object_ids: Sequence[str]) -> None:
+    """Drop the per-object files of ``object_ids`` (their shard is written)."""
+    folder = os.path.join(os.fspath(root), PARTIAL_DIR)
+    if not os.path.isdir(folder):
+        return
+    prefixes = tuple(f"{oid}-" for oid in object_ids)
+    for name in os.listdir(folder):
+        if name.startswith(prefixes) and name.endswith(".npy"):
+            os.remove(os.path.join(folder, name))
+
+
 def label_shards(split: str, indices: Sequence[int], groups: Sequence[Sequence], prepared: Sequence[Sequence],
-                 labeller, settings: dict, world: WorldSource) -> list:
+                 labeller, settings: dict, world: WorldSource, partial_dir: str | None = None) -> list:
     """Label the prepared (object, candidates) of several shards in one labeller call ->
     [LabelShard per index].
 
     ``groups[k]``: the specs of shard ``indices[k]``, ``prepared[k]`` their (object,
     candidates).  The candidates are rounded to the stored precision first and the labeller
     sees the rounded poses, so the shard's poses are the labelled ones.  One call over many
-    shards lets a layout-sorting labeller (:class:`PaddedSimLabeller`) fill its groups."""
+    shards lets a layout-sorting labeller (:class:`PaddedSimLabeller`) fill its groups.
+    ``partial_dir``: with a labeller that labels one object at a time anyway (its
+    ``per_object`` attribute, e.g. the plain-MuJoCo one), each object's outcomes are kept
+    there as they finish and reused by a later call (:func:`_label_per_object`)."""
     objects = [o for prep in prepared for o, _ in prep]
     cands = [c for prep in prepared for _, c in prep]
     counts = np.array([len(c) for c in cands], np.int64)
@@ -445,6 +508,9 @@ def label_shards(split: str, indices: Sequence[int], groups: Sequence[Sequence],
     index = np.repeat(np.arange(len(cands)), counts)
     if len(poses) == 0:
         outcome = np.zeros(0, np.int64)
+    elif partial_dir is not None and getattr(labeller, "per_object", False):
+        ids = [s.object_id for specs in groups for s in specs]
+        outcome = _label_per_object(labeller, objects, ids, index, poses, cands, partial_dir, config_hash(settings))
     else:
         outcome = np.asarray(run_labeller(labeller, objects, index, poses, cands))
     if outcome.shape != (len(poses),):
@@ -573,7 +639,8 @@ def label_split(root, split: str, labeller, config: LabelConfig | None = None, *
             else:
                 prepared = [[prep(s) for s in group] for group in groups]
             l0 = clock()
-            shards = label_shards(split, rnd, groups, prepared, labeller, settings, world)
+            shards = label_shards(split, rnd, groups, prepared, labeller, settings, world,
+                                  partial_dir=os.path.join(root, PARTIAL_DIR))
             l1 = clock() - l0
             label_s += l1
             for i, group, shard in zip(rnd, groups, shards):
@@ -587,6 +654,7 @@ def label_split(root, split: str, labeller, config: LabelConfig | None = None, *
                                         seconds=round((clock() - start) / len(rnd), 3),
                                         label_seconds=round(l1 / len(rnd), 3), process_index=process_index)
                 manifest = write()
+                remove_partial(root, [s.object_id for s in group])
                 labelled.append(i)
                 grasps += len(shard)
                 if bar is not None:
@@ -767,8 +835,8 @@ class PaddedSimLabeller(SimLabeller):
         return out
 
 
-__all__ = ["BYTES_PER_GRASP", "DEFAULT_LADDER", "LabelConfig", "LabelRun", "LabelShard", "PaddedSimLabeller",
+__all__ = ["BYTES_PER_GRASP", "DEFAULT_LADDER", "LabelConfig", "LabelRun", "LabelShard", "PARTIAL_DIR", "PaddedSimLabeller",
            "WorldSource", "decode_poses", "default_config", "encode_poses", "folder_manifests", "label_settings",
            "label_shards", "label_split", "ladder_layout", "load_label_shard", "merge", "iter_label_shards", "owner",
-           "padding_objects", "parse_ladder", "read_label_manifest", "resolve_world", "save_label_shard",
+           "padding_objects", "parse_ladder", "read_label_manifest", "remove_partial", "resolve_world", "save_label_shard",
            "shard_file", "shard_specs"]
