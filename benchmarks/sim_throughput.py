@@ -81,18 +81,22 @@ def throughput(args, cfg, sink=lambda part: None) -> dict:
     partial result after each row, so a run cut short still leaves its finished rows."""
     n_obj, n_grasp = _grid(args.grid)
     objs = throughput_objects(args.objects, n_obj)
+    print(f"  building the checker of {len(objs)} objects ({args.objects})", flush=True)  # a cut log says which phase ran
     t0 = time.perf_counter()
     checker = sim.make_checker(objs, cfg)
     build_s = time.perf_counter() - t0
+    print(f"  built in {build_s:.1f} s; layout {list(checker.layout.counts)}", flush=True)
     pool = np.concatenate([scenes.spread_grasps(o, n_grasp, seed=i) for i, o in enumerate(objs)])
     pool_idx = np.repeat(np.arange(n_obj), n_grasp)
     rows = []
     part = dict(objects=args.objects, n_objects=n_obj, build_s=build_s, rows=rows)
     for b in args.batch_sizes:
         sel = np.arange(b * args.repeats) % len(pool)
+        print(f"  batch {b}: compiling and running once", flush=True)
         t0 = time.perf_counter()
         checker.check(pool_idx[sel], pool[sel], chunk_size=b)  # compile the chunk sizes the timed calls use
         compile_s = time.perf_counter() - t0  # compile + one run
+        print(f"  batch {b}: compiled and ran in {compile_s:.1f} s; timing", flush=True)
         for prescreen in (True, False) if args.compare_full else (True,):
             if not prescreen:  # its chunk (b) may not be among those the prescreened warm-up compiled
                 checker.check(pool_idx[sel[:b]], pool[sel[:b]], chunk_size=b, prescreen=False)
@@ -148,11 +152,14 @@ def agreement(args, cfg, ref_cfg=None) -> dict:
     per = max(1, args.agree_grasps // len(objs))
     poses = [scenes.spread_grasps(o, per, seed=100 + i) if s == "mixed" else
              objects_lib.sample_antipodal(o, per, seed=100 + i).poses[:per] for i, (o, s) in enumerate(zip(objs, sets))]
+    print(f"  agreement: building the MJX checker of {len(objs)} objects", flush=True)
     checker = sim.make_checker(objs, cfg)
     idx = np.concatenate([np.full(len(p), i) for i, p in enumerate(poses)])
+    print(f"  agreement: MJX on {len(idx)} grasps (compile included)", flush=True)
     t0 = time.perf_counter()
     mjx_out = checker.check(idx, np.concatenate(poses), chunk_size=min(args.agree_chunk, len(idx))).outcome
     mjx_s = time.perf_counter() - t0
+    print(f"  agreement: MJX took {mjx_s:.1f} s; plain MuJoCo next", flush=True)
     t0 = time.perf_counter()
     ref_out = np.concatenate([sim.reference_check(o, p, ref_cfg).outcome for o, p in zip(objs, poses)])
     ref_s = time.perf_counter() - t0
