@@ -368,6 +368,13 @@ def shard_ok(root, entry: dict) -> bool:
     return os.path.isfile(path) and file_sha256(path) == entry["sha256"]
 
 
+def _copy_into(src: str, dest: str) -> None:
+    """Copy a file so that ``dest`` is either absent or complete (temp file, then rename)."""
+    os.makedirs(os.path.dirname(dest), exist_ok=True)
+    shutil.copyfile(src, dest + ".tmp")
+    os.replace(dest + ".tmp", dest)
+
+
 def merge(root, sources: Sequence = ()) -> dict:
     """Union the manifests of ``root`` and of the ``sources`` folders into ``root/manifest.json``.
 
@@ -391,19 +398,14 @@ def merge(root, sources: Sequence = ()) -> dict:
             if not shard_ok(src, e):
                 rejected.append({"source": os.fspath(src), **e})
                 continue
-            dest = os.path.join(root, e["file"])
-            os.makedirs(os.path.dirname(dest), exist_ok=True)
-            shutil.copyfile(os.path.join(os.fspath(src), e["file"]), dest + ".tmp")
-            os.replace(dest + ".tmp", dest)
+            _copy_into(os.path.join(os.fspath(src), e["file"]), os.path.join(root, e["file"]))
             entries[k] = e
         part = os.path.join(os.fspath(src), PARTIAL_DIR)  # objects of shards under way: kept for a resume
         if os.path.isdir(part) and os.path.realpath(part) != os.path.realpath(os.path.join(root, PARTIAL_DIR)):
             for name in sorted(os.listdir(part)):
                 dest = os.path.join(root, PARTIAL_DIR, name)
                 if name.endswith(".npy") and not name.startswith(".") and not os.path.exists(dest):
-                    os.makedirs(os.path.dirname(dest), exist_ok=True)
-                    shutil.copyfile(os.path.join(part, name), dest + ".tmp")
-                    os.replace(dest + ".tmp", dest)
+                    _copy_into(os.path.join(part, name), dest)
     return write_label_manifest(os.path.join(root, MANIFEST), settings, list(entries.values()),
                                 sources=[os.fspath(s) for s in sources], rejected=rejected)
 
