@@ -503,7 +503,7 @@ def stage_label(ctx: StageContext) -> None:
     args = ["--world", "--world-source", ctx.opt("world_source"), "--split", ctx.opt("split"),
             "--shard-objects", ctx.opt("shard_objects"), "--candidates-per-object", ctx.opt("candidates"),
             "--labeller", ctx.opt("labeller"), "--workers", ctx.opt("workers"),
-            "--pad-layout", ctx.opt("pad_layout"), "--round-shards", ctx.opt("round_shards"), "--budget-s", f"{budget:.0f}", *_given(sim_chunk_size=ctx.opt("chunk"), max_shards=ctx.opt("max_shards"))]
+            "--pad-layout", ctx.opt("pad_layout"), "--round-shards", ctx.opt("round_shards"), "--order", ctx.opt("order"), "--budget-s", f"{budget:.0f}", *_given(sim_chunk_size=ctx.opt("chunk"), max_shards=ctx.opt("max_shards"))]
     if skip and (Path(skip).is_file() or (REPO / skip).is_file()):
         args += ["--skip-manifest", skip]
     if ctx.opt("sim_set"):  # e.g. "max_geom_pairs=8 max_contact_points=48": SimConfig fields
@@ -608,7 +608,7 @@ STAGES: dict = {
                     "world_source": "auto", "workers": "14", "chunk": "8192",
                     "pad_layout": "0,0,0,2/1,1,2,4/2,1,4,8/5,2,12,16", "round_shards": "4", "sim_set": "",
                     "max_shards": "", "skip": "data/labels/manifest.json",
-                    "processes": "1", "process_count": "", "process_offset": "0", "partial": ""}),
+                    "processes": "1", "process_count": "", "process_offset": "0", "partial": "", "order": "spread"}),
     "jax_cache": Stage(stage_jax_cache, 30, "save the persistent compilation cache to jax_cache.tgz (list it last)",
                        {"max_mb": "15"}),
 }

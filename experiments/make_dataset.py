@@ -52,7 +52,7 @@ from experiments import cli
 from hgd_jax.data.dataset import DatasetWriter
 from hgd_jax.data.generate import (GeometricLabeller, MujocoLabeller, SimLabeller, label_procedural,
                                    prepare_procedural)
-from hgd_jax.data.label_shards import DEFAULT_LADDER
+from hgd_jax.data.label_shards import DEFAULT_LADDER, SHARD_ORDERS
 from hgd_jax.objects.antipodal import default_config as antipodal_config
 from hgd_jax.objects.procedural import SPLITS, categories, make_object, object_name, object_split
 
@@ -97,6 +97,9 @@ def parse_args(argv=None):
                    help="seconds for this run: no new shard starts when this run's mean shard time says it "
                         "would end later (the shard under way is finished); default: no limit")
     w.add_argument("--max-shards", type=int, default=None, help="label at most this many shards")
+    w.add_argument("--order", default="increasing", choices=SHARD_ORDERS,
+                   help="the order of this process's shards: increasing, or spread (every prefix spans the "
+                        "split, so a short run covers every family; the shards and their owners are the same)")
     w.add_argument("--skip-manifest", action="append", default=[], metavar="MANIFEST",
                    help="a label manifest (e.g. of earlier runs, carried without its shards) whose shards "
                         "are skipped; repeatable; a path that does not exist is ignored")
@@ -255,7 +258,7 @@ def run_world(args) -> dict:
     skip = [p for p in args.skip_manifest if os.path.isfile(p)]
     r = ls.label_split(args.out, args.split, labeller, config, process_index=index, process_count=count,
                        budget_s=args.budget_s, skip=skip, max_shards=args.max_shards, workers=args.workers,
-                       round_shards=args.round_shards)
+                       round_shards=args.round_shards, order=args.order)
     if count == 1:
         ls.merge(args.out)
     new = [e for e in r.manifest["shards"] if e["split"] == args.split and e["index"] in set(r.labelled)]

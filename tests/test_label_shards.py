@@ -224,6 +224,35 @@ def test_budget_stops_before_a_shard_that_would_not_fit_and_a_rerun_finishes(tmp
     assert r3.labelled == [0] and r3.remaining == [1, 2]
 
 
+def test_spread_order_visits_every_shard_once_with_prefixes_that_span_the_split():
+    n, procs = 640, 17
+    for p in range(procs):
+        ours = [i for i in range(n) if ls.owner(i, procs) == p]
+        order = ls.visit_order(ours, p, "spread")
+        assert sorted(order) == ours and len(set(order)) == len(ours)
+        frac = np.sort([ours.index(i) / len(ours) for i in order[:10]])
+        gaps = np.diff(np.concatenate([frac, [frac[0] + 1.0]]))  # circular gaps between the first 10 visits
+        assert gaps.max() < 0.25  # increasing order leaves 73 % of the list unvisited after 10
+        assert ls.visit_order(ours, p) == ours
+    firsts = [ls.visit_order([i for i in range(n) if ls.owner(i, procs) == p], p, "spread")[0] for p in range(16)]
+    assert len({i * 8 // n for i in firsts}) == 8  # the first shards of 16 processes fill all eighths
+    with pytest.raises(ValueError, match="order"):
+        ls.visit_order(ours, 0, "random")
+
+
+def test_a_spread_run_labels_its_shards_in_visit_order_as_the_same_files(labelled, tmp_path):
+    one = ls.default_config(shard_objects=1, candidates_per_object=12, seed=3, world="procedural")
+    lab = Counting()
+    r = ls.label_split(tmp_path / "s", "train", lab, one, world=tiny_world(), max_shards=2, order="spread",
+                       progress=False)
+    assert r.labelled == ls.visit_order(range(5), 0, "spread")[:2] == [0, 3]
+    assert lab.calls == [["can_0000000"], ["apple_0000000"]]  # TINY[0], TINY[3]
+    plain = ls.label_split(tmp_path / "i", "train", Counting(), one, world=tiny_world(), progress=False)
+    ids = {e["index"]: e["content_sha256"] for e in plain.manifest["shards"]}
+    assert {e["index"]: e["content_sha256"] for e in r.manifest["shards"]} == {0: ids[0], 3: ids[3]}
+    assert r.manifest["settings_hash"] == plain.manifest["settings_hash"]  # the order is not a setting
+
+
 def test_processes_take_disjoint_shards_and_merge_unions_them(labelled, tmp_path):
     _, _, whole = labelled
     a, b = tmp_path / "a", tmp_path / "b"
@@ -356,7 +385,9 @@ def test_device_label_stage_runs_make_dataset_and_records_the_rate(tmp_path):
     (rec,) = summary["stages"]
     assert rec["status"] == "ok", rec
     s = json.loads((tmp_path / "out" / "label.json").read_text())
-    assert s["shards_labelled"] == [1, 2] and s["shards_skipped"] == 1 and s["trials_per_s"] > 0
+    n = ls.num_shards(len(ls.resolve_world("procedural").object_specs("val")), 2)
+    spread = [i for i in ls.visit_order(range(n), 0, "spread") if i != 0][:2]  # the stage's default order
+    assert s["shards_labelled"] == spread and s["shards_skipped"] == 1 and s["trials_per_s"] > 0
     assert ls.read_label_manifest(tmp_path / "out" / "labels" / ls.MANIFEST)["num_shards"] == 2
 
 

@@ -183,6 +183,36 @@ def owner(index: int, process_count: int) -> int:
     return int(index) % int(process_count)
 
 
+SHARD_ORDERS = ("increasing", "spread")
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # visit step, a fraction of the process's shard list
+_OFFSET = np.sqrt(2.0) - 1.0  # start of process p: frac(p * _OFFSET) of the way through its list
+
+
+def visit_order(indices: Sequence[int], process_index: int = 0, order: str = "increasing") -> list[int]:
+    """The order in which a process labels its shards ``indices`` (increasing in the split).
+
+    ``increasing``: as given.  ``spread``: every prefix spans the split, so the first shards of a
+    run cover all families of a split ordered by family (the world's is): visit k takes the
+    shard at fraction frac(o + k * g) of the list (g = (sqrt 5 - 1) / 2, o = frac(process_index *
+    (sqrt 2 - 1)), so processes start at different places), skipping those already taken.  Only
+    the order changes: the shards, their owners and their files are the same."""
+    idx = [int(i) for i in indices]
+    if order == "increasing":
+        return idx
+    if order != "spread":
+        raise ValueError(f"order must be one of {SHARD_ORDERS}, got {order!r}")
+    n, seen, out = len(idx), set(), []
+    start = float(np.modf(int(process_index) * _OFFSET)[0])
+    for k in range(60 * n + 60):  # golden-ratio points fill every 1/n bin within ~3n visits
+        j = min(int(np.modf(start + k * _GOLDEN)[0] * n), n - 1)
+        if j not in seen:
+            seen.add(j)
+            out.append(idx[j])
+            if len(out) == n:
+                break
+    return out + [idx[j] for j in range(n) if j not in seen]
+
+
 # --------------------------------------------------------------------------- compact poses
 
 
@@ -567,11 +597,13 @@ def _next_fits(durations: list, elapsed: float, budget_s: float | None) -> bool:
 def label_split(root, split: str, labeller, config: LabelConfig | None = None, *, world: WorldSource | None = None,
                 process_index: int = 0, process_count: int = 1, budget_s: float | None = None,
                 skip: Sequence = (), max_shards: int | None = None, workers: int = 1, progress: bool = True,
-                round_shards: int = 1, clock: Callable[[], float] = time.monotonic) -> LabelRun:
+                round_shards: int = 1, order: str = "increasing",
+                clock: Callable[[], float] = time.monotonic) -> LabelRun:
     """Label this process's unfinished shards of ``split`` into ``root``.
 
     Process ``process_index`` of ``process_count`` takes the shards ``i`` with ``i %
-    process_count == process_index`` in increasing order, skips those finished in ``root``
+    process_count == process_index`` in the order ``order`` (:func:`visit_order`: ``increasing``,
+    or ``spread`` over the split), skips those finished in ``root``
     (any manifest there, file hash matching) or listed in a ``skip`` manifest file, and writes
     each new shard, then its entry into ``root/manifest-p<process_index>.json``.  ``budget_s``
     (seconds from the call): no new shard starts when the mean shard time so far says it would
@@ -599,7 +631,7 @@ def label_split(root, split: str, labeller, config: LabelConfig | None = None, *
     mine = {k: e for k, e in _entries_of([part] if os.path.isfile(part) else [], sh).items() if k in local}
     specs = list(world.object_specs(split))
     n = num_shards(len(specs), config.shard_objects)
-    ours = [i for i in range(n) if owner(i, process_count) == process_index]
+    ours = visit_order([i for i in range(n) if owner(i, process_count) == process_index], process_index, order)
     done = {i for i in ours if (split, i) in local or (split, i) in external}
     todo = [i for i in ours if i not in done]
     extra = dict(split_shards={split: n}, process_index=process_index, process_count=process_count)
