@@ -51,7 +51,7 @@ REPO = Path(__file__).resolve().parent.parent
 # and chex are installed there). glfw and PyOpenGL serve only rendering, which is off there.
 WHEELS = ("mujoco==3.17.0", "mujoco-mjx==3.17.0", "trimesh==5.2.5", "tqdm==4.70.2", "absl-py==2.5.1",
           "etils==1.15.0", "fsspec==2026.9.0", "importlib_resources==7.1.0", "zipp==4.1.2",
-          "typing_extensions==4.16.0")
+          "typing_extensions==4.16.0", "coacd==1.0.14", "manifold3d==4.0.0")  # the last two: the world's mesh families
 WHEEL_DIR = "wheels"
 SITE_DIR = "/tmp/site"
 JAX_CACHE_DIR = "/tmp/jax_cache"
@@ -774,27 +774,81 @@ def pack_parts(folder: Path, out_dir: Path, stem: str, max_mb: float = PART_MAX_
 RETURN_GLOBS = ("*.tgz", "train/*/*.npz")  # beside summary.json and results.tgz: archives, training states
 
 
-def deliver(out_dir: Path, deliver_dir: Path | None) -> list:
+RETURN_PART_BYTES = 15 << 20  # a returned file above this is split into parts (16 MiB a file comes back)
+PART_SUFFIX = ".part"
+
+
+def _copy_atomic(src: Path, dst: Path, start: int = 0, size: int | None = None) -> None:
+    tmp = dst.with_name(dst.name + ".tmp")
+    with open(src, "rb") as fi, open(tmp, "wb") as fo:
+        fi.seek(start)
+        if size is None:
+            shutil.copyfileobj(fi, fo)
+        else:
+            fo.write(fi.read(size))
+    shutil.copystat(src, tmp)
+    os.replace(tmp, dst)
+
+
+def deliver(out_dir: Path, deliver_dir: Path | None, part_bytes: int = RETURN_PART_BYTES) -> list:
     """Copy what comes back from a lent machine from the work folder into ``deliver_dir``:
     summary.json, results.tgz, the top-level ``*.tgz`` archives (a compilation cache, label
-    parts) and the training stage's ``train/<backbone>/*.npz``; files of ``deliver_dir``
-    beyond these are removed (at most 8 files come back). -> relative names."""
+    parts) and the training stage's ``train/<backbone>/*.npz``; a file over ``part_bytes``
+    (a paper-size ``state.npz``, about 22 MB) goes as ``NAME.part00``, ``NAME.part01``, ...
+    (:func:`join_parts` puts it back together here); files of ``deliver_dir`` beyond these are
+    removed (at most 8 files, 16 MiB each, come back). -> relative names."""
     if deliver_dir is None or deliver_dir.resolve() == out_dir.resolve():
         return []
     deliver_dir.mkdir(parents=True, exist_ok=True)
     keep = [out_dir / n for n in (SUMMARY, PACK) if (out_dir / n).is_file()]
     keep += [f for g in RETURN_GLOBS for f in sorted(out_dir.glob(g)) if f.is_file()]
-    names = {f.relative_to(out_dir).as_posix() for f in keep}
+    pieces = []  # (source, relative name, start, size or None)
+    for f in keep:
+        rel, size = f.relative_to(out_dir).as_posix(), f.stat().st_size
+        if size <= part_bytes:
+            pieces.append((f, rel, 0, None))
+        else:
+            pieces += [(f, f"{rel}{PART_SUFFIX}{k:02d}", start, min(part_bytes, size - start))
+                       for k, start in enumerate(range(0, size, part_bytes))]
+    names = {rel for _, rel, _, _ in pieces}
     for f in list(deliver_dir.rglob("*")):
         if f.is_file() and f.relative_to(deliver_dir).as_posix() not in names:
             f.unlink()
-    for f in keep:
-        dst = deliver_dir / f.relative_to(out_dir)
+    for src, rel, start, size in pieces:
+        dst = deliver_dir / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        shutil.copy2(f, tmp)
-        os.replace(tmp, dst)
+        _copy_atomic(src, dst, start, size)
     return sorted(names)
+
+
+def join_parts(folder: Path) -> list:
+    """Here, after a call: every ``NAME.part00``, ``NAME.part01``, ... under ``folder`` (what
+    :func:`deliver` splits) joined into ``NAME`` (written atomically; a ``.npz`` is opened and
+    every array read, so a missing or damaged part raises). The parts stay. -> joined paths."""
+    folder, joined = Path(folder), []
+    for first in sorted(folder.rglob(f"*{PART_SUFFIX}00")):
+        base = first.with_name(first.name[:-len(PART_SUFFIX) - 2])
+        parts = []
+        while (base.with_name(f"{base.name}{PART_SUFFIX}{len(parts):02d}")).is_file():
+            parts.append(base.with_name(f"{base.name}{PART_SUFFIX}{len(parts):02d}"))
+        tmp = base.with_name(base.name + ".tmp")
+        with open(tmp, "wb") as fo:
+            for part in parts:
+                with open(part, "rb") as fi:
+                    shutil.copyfileobj(fi, fo)
+        if base.suffix == ".npz":
+            import numpy as np
+            try:
+                with np.load(tmp, allow_pickle=False) as z:
+                    for k in z.files:
+                        z[k]
+            except Exception as e:
+                tmp.unlink()
+                raise ValueError(f"{base}: the {len(parts)} parts do not make a readable npz ({e}); "
+                                 "is a part missing?") from e
+        os.replace(tmp, base)
+        joined.append(base)
+    return joined
 
 
 def _snapshot(out_dir: Path) -> dict:
@@ -898,7 +952,14 @@ def main(argv=None, registry: Mapping | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="print the stage table and exit")
     ap.add_argument("--dry-run", action="store_true", help="print and record each stage's commands, run none, no setup")
     ap.add_argument("--download-wheels", action="store_true", help=f"pip download the pinned wheels into {WHEEL_DIR}/")
+    ap.add_argument("--join", metavar="FOLDER", default=None,
+                    help="here, after a call: join the NAME.partNN files under FOLDER (returned files over "
+                         "15 MiB, e.g. a training state) back into NAME, and exit")
     args = ap.parse_args(argv)
+    if args.join:
+        for path in join_parts(Path(args.join)):
+            print(f"joined {path}")
+        return 0
     if args.list:
         print(format_stage_list(registry))
         return 0

@@ -390,6 +390,36 @@ def test_pack_parts_split_under_the_size_limit_and_restore_the_folder(tmp_path):
         device_run.pack_parts(folder, out, "labels", max_mb=1.0)
 
 
+def test_deliver_splits_a_file_over_the_return_limit_and_join_restores_it(tmp_path):
+    import numpy as np
+
+    work, dst = tmp_path / "work", tmp_path / "out"
+    (work / "train" / "dit").mkdir(parents=True)
+    state = {"w": np.arange(40000, dtype=np.float64), "b": np.ones(7, np.float32)}
+    np.savez(work / "train" / "dit" / "state.npz", **state)
+    np.savez(work / "train" / "dit" / "params.npz", w=np.zeros(3))
+    size = (work / "train" / "dit" / "state.npz").stat().st_size
+    names = device_run.deliver(work, dst, part_bytes=100_000)
+    parts = [f"train/dit/state.npz.part{k:02d}" for k in range(-(-size // 100_000))]
+    assert len(parts) == 4 and names == sorted(["train/dit/params.npz", *parts])
+    assert not (dst / "train" / "dit" / "state.npz").exists()
+    assert max((dst / p).stat().st_size for p in parts) == 100_000
+    assert device_run.main(["--join", str(dst)]) == 0
+    with np.load(dst / "train" / "dit" / "state.npz") as z:
+        assert np.array_equal(z["w"], state["w"]) and np.array_equal(z["b"], state["b"])
+    assert (dst / "train" / "dit" / "state.npz").read_bytes() == (work / "train" / "dit" / "state.npz").read_bytes()
+    # a lost part is refused, not joined into a truncated state
+    (dst / "train" / "dit" / "state.npz").unlink()
+    (dst / parts[-1]).unlink()
+    with pytest.raises(ValueError, match="parts"):
+        device_run.join_parts(dst)
+    assert not (dst / "train" / "dit" / "state.npz").exists()
+    # a later delivery of a smaller file removes the stale parts
+    np.savez(work / "train" / "dit" / "state.npz", b=np.ones(2))
+    assert device_run.deliver(work, dst, part_bytes=100_000) == ["train/dit/params.npz", "train/dit/state.npz"]
+    assert not list((dst / "train" / "dit").glob("*.part*"))
+
+
 def test_deliver_copies_only_the_summary_and_the_archives(tmp_path):
     work, dst = tmp_path / "work", tmp_path / "out"
     work.mkdir()
