@@ -39,6 +39,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import threading
 import tarfile
 import time
 from pathlib import Path
@@ -870,16 +871,28 @@ def stage_status(commands: list, error: str | None) -> tuple:
     return "ok", commands[-1].returncode if commands else 0
 
 
+def stage_groups(names) -> list:
+    """``names`` as groups of stages that run at once: a name ``a+b`` is a group (e.g.
+    ``label+train``: plain-MuJoCo labellers on the CPU cores while the GPU trains), any other
+    name a group of one. -> [[name, ...], ...] in order."""
+    return [[n for n in str(token).split("+")] for token in names]
+
+
 def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device: DeviceInfo, env: Mapping,
                options: Mapping | None = None, setup_record: Mapping | None = None, reserve_s: float = 5.0,
                t0: float | None = None, argv=None, dry_run: bool = False, deliver_dir: Path | None = None) -> dict:
     """Run ``names`` in order under ``budget_s`` seconds counted from ``t0`` (default now);
-    ``reserve_s`` kept for the last pack. Writes summary.json and results.tgz after each stage.
-    ``dry_run``: the stages build and record their commands, none runs."""
-    unknown = [n for n in names if n not in registry]
+    ``reserve_s`` kept for the last pack. A name ``a+b`` runs those stages at the same time, each
+    in its own thread under its own timeout (:func:`stage_groups`); a group's stages share one
+    record of the files that changed while it ran. Writes summary.json and results.tgz after each
+    group, and delivers once per group, so the files of stages that run together never overwrite
+    each other's delivery. ``dry_run``: the stages build and record their commands, none runs."""
+    groups = stage_groups(names)
+    flat = [n for g in groups for n in g]
+    unknown = [n for n in flat if n not in registry]
     if unknown:
         raise ValueError(f"unknown stages {unknown}; stages: {', '.join(registry)}")
-    if len(set(names)) != len(names):
+    if len(set(flat)) != len(flat):
         raise ValueError(f"a stage is named twice in {list(names)} (its files would be overwritten)")
     options = options or {}
     t0 = time.monotonic() if t0 is None else t0
@@ -887,25 +900,15 @@ def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device:
     summary = {"card": device.card, "jax": device.jax, "devices": device.devices, "mujoco": device.mujoco,
                "date": _now(), "budget_s": budget_s, "argv": list(argv or []), "setup": dict(setup_record or {}),
                "stages": []}
-    write = lambda: _write_atomic(out_dir / SUMMARY, json.dumps(summary, indent=1))
-    for name in names:
+    lock = threading.Lock()
+
+    def write():
+        with lock:
+            _write_atomic(out_dir / SUMMARY, json.dumps(summary, indent=1))
+
+    def run_one(name: str, rec: dict, timeout: float, opts: dict) -> None:
         st = registry[name]
-        opts = {**st.options, **options.get(name, {})}
-        timeout = float(opts.pop("timeout", st.timeout_s))
-        left = budget_s - (time.monotonic() - t0) - reserve_s
-        rec = {"stage": name, "timeout_s": timeout, "card": device.card, "jax": device.jax, "date": _now(),
-               "options": opts}
-        summary["stages"].append(rec)
-        if timeout > left:
-            rec.update(status="skipped", seconds=0.0, files=[], returncode=None,
-                       reason=f"needs {timeout:g} s, {max(left, 0):.0f} s of the budget left")
-            _log(f"[{time.monotonic() - t0:4.0f} s] {name}: skipped ({rec['reason']})")
-            write()
-            continue
-        rec["status"] = "running"
-        write()
         _log(f"[{time.monotonic() - t0:4.0f} s] {name} (limit {timeout:g} s): {st.description}")
-        before = _snapshot(out_dir)
         start = time.monotonic()
         ctx = StageContext(name, out_dir, start + timeout, opts, dict(env), dry_run=dry_run)
         error = None
@@ -915,17 +918,53 @@ def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device:
             error = f"{type(e).__name__}: {e}"
             _log(f"  {name}: {error}")
         status, rc = stage_status(ctx.commands, error)
-        after = _snapshot(out_dir)
-        files = sorted(f for f, s in after.items() if before.get(f) != s and f not in (SUMMARY, PACK))
-        rec.update(status=status, seconds=time.monotonic() - start, files=files, returncode=rc, date=_now(),
+        rec.update(status=status, seconds=time.monotonic() - start, returncode=rc, date=_now(),
                    commands=[{"argv": c.argv, "log": c.log, "returncode": c.returncode, "seconds": c.seconds,
                               "timed_out": c.timed_out} for c in ctx.commands])
         if error is not None:
             rec["error"] = error
         write()
+
+    for group in groups:
+        left = budget_s - (time.monotonic() - t0) - reserve_s
+        runs = []
+        for name in group:
+            st = registry[name]
+            opts = {**st.options, **options.get(name, {})}
+            timeout = float(opts.pop("timeout", st.timeout_s))
+            rec = {"stage": name, "timeout_s": timeout, "card": device.card, "jax": device.jax, "date": _now(),
+                   "options": opts}
+            if len(group) > 1:
+                rec["group"] = "+".join(group)
+            summary["stages"].append(rec)
+            if timeout > left:
+                rec.update(status="skipped", seconds=0.0, files=[], returncode=None,
+                           reason=f"needs {timeout:g} s, {max(left, 0):.0f} s of the budget left")
+                _log(f"[{time.monotonic() - t0:4.0f} s] {name}: skipped ({rec['reason']})")
+                continue
+            rec["status"] = "running"
+            runs.append((name, rec, timeout, opts))
+        write()
+        if not runs:
+            continue
+        before = _snapshot(out_dir)
+        if len(runs) == 1:
+            run_one(*runs[0])
+        else:
+            threads = [threading.Thread(target=run_one, args=r, name=f"stage-{r[0]}") for r in runs]
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join()
+        after = _snapshot(out_dir)
+        files = sorted(f for f, s in after.items() if before.get(f) != s and f not in (SUMMARY, PACK))
+        for name, rec, _, _ in runs:
+            rec["files"] = files
+            _log(f"[{time.monotonic() - t0:4.0f} s] {name}: {rec['status']} in {rec['seconds']:.0f} s")
+        write()
         pack(out_dir)
         deliver(out_dir, deliver_dir)
-        _log(f"[{time.monotonic() - t0:4.0f} s] {name}: {status} in {rec['seconds']:.0f} s; files {files}")
+        _log(f"  files {files[:12]}" + (f" ... ({len(files)} in all)" if len(files) > 12 else ""))
     write()
     pack(out_dir)
     deliver(out_dir, deliver_dir)
@@ -971,7 +1010,7 @@ def main(argv=None, registry: Mapping | None = None) -> int:
         ap.error("name at least one stage (--list shows them)")
     if args.budget_s <= 0:
         ap.error(f"--budget-s must be > 0, got {args.budget_s}")
-    unknown = [s for s in args.stages if s not in registry]
+    unknown = [s for g in stage_groups(args.stages) for s in g if s not in registry]
     if unknown:
         ap.error(f"unknown stages {unknown}; stages: {', '.join(registry)}")
     try:

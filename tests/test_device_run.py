@@ -65,6 +65,37 @@ def test_a_stage_json_and_pack_exist_before_the_next_stage_starts(tmp_path):
         assert r["card"] == "test card" and r["jax"] == jax.__version__ and r["date"]
 
 
+def test_stages_joined_by_plus_run_at_once_and_deliver_together(tmp_path):
+    def waits_for(mine: str, other: str) -> Stage:
+        """Writes its flag, then waits (at most 20 s) for the other stage's flag: both finish only together."""
+        code = (f"import os, time, pathlib; d = pathlib.Path({str(tmp_path / 'work')!r}); (d / {mine!r}).write_text('x')\n"
+                f"t = time.time()\nwhile not (d / {other!r}).exists() and time.time() - t < 20: time.sleep(0.05)\n"
+                f"(d / ({mine!r} + '.saw')).write_text(str((d / {other!r}).exists()))")
+
+        def fn(ctx):
+            ctx.run(_py(code), mine + ".log")
+        return Stage(fn, 30, mine)
+
+    work, out = tmp_path / "work", tmp_path / "out"
+    (out / "stale.txt").parent.mkdir(parents=True)
+    (out / "stale.txt").write_text("x")
+    reg = {"a": waits_for("a.flag", "b.flag"), "b": waits_for("b.flag", "a.flag"), "c": write_json("c.json", 1)}
+    assert device_run.stage_groups(["a+b", "c"]) == [["a", "b"], ["c"]]
+    summary = device_run.run_stages(["a+b", "c"], reg, 120.0, work, DEV, {}, None, deliver_dir=out)
+    recs = by_stage(summary)
+    assert [r["stage"] for r in summary["stages"]] == ["a", "b", "c"]
+    assert (work / "a.flag.saw").read_text() == "True" and (work / "b.flag.saw").read_text() == "True"  # overlapped
+    assert recs["a"]["status"] == recs["b"]["status"] == recs["c"]["status"] == "ok"
+    assert recs["a"]["group"] == recs["b"]["group"] == "a+b" and "group" not in recs["c"]
+    assert "a.flag" in recs["a"]["files"] and "b.flag" in recs["a"]["files"] and recs["c"]["files"] == [
+        "c.json", "c.json.log"]
+    assert sorted(p.name for p in out.iterdir()) == [device_run.PACK, device_run.SUMMARY]  # one delivery
+    with pytest.raises(ValueError, match="twice"):
+        device_run.run_stages(["a+b", "a"], reg, 120.0, work, DEV, {}, None)
+    with pytest.raises(ValueError, match="unknown"):
+        device_run.run_stages(["a+nope"], reg, 120.0, work, DEV, {}, None)
+
+
 def test_a_stage_over_the_budget_is_skipped_and_the_next_one_still_runs(tmp_path):
     reg = {"big": Stage(write_json("big.json", 0).fn, 1000, "too long"), "small": write_json("small.json", 2)}
     summary = run(tmp_path, reg, ["big", "small"], budget_s=100)
