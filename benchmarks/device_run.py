@@ -991,6 +991,9 @@ def main(argv=None, registry: Mapping | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="print the stage table and exit")
     ap.add_argument("--dry-run", action="store_true", help="print and record each stage's commands, run none, no setup")
     ap.add_argument("--download-wheels", action="store_true", help=f"pip download the pinned wheels into {WHEEL_DIR}/")
+    ap.add_argument("--wheels", default=WHEEL_DIR, metavar="DIR",
+                    help=f"the carried folder of wheels that setup installs (default {WHEEL_DIR}/), e.g. one holding "
+                         "only tqdm's wheel for a train-only call, which leaves room for a training state")
     ap.add_argument("--join", metavar="FOLDER", default=None,
                     help="here, after a call: join the NAME.partNN files under FOLDER (returned files over "
                          "15 MiB, e.g. a training state) back into NAME, and exit")
@@ -1023,7 +1026,8 @@ def main(argv=None, registry: Mapping | None = None) -> int:
         env, rec = dict(os.environ), {"dry_run": True}
         dev = DeviceInfo(card="dry run", jax="-", devices=[], platform="-", mujoco=None)
     else:
-        env, dev, rec = setup(out_dir)
+        wheel_dir = Path(args.wheels) if Path(args.wheels).is_absolute() else REPO / args.wheels
+        env, dev, rec = setup(out_dir, wheel_dir=wheel_dir)
         _write_atomic(out_dir / "device.json", json.dumps({**dev._asdict(), "setup": rec, "date": _now()}, indent=1))
     deliver_dir = Path(args.deliver) if args.deliver else (Path(os.environ["OUT"]) if os.environ.get("OUT") else None)
     summary = run_stages(args.stages, registry, args.budget_s, out_dir, dev, env, options, rec, t0=t0,

@@ -421,6 +421,20 @@ def test_pack_parts_split_under_the_size_limit_and_restore_the_folder(tmp_path):
         device_run.pack_parts(folder, out, "labels", max_mb=1.0)
 
 
+def test_main_installs_the_wheel_folder_it_is_given(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_setup(out_dir, wheel_dir=None):
+        seen.append(wheel_dir)
+        return {}, DEV, {}
+    monkeypatch.setattr(device_run, "setup", fake_setup)
+    monkeypatch.delenv("OUT", raising=False)
+    reg = {"one": write_json("one.json", 1)}
+    assert device_run.main(["one", "--out", str(tmp_path / "a"), "--wheels", "wheels_label"], registry=reg) == 0
+    assert device_run.main(["one", "--out", str(tmp_path / "b")], registry=reg) == 0
+    assert seen == [device_run.REPO / "wheels_label", device_run.REPO / device_run.WHEEL_DIR]
+
+
 def test_deliver_splits_a_file_over_the_return_limit_and_join_restores_it(tmp_path):
     import numpy as np
 
