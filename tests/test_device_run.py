@@ -67,9 +67,9 @@ def test_a_stage_json_and_pack_exist_before_the_next_stage_starts(tmp_path):
 
 def test_stages_joined_by_plus_run_at_once_and_deliver_together(tmp_path):
     def waits_for(mine: str, other: str) -> Stage:
-        """Writes its flag, then waits (at most 20 s) for the other stage's flag: both finish only together."""
-        code = (f"import os, time, pathlib; d = pathlib.Path({str(tmp_path / 'work')!r}); (d / {mine!r}).write_text('x')\n"
-                f"t = time.time()\nwhile not (d / {other!r}).exists() and time.time() - t < 20: time.sleep(0.05)\n"
+        """Writes its flag, then waits (at most 400 polls of 50 ms) for the other stage's flag."""
+        code = (f"import time, pathlib; d = pathlib.Path({str(tmp_path / 'work')!r}); (d / {mine!r}).write_text('x')\n"
+                f"for _ in range(400):\n    if (d / {other!r}).exists(): break\n    time.sleep(0.05)\n"
                 f"(d / ({mine!r} + '.saw')).write_text(str((d / {other!r}).exists()))")
 
         def fn(ctx):
