@@ -236,6 +236,7 @@ def test_spread_order_visits_every_shard_once_with_prefixes_that_span_the_split(
         assert ls.visit_order(ours, p) == ours
     firsts = [ls.visit_order([i for i in range(n) if ls.owner(i, procs) == p], p, "spread")[0] for p in range(16)]
     assert len({i * 8 // n for i in firsts}) == 8  # the first shards of 16 processes fill all eighths
+    assert ls.visit_order([], 3, "spread") == [] and ls.visit_order([7], 3, "spread") == [7]  # a process with 0 or 1 shard
     with pytest.raises(ValueError, match="order"):
         ls.visit_order(ours, 0, "random")
 

@@ -197,10 +197,10 @@ def visit_order(indices: Sequence[int], process_index: int = 0, order: str = "in
     (sqrt 2 - 1)), so processes start at different places), skipping those already taken.  Only
     the order changes: the shards, their owners and their files are the same."""
     idx = [int(i) for i in indices]
-    if order == "increasing":
-        return idx
-    if order != "spread":
+    if order not in SHARD_ORDERS:
         raise ValueError(f"order must be one of {SHARD_ORDERS}, got {order!r}")
+    if order == "increasing" or not idx:
+        return idx
     n, seen, out = len(idx), set(), []
     start = float(np.modf(int(process_index) * _OFFSET)[0])
     for k in range(60 * n + 60):  # golden-ratio points fill every 1/n bin within ~3n visits
