@@ -775,7 +775,7 @@ def pack_parts(folder: Path, out_dir: Path, stem: str, max_mb: float = PART_MAX_
 RETURN_GLOBS = ("*.tgz", "train/*/*.npz")  # beside summary.json and results.tgz: archives, training states
 
 
-RETURN_PART_BYTES = 15 << 20  # a returned file above this is split into parts (16 MiB a file comes back)
+RETURN_PART_BYTES = int(PART_MAX_MB * 2 ** 20)  # a returned file above this is split into parts
 PART_SUFFIX = ".part"
 
 
@@ -875,7 +875,7 @@ def stage_groups(names) -> list:
     """``names`` as groups of stages that run at once: a name ``a+b`` is a group (e.g.
     ``label+train``: plain-MuJoCo labellers on the CPU cores while the GPU trains), any other
     name a group of one. -> [[name, ...], ...] in order."""
-    return [[n for n in str(token).split("+")] for token in names]
+    return [str(token).split("+") for token in names]
 
 
 def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device: DeviceInfo, env: Mapping,
