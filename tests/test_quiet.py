@@ -81,3 +81,29 @@ def test_reference_check_counts_its_warnings(tmp_path, monkeypatch, caplog):
     assert bad.warnings.dtype == np.int32
     assert [r.name for r in caplog.records if "QACC" in r.getMessage()] == ["hgd_jax.sim.mujoco"]
     assert list(tmp_path.iterdir()) == []
+
+
+_WITHOUT_MJX = """
+import sys
+sys.modules["mujoco.mjx"] = None  # as if mujoco-mjx were not installed: its import raises ImportError
+import numpy as np
+from hgd_jax import sim
+from hgd_jax.shapes import CompoundObject, Primitive
+box = CompoundObject("box", "box", (Primitive("box", (0.02, 0.02, 0.04)),))
+h = np.eye(4)
+h[:3, :3] = np.diag([1.0, -1.0, -1.0])
+h[:3, 3] = np.array([0.0, 0.1, 0.0]) - h[:3, :3] @ np.array([0.0, 0.0, 0.1034])
+print(sim.reference_check(box, h[None]).outcome.tolist() == [sim.NO_CONTACT])
+try:
+    sim.make_checker([box])
+except ImportError as e:
+    print("mujoco-mjx" in str(e))
+"""
+
+
+def test_plain_mujoco_check_works_without_mjx(tmp_path):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    r = subprocess.run([sys.executable, "-c", _WITHOUT_MJX], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["True", "True"], r.stdout

@@ -17,7 +17,9 @@ through :data:`mjx` here):
 :func:`require_known_version` raises :class:`UnsupportedMJXError` unless the installed
 mujoco-mjx is one of :data:`KNOWN_VERSIONS` (the versions these internals were read against);
 the MJX check calls it before building anything.  Importing this module never fails on an
-unknown version, so plain-MuJoCo code (``reference_check``) keeps working.
+unknown version, so plain-MuJoCo code (``reference_check``) keeps working; nor when mujoco-mjx
+is not installed at all (e.g. a plain-MuJoCo labeller carrying only ``mujoco``'s wheel): then
+:data:`mjx` is a :class:`MissingMJX` whose every attribute raises an ``ImportError`` saying so.
 
 Importing MJX without its optional Warp backend makes MJX print ``Failed to import warp: No
 module named 'warp'`` and ``Failed to import mujoco_warp: No module named 'warp'`` to stdout
@@ -69,14 +71,30 @@ def without_optional_backend_lines(text: str) -> str:
                    if not _OPTIONAL_BACKEND_LINE.fullmatch(ln.rstrip("\r\n")))
 
 
+class MissingMJX:
+    """Stands for ``mujoco.mjx`` when it cannot be imported: any attribute raises ``ImportError``
+    with the reason, so only the MJX check fails, at its first use, and plain MuJoCo works."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+
+    def __getattr__(self, name):
+        raise ImportError(f"mujoco.mjx.{name}: the MJX grasp check needs the mujoco-mjx package, which "
+                          f"could not be imported ({self.reason}); install mujoco-mjx, or use the plain-MuJoCo "
+                          f"check (hgd_jax.sim.reference_check, --labeller mujoco)")
+
+
 def _import_mjx():
-    """``mujoco.mjx``, imported with MJX's missing-Warp messages dropped from its stdout."""
-    if "mujoco.mjx" in sys.modules:
+    """``mujoco.mjx``, imported with MJX's missing-Warp messages dropped from its stdout, or a
+    :class:`MissingMJX` when it is not installed."""
+    if sys.modules.get("mujoco.mjx") is not None:
         return sys.modules["mujoco.mjx"]
     buf = io.StringIO()
     try:
         with contextlib.redirect_stdout(buf):
             import mujoco.mjx as module
+    except ImportError as e:
+        return MissingMJX(f"{type(e).__name__}: {e}")
     finally:
         kept = without_optional_backend_lines(buf.getvalue())
         if kept:
@@ -122,6 +140,9 @@ def _manifold_signature_ok() -> bool:
 def require_known_version(version: tuple[int, ...] | None = None) -> None:
     """Raise :class:`UnsupportedMJXError` unless ``version`` (default: the installed mujoco-mjx's)
     is in :data:`KNOWN_VERSIONS` and MJX's manifold function has the expected signature."""
+    if isinstance(mjx, MissingMJX):
+        raise ImportError(f"the MJX grasp check needs the mujoco-mjx package, which could not be imported "
+                          f"({mjx.reason})")
     v = tuple(version) if version is not None else installed_version()
     known = ", ".join(f"{a}.{b}.*" for a, b in KNOWN_VERSIONS)
     if tuple(v[:2]) not in KNOWN_VERSIONS:

@@ -278,7 +278,9 @@ def _simulate_one(m, d0, idx: SceneIndex, cfg: SimConfig, masks, obj_pos, obj_qu
     )
 
 
-_forward = jax.jit(mjx.forward)  # one jit object: its cache serves every scene
+@jax.jit  # one jit object: its cache serves every scene
+def _forward(m, d):
+    return mjx.forward(m, d)
 
 
 class _ChunkStatic:
