@@ -12,7 +12,7 @@ from hgd_jax.diffusion import grasp_sampler as sampling
 from hgd_jax.objects import make_object, sample_surface
 
 
-@pytest.mark.parametrize("name", ["dit", "mlp", "dit-small", "mlp-small"])
+@pytest.mark.parametrize("name", ["dit", "mlp", "dit-world", "dit-small", "mlp-small"])
 def test_shipped_checkpoint_loads_and_samples(name):
     params, cfg, meta = hgd_jax.load_pretrained(name)
     backbone = name.split("-")[0]
@@ -41,6 +41,9 @@ def test_parameter_files_record_the_world_version_and_the_data_manifest_hash(tmp
     for name in pretrained.FILES:  # every shipped file answers both keys (None: not recorded)
         meta = hgd_jax.load_pretrained(name)[2]
         assert set(checkpoint.PROVENANCE_KEYS) <= set(meta), name
+    world = hgd_jax.load_pretrained("dit-world")[2]  # trained on world shards: both recorded
+    assert world["world_version"] == "1" and len(world["data_manifest_sha256"]) == 64
+    assert world["labels"]["trained_objects"] > 1000 and world["init_params"]["step"] > 0
     # a parameter file exported from a run on labelled world shards carries them back through load_pretrained
     labels = tmp_path / "labels"
     labels.mkdir()
@@ -64,7 +67,7 @@ def test_unknown_backbone_is_rejected():
         hgd_jax.load_pretrained("cnn")
 
 
-@pytest.mark.parametrize("name", ["dit", "mlp", "dit-small", "mlp-small"])
+@pytest.mark.parametrize("name", ["dit", "mlp", "dit-world", "dit-small", "mlp-small"])
 def test_shipped_checkpoint_is_at_most_20_mb(name):
     import os
     assert os.path.getsize(hgd_jax.pretrained_path(name)) <= 20 * 2**20
