@@ -29,6 +29,11 @@ other outcome rates, diversity (mean pairwise distance of grasp centres [cm] and
 pairwise symmetric rotation angle [deg] among the successful grasps of an object),
 per-category success, sampling time; a bar plot per category and a markdown table.
 The test split is never used for training or tuning.
+
+``--collision-gamma G`` (default 0: the paper's unguided sampler): the chains also descend
+``G * penetration`` (:func:`hgd_jax.diffusion.guidance.penetration`: the deepest cloud point
+inside the open hand, metres) in the guidance's step sizes, with no demonstration: the
+constraint terms are switched off (beta 0, tau_direct pi), so the cloud is the only guide.
 """
 from __future__ import annotations
 
@@ -82,6 +87,9 @@ def parse_args(argv=None):
     p.add_argument("--small", action="store_true", help="CPU smoke: 2 categories x 1 object, 4 grasps, short schedule; "
                                                         "mesh modes: the small model (dit-small), paper schedule")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--collision-gamma", type=float, default=0.0, metavar="G",
+                   help="also guide every chain by G * penetration of the cloud into the open hand [1/m] "
+                        "(no demonstration; default 0: the paper's unguided sampler)")
     p.add_argument("--labeller", choices=["auto", "mjx", "mujoco"], default="auto",
                    help="auto: MJX on a GPU, plain MuJoCo on the CPU (same protocol)")
     cli.add_sim_set_argument(p)
@@ -107,6 +115,8 @@ def parse_args(argv=None):
     m.add_argument("--work-dir", default="data_cache/eval_meshes",
                    help="per-object results, kept for resuming (one folder per settings hash)")
     args = p.parse_args(argv)
+    if not (np.isfinite(args.collision_gamma) and args.collision_gamma >= 0):
+        p.error(f"--collision-gamma must be a finite number >= 0, got {args.collision_gamma}")
     mesh_mode = args.meshes is not None or args.real_val
     if not mesh_mode:
         for flag in ("scale", "units", "max_objects"):
@@ -127,6 +137,18 @@ def parse_args(argv=None):
             p.error("--grasps and --points must be >= 1")
         args.out = args.out or "experiments/results/eval_meshes.json"
     return args
+
+
+def unguided_sampler(model_cfg, sampler_cfg, num_grasps: int, collision_gamma: float = 0.0):
+    """(fn, knobs, guidance knobs, target) of demonstration-free sampling: the paper's unguided
+    sampler, or with ``collision_gamma`` > 0 [1/m] the guided one whose only term is
+    ``collision_gamma * penetration`` (beta 0 and tau_direct pi zero the constraint loss)."""
+    kn, tgt = sampler_lib.default_knobs(), sampling.identity_target()
+    if collision_gamma == 0:
+        return sampling.make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=False), kn, \
+            guidance.default_knobs(), tgt
+    gk = guidance.default_knobs(beta=0.0, tau_direct=float(np.pi), gamma=collision_gamma)
+    return sampling.make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=True, collision=True), kn, gk, tgt
 
 
 def load_backbones(args):
@@ -198,13 +220,12 @@ def main(argv=None) -> int:
     print(f"{len(objs)} test objects x {args.grasps} grasps; labeller {labeller}; device {jax.devices()[0].device_kind}",
           file=sys.stderr)
     results = {"device": jax.devices()[0].device_kind, "labeller": labeller, "sim_config": sim_config_record(sim_cfg),
-               "grasps_per_object": args.grasps,
+               "grasps_per_object": args.grasps, "collision_gamma": args.collision_gamma,
                "objects": [f"{c}_{s}" for c, s in inst], "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
                "backbones": {}}
     for name, (params, cfg) in load_backbones(args).items():
-        fn = sampling.make_grasp_sampler(cfg, sc, args.grasps, guided=False)
+        fn, kn, gk, tgt = unguided_sampler(cfg, sc, args.grasps, args.collision_gamma)
         batched = jax.jit(jax.vmap(fn, in_axes=(None, 0, 0, None, None, None, None)))
-        kn, gk, tgt = sampler_lib.default_knobs(), guidance.default_knobs(), sampling.identity_target()
         key = jax.random.PRNGKey(args.seed)
         poses, t_sample = [], 0.0
         for s in range(0, len(objs), args.objects_per_call):
@@ -536,6 +557,8 @@ def run_meshes(args) -> int:
                 "seed": args.seed, "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
                 "labeller": labeller, "sim_config": sim_config_record(sim_cfg), "scale": args.scale,
                 "units": args.units, "cache_dir": args.cache_dir, "mode": "real_val" if args.real_val else "meshes"}
+    if args.collision_gamma:  # absent at 0, so the paper sampler's finished objects keep their folder
+        settings["collision_gamma"] = args.collision_gamma
     work = os.path.join(args.work_dir, config_hash(settings)[:16])
     rows, todo = {}, []
     for item in items:
@@ -548,8 +571,7 @@ def run_meshes(args) -> int:
     print(f"{len(items)} objects x {args.grasps} grasps, {points} points; labeller {labeller}; device {device}; "
           f"{len(rows)} finished earlier in {work}", file=sys.stderr)
 
-    fn = sampling.make_grasp_sampler(model_cfg, sc, args.grasps, guided=False)
-    kn, gk, tgt = sampler_lib.default_knobs(), guidance.default_knobs(), sampling.identity_target()
+    fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma)
     sample_fn = jax.jit(lambda p, cloud, key: fn(p, cloud, key, kn, tgt, gk, jnp.eye(4)))
     bar = tqdm(todo, desc="eval meshes", unit="object", file=sys.stderr, disable=not todo)
     for item in bar:

@@ -120,3 +120,29 @@ def test_mesh_flags_need_a_mesh_mode_and_units_exclude_real_val():
     a = eval_sampler.parse_args([])  # the split mode keeps its defaults
     assert a.out == "experiments/results/eval_sampler.json" and a.points == 1024
     assert eval_sampler.parse_args(["--real-val"]).out == "experiments/results/eval_meshes.json"
+
+
+def test_collision_gamma_guides_by_the_cloud_alone_and_is_validated():
+    import jax
+    import jax.numpy as jnp
+
+    from hgd_jax import se3
+    from hgd_jax.diffusion import guidance
+    from hgd_jax.diffusion import langevin as sampler_lib
+    from hgd_jax.nn import score_network as model_lib
+    for bad in ("-1", "nan", "inf"):
+        with pytest.raises(SystemExit):
+            eval_sampler.parse_args(["--collision-gamma", bad])
+    cfg, sc = model_lib.small_config(), sampler_lib.SamplerConfig(num_levels=2, steps_per_level=1, refine_steps=1)
+    _, _, gk0, _ = eval_sampler.unguided_sampler(cfg, sc, 4)
+    assert float(gk0.gamma) == 0.0  # the paper's unguided sampler: no term at all
+    _, _, gk, tgt = eval_sampler.unguided_sampler(cfg, sc, 4, collision_gamma=30.0)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    q = jax.random.normal(k1, (64, 4))
+    rot = se3.quat_to_matrix(q / jnp.linalg.norm(q, axis=-1, keepdims=True))  # any orientation, near the cloud
+    trans = 0.05 * jax.random.normal(k2, (64, 3))
+    cloud = 0.03 * jax.random.normal(k3, (256, 3))
+    loss = guidance.guidance_loss(rot, trans, tgt, cloud, gk, collision=True)
+    pen = guidance.penetration(rot, trans, cloud)
+    assert float(jnp.max(pen)) > 0  # some of these hands hold cloud points
+    np.testing.assert_allclose(np.asarray(loss), 30.0 * np.asarray(pen), rtol=1e-6, atol=1e-9)
