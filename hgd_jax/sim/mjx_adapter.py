@@ -78,10 +78,13 @@ class MissingMJX:
     def __init__(self, reason: str):
         self.reason = reason
 
+    def error(self, what: str = "the MJX grasp check") -> ImportError:
+        return ImportError(f"{what} needs the mujoco-mjx package, which could not be imported ({self.reason}); "
+                           f"install mujoco-mjx, or use the plain-MuJoCo check (hgd_jax.sim.reference_check, "
+                           f"--labeller mujoco)")
+
     def __getattr__(self, name):
-        raise ImportError(f"mujoco.mjx.{name}: the MJX grasp check needs the mujoco-mjx package, which "
-                          f"could not be imported ({self.reason}); install mujoco-mjx, or use the plain-MuJoCo "
-                          f"check (hgd_jax.sim.reference_check, --labeller mujoco)")
+        raise self.error(f"mujoco.mjx.{name} (the MJX grasp check)")
 
 
 def _import_mjx():
@@ -141,8 +144,7 @@ def require_known_version(version: tuple[int, ...] | None = None) -> None:
     """Raise :class:`UnsupportedMJXError` unless ``version`` (default: the installed mujoco-mjx's)
     is in :data:`KNOWN_VERSIONS` and MJX's manifold function has the expected signature."""
     if isinstance(mjx, MissingMJX):
-        raise ImportError(f"the MJX grasp check needs the mujoco-mjx package, which could not be imported "
-                          f"({mjx.reason})")
+        raise mjx.error()
     v = tuple(version) if version is not None else installed_version()
     known = ", ".join(f"{a}.{b}.*" for a, b in KNOWN_VERSIONS)
     if tuple(v[:2]) not in KNOWN_VERSIONS:
