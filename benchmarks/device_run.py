@@ -54,6 +54,12 @@ WHEELS = ("mujoco==3.17.0", "mujoco-mjx==3.17.0", "trimesh==5.2.5", "tqdm==4.70.
           "etils==1.15.0", "fsspec==2026.9.0", "importlib_resources==7.1.0", "zipp==4.1.2",
           "typing_extensions==4.16.0", "coacd==1.0.14", "manifold3d==4.0.0")  # the last two: the world's mesh families
 WHEEL_DIR = "wheels"
+# What each stage imports beyond the lent machine's own packages (distributions of WHEELS), for the
+# check of a carried wheel folder before a call (missing_wheels): MuJoCo with its imports, the world's
+# objects, MJX.  Stages not named need none.
+MUJOCO_WHEELS = ("mujoco", "absl-py", "etils", "fsspec", "importlib_resources", "zipp", "typing_extensions")
+WORLD_WHEELS = ("trimesh", "manifold3d", "coacd")
+ALL_WHEEL_STAGES = ("sim", "agreement", "recheck_tog", "eval_sampler", "benchmark_tog", "soak")
 SITE_DIR = "/tmp/site"
 JAX_CACHE_DIR = "/tmp/jax_cache"
 JAX_CACHE_IN = "data_cache/jax_cache.tgz"
@@ -641,6 +647,45 @@ def parse_sets(pairs, registry: Mapping) -> dict:
     return out
 
 
+def stage_wheels(name: str, opts: Mapping) -> set:
+    """The distributions (names of :data:`WHEELS`) that stage ``name`` with options ``opts`` (its
+    defaults updated by --set) imports beyond the lent machine's own packages."""
+    every = {w.split("==")[0] for w in WHEELS}
+    if name in ALL_WHEEL_STAGES:
+        return every
+    if name == "label":
+        need = {"tqdm", *MUJOCO_WHEELS, *WORLD_WHEELS}
+        return need | ({"mujoco-mjx"} if opts.get("labeller") == "mjx" else set())
+    if name == "train":
+        need = {"tqdm"}
+        if opts.get("labels"):
+            need |= {"trimesh", "manifold3d"}
+        if opts.get("val_sim_every") not in (None, "", "0"):
+            need |= {*MUJOCO_WHEELS, *WORLD_WHEELS}
+            if "--val-sim reference" not in opts.get("args", ""):
+                need.add("mujoco-mjx")  # --val-sim auto: MJX on a GPU
+        return need
+    return set()
+
+
+def _dist(name: str) -> str:
+    return name.replace("-", "_").lower()
+
+
+def missing_wheels(names, options: Mapping, registry: Mapping, wheel_dir: Path) -> dict:
+    """{stage: sorted distributions it imports that ``wheel_dir`` holds no wheel of}, for the
+    stages of ``names`` (``+`` groups included) that miss any."""
+    held = {_dist(w.name.split("-")[0]) for w in wheel_dir.glob("*.whl")} if wheel_dir.is_dir() else set()
+    out = {}
+    for group in stage_groups(names):
+        for name in group:
+            opts = {**registry[name].options, **options.get(name, {})}
+            lack = sorted(d for d in stage_wheels(name, opts) if _dist(d) not in held)
+            if lack:
+                out[name] = lack
+    return out
+
+
 def format_stage_list(registry: Mapping) -> str:
     """The stage table (``--list``; pasted into docs/device.md)."""
     lines = ["| stage | timeout s | what it runs | options (--set STAGE.KEY=VALUE; default) |", "|---|---|---|---|"]
@@ -1020,13 +1065,16 @@ def main(argv=None, registry: Mapping | None = None) -> int:
         options = parse_sets(args.sets, registry)
     except ValueError as e:
         ap.error(str(e))
+    wheel_dir = Path(args.wheels) if Path(args.wheels).is_absolute() else REPO / args.wheels
+    for name, lack in missing_wheels(args.stages, options, registry, wheel_dir).items():
+        _log(f"warning: {name} imports {', '.join(lack)}, which {wheel_dir.name}/ holds no wheel of "
+             f"(a fresh lent machine lacks them; --download-wheels, docs/device.md)")
     out_dir = (Path(args.out) if args.out else default_out_dir()).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     if args.dry_run:
         env, rec = dict(os.environ), {"dry_run": True}
         dev = DeviceInfo(card="dry run", jax="-", devices=[], platform="-", mujoco=None)
     else:
-        wheel_dir = Path(args.wheels) if Path(args.wheels).is_absolute() else REPO / args.wheels
         env, dev, rec = setup(out_dir, wheel_dir=wheel_dir)
         _write_atomic(out_dir / "device.json", json.dumps({**dev._asdict(), "setup": rec, "date": _now()}, indent=1))
     deliver_dir = Path(args.deliver) if args.deliver else (Path(os.environ["OUT"]) if os.environ.get("OUT") else None)

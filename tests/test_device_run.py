@@ -321,6 +321,31 @@ def test_download_command_pins_the_versions_tested_here():
         assert f"{dist}=={pins[dist]}" in cmd
 
 
+def test_a_wheel_folder_missing_what_a_stage_imports_is_named(tmp_path, capsys):
+    def folder(name, dists):
+        d = tmp_path / name
+        d.mkdir()
+        for dist in dists:  # wheel files are named with underscores, e.g. mujoco_mjx-3.17.0-py3-none-any.whl
+            (d / f"{dist.replace('-', '_')}-1.0-py3-none-any.whl").write_bytes(b"")
+        return d
+    every = [w.split("==")[0] for w in device_run.WHEELS]
+    tqdm_only = folder("tqdm_only", ["tqdm"])
+    plain = folder("plain", [d for d in every if d != "mujoco-mjx"])
+    reg = device_run.STAGES
+    lack = device_run.missing_wheels(["latency", "train"], {}, reg, tqdm_only)
+    assert lack == {}  # latency imports nothing carried; train on a dataset folder only tqdm
+    lack = device_run.missing_wheels(["train"], {"train": {"labels": "data/labels_gpu"}}, reg, tqdm_only)
+    assert lack == {"train": ["manifold3d", "trimesh"]}  # label shards build the world's objects
+    label = {"label": {"labeller": "mujoco"}}
+    assert device_run.missing_wheels(["label+train"], label, reg, plain) == {}  # plain MuJoCo: no MJX
+    assert device_run.missing_wheels(["label"], {"label": {"labeller": "mjx"}}, reg, plain) == {"label": ["mujoco-mjx"]}
+    assert device_run.missing_wheels(["sim"], {}, reg, plain) == {"sim": ["mujoco-mjx"]}
+    assert set(device_run.missing_wheels(["sim"], {}, reg, tmp_path / "absent")["sim"]) == set(every)
+    assert device_run.main(["label", "--wheels", str(plain), "--dry-run", "--out", str(tmp_path / "out")]) == 0
+    err = "".join(capsys.readouterr())  # the stage's default labeller is MJX
+    assert "warning: label imports mujoco-mjx, which plain/ holds no wheel of" in err
+
+
 def _numpy_attention(p, x, heads):
     """softmax(Q K^T / sqrt(hd)) V with the project's parameter layout, in float64 numpy."""
     p = {k: {kk: np.asarray(vv, np.float64) for kk, vv in v.items()} for k, v in p.items()}
