@@ -30,6 +30,9 @@ pairwise symmetric rotation angle [deg] among the successful grasps of an object
 per-category success, sampling time; a bar plot per category and a markdown table.
 The test split is never used for training or tuning.
 
+``--backbones dit`` evaluates only the DiT (default ``dit,mlp``: both, the MLP from
+``--params-mlp`` or the shipped one).
+
 ``--collision-gamma G`` (default 0: the paper's unguided sampler): the chains also descend
 ``G * penetration`` (:func:`hgd_jax.diffusion.guidance.penetration`: the deepest cloud point
 inside the open hand, metres) in the guidance's step sizes, with no demonstration: the
@@ -78,6 +81,8 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     cli.add_params_arguments(p, "DiT parameter file (default: the shipped checkpoint)",
                              mlp_help="MLP parameter file (default: the shipped one, if any)")
+    p.add_argument("--backbones", default="dit,mlp",
+                   help="comma-separated, of dit and mlp: which of the two the split mode evaluates (default both)")
     p.add_argument("--objects-per-category", type=int, default=4)
     p.add_argument("--categories", default="all")
     p.add_argument("--grasps", type=int, default=32, help="grasps sampled per object")
@@ -115,6 +120,9 @@ def parse_args(argv=None):
     m.add_argument("--work-dir", default="data_cache/eval_meshes",
                    help="per-object results, kept for resuming (one folder per settings hash)")
     args = p.parse_args(argv)
+    args.backbones = tuple(b for b in args.backbones.split(",") if b)
+    if not args.backbones or set(args.backbones) - {"dit", "mlp"}:
+        p.error(f"--backbones must name dit and/or mlp, got {','.join(args.backbones) or 'nothing'}")
     if not (np.isfinite(args.collision_gamma) and args.collision_gamma >= 0):
         p.error(f"--collision-gamma must be a finite number >= 0, got {args.collision_gamma}")
     mesh_mode = args.meshes is not None or args.real_val
@@ -155,6 +163,8 @@ def load_backbones(args):
     from hgd_jax.train import pretrained
     out = {}
     for name, path in (("dit", args.params), ("mlp", args.params_mlp)):
+        if name not in args.backbones:
+            continue
         if path is None:
             path = pretrained.pretrained_path(f"{name}-small" if args.small else name)
             if not os.path.exists(path):
@@ -168,6 +178,13 @@ def load_backbones(args):
         cfg = model_lib.small_config()
         out["dit-untrained"] = (model_lib.init(jax.random.PRNGKey(0), cfg), cfg)
     return out
+
+
+def _finite_mean(x: np.ndarray) -> float | None:
+    """Mean of the finite entries (objects with at least two successes), None when there are none
+    (JSON has no NaN)."""
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else None
 
 
 def diversity(poses: np.ndarray, ok: np.ndarray) -> tuple[float, float]:
@@ -249,7 +266,7 @@ def main(argv=None) -> int:
         rates = {n: float((outcome == k).mean() * 100) for k, n in enumerate(sim.OUTCOME_NAMES)}
         results["backbones"][name] = {
             "success_pct": float(ok.mean() * 100), "outcome_pct": rates,
-            "diversity_centre_cm": float(np.nanmean(div[:, 0])), "diversity_angle_deg": float(np.nanmean(div[:, 1])),
+            "diversity_centre_cm": _finite_mean(div[:, 0]), "diversity_angle_deg": _finite_mean(div[:, 1]),
             "per_category_success_pct": per_cat, "sampling_s_per_object": t_sample / len(objs),
             "paper_success_pct": PAPER.get(name),
         }
@@ -263,6 +280,12 @@ def main(argv=None) -> int:
     return 0
 
 
+def _diversity_cell(b: dict) -> str:
+    if b["diversity_centre_cm"] is None:  # no object with two successes
+        return "-"
+    return f"{b['diversity_centre_cm']:.1f} / {b['diversity_angle_deg']:.0f}"
+
+
 def write_report(res: dict, path: str) -> None:
     lines = [f"Test split: {len(res['objects'])} objects x {res['grasps_per_object']} unguided grasps, "
              f"labeller {res['labeller']}, {res['device']}.", "",
@@ -271,7 +294,7 @@ def write_report(res: dict, path: str) -> None:
     for n, b in res["backbones"].items():
         o = b["outcome_pct"]
         lines.append(f"| {n} | {b['success_pct']:.1f} | {o['collision']:.1f} | {o['no_contact']:.1f} | {o['slipped']:.1f} | "
-                     f"{b['diversity_centre_cm']:.1f} / {b['diversity_angle_deg']:.0f} | {b['sampling_s_per_object']*1e3:.1f} | "
+                     f"{_diversity_cell(b)} | {b['sampling_s_per_object']*1e3:.1f} | "
                      f"{b['paper_success_pct'] if b['paper_success_pct'] else '-'} |")
     names = list(res["backbones"])
     cats = list(next(iter(res["backbones"].values()))["per_category_success_pct"])

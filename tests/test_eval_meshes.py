@@ -146,3 +146,17 @@ def test_collision_gamma_guides_by_the_cloud_alone_and_is_validated():
     pen = guidance.penetration(rot, trans, cloud)
     assert float(jnp.max(pen)) > 0  # some of these hands hold cloud points
     np.testing.assert_allclose(np.asarray(loss), 30.0 * np.asarray(pen), rtol=1e-6, atol=1e-9)
+
+
+def test_the_split_mode_evaluates_only_the_named_backbones(tmp_path):
+    with pytest.raises(SystemExit):
+        eval_sampler.parse_args(["--backbones", "cnn"])
+    with pytest.raises(SystemExit):
+        eval_sampler.parse_args(["--backbones", ","])
+    out = tmp_path / "res.json"
+    assert eval_sampler.main(["--small", "--backbones", "dit", "--labeller", "mujoco", "--out", str(out)]) == 0
+    assert "NaN" not in out.read_text()  # strict JSON, also where no object has two successes to compare
+    res = json.loads(out.read_text())
+    assert list(res["backbones"]) == ["dit"] and len(res["objects"]) == 2  # the --small split: mug, knife
+    b = res["backbones"]["dit"]
+    assert abs(sum(b["outcome_pct"].values()) - 100.0) < 1e-6 and 0 <= b["success_pct"] <= 100
