@@ -34,7 +34,9 @@ belongs to process i mod P: ``--process-id I --num-processes P`` (e.g. one proce
 ``--distributed`` (``jax.distributed.initialize`` with ``--coordinator-address``; flags default
 to $JAX_COORDINATOR_ADDRESS, $JAX_NUM_PROCESSES, $JAX_PROCESS_ID); each process writes
 manifest-p<I>.json, and ``--merge [FOLDER ...]`` unions them (and other runs' folders, whose
-shards it copies) into manifest.json.
+shards it copies) into manifest.json.  ``--compact-from FOLDER --out DIR [--max-successes N]``
+writes the training copy of a label folder (successes only, at most N an object,
+``label_shards.compact``): what a lent machine carries for the score network.
 """
 from __future__ import annotations
 
@@ -123,8 +125,18 @@ def parse_args(argv=None):
     w.add_argument("--merge", nargs="*", default=None, metavar="FOLDER",
                    help="merge the manifests of --out (and of these folders, copying their shards) into "
                         "--out/manifest.json, then exit")
+    w.add_argument("--compact-from", default=None, metavar="FOLDER",
+                   help="write into --out a training copy of the label folder FOLDER (its manifest's shards with "
+                        "only successes, at most --max-successes an object), then exit")
+    w.add_argument("--max-successes", type=int, default=256, help="successes kept per object by --compact-from")
     w.add_argument("--stats-out", default=None, help="write the run's counts and label rate (JSON) here")
     args = p.parse_args(argv)
+    if args.compact_from is not None and args.merge is not None:
+        p.error("--compact-from and --merge exclude each other")
+    if args.max_successes < 1:
+        p.error(f"--max-successes must be >= 1, got {args.max_successes}")
+    if args.compact_from is not None and args.out is None:
+        p.error("--compact-from needs --out (the folder of the copy)")
     if args.out is None:
         args.out = "data/labels" if (args.world or args.merge is not None) else "data/grasps_cpu"
     if not args.world and args.merge is None and args.split not in (*SPLITS, "all"):
@@ -247,6 +259,10 @@ def run_world(args) -> dict:
     from hgd_jax.atomic import atomic_write_text
     from hgd_jax.data import label_shards as ls
 
+    if args.compact_from is not None:
+        m = ls.compact(args.compact_from, args.out, args.max_successes, seed=args.seed)
+        return {"compacted": True, "num_shards": m["num_shards"], "num_grasps": m["num_grasps"],
+                "num_success": m["num_success"], "bytes": m["bytes"]}
     if args.merge is not None:
         m = ls.merge(args.out, args.merge)
         return {"merged": True, "num_shards": m["num_shards"], "num_grasps": m["num_grasps"],
@@ -285,9 +301,12 @@ def run_world(args) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.world or args.merge is not None:
+    if args.world or args.merge is not None or args.compact_from is not None:
         s = run_world(args)
-        if s.get("merged"):
+        if s.get("compacted"):
+            print(f"{args.out}/manifest.json: {s['num_shards']} shards, {s['num_grasps']} successful grasps, "
+                  f"{s['bytes'] / 1e6:.1f} MB", file=sys.stderr)
+        elif s.get("merged"):
             print(f"{args.out}/manifest.json: {s['num_shards']} shards, {s['num_grasps']} grasps, "
                   f"{s['rejected']} rejected", file=sys.stderr)
         else:

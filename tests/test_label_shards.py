@@ -471,3 +471,43 @@ def test_the_contact_budget_enters_the_settings_only_when_it_is_set():
     assert "max_contact_points" not in plain["sim"] and "max_geom_pairs" not in plain["sim"]
     assert capped["sim"]["max_contact_points"] == 48 and "max_geom_pairs" not in capped["sim"]
     assert config_hash(plain) != config_hash(capped)
+
+
+def test_compact_keeps_only_successes_at_most_n_an_object_and_the_trainer_reads_it(labelled, tmp_path, monkeypatch):
+    from hgd_jax.data import label_records
+    from hgd_jax.data.dataset import file_sha256
+
+    import shutil
+
+    root = tmp_path / "src"
+    shutil.copytree(labelled[0], root)
+    src_manifest = ls.merge(root)  # the folder's manifest.json, what compact reads
+    m = ls.compact(root, tmp_path / "a", max_successes=3)
+    assert m["settings_hash"] != src_manifest["settings_hash"]
+    assert m["settings"]["compact"] == {"max_successes": 3, "seed": 0,
+                                        "source_settings_hash": src_manifest["settings_hash"]}
+    assert m["compacted_from"]["manifest_sha256"] == file_sha256(root / ls.MANIFEST)
+    assert m["num_shards"] == src_manifest["num_shards"]
+    capped = 0
+    for e_src, e in zip(src_manifest["shards"], m["shards"]):
+        big, small = ls.load_label_shard(root / e_src["file"]), ls.load_label_shard(tmp_path / "a" / e["file"])
+        assert small.settings_hash == m["settings_hash"] and small.object_ids == big.object_ids
+        assert small.success.all() and e["num_grasps"] == e["num_success"] == len(small)
+        for i in range(len(big.object_ids)):
+            src = {(tuple(p), tuple(q)) for p, q, g, ok in zip(big.position.tolist(), big.quat.tolist(),
+                                                               big.grasp_object, big.success) if g == i and ok}
+            kept = [(tuple(p), tuple(q)) for p, q, g in zip(small.position.tolist(), small.quat.tolist(),
+                                                            small.grasp_object) if g == i]
+            assert len(kept) == min(3, len(src)) and set(kept) <= src  # the object's own successes, up to 3
+            capped += len(src) > 3
+    assert capped > 0  # some object had more successes than the cap
+    again = ls.compact(root, tmp_path / "b", max_successes=3)
+    assert [e["content_sha256"] for e in again["shards"]] == [e["content_sha256"] for e in m["shards"]]
+    tiny = tiny_world()
+    monkeypatch.setattr(ls, "resolve_world", lambda kind="auto": tiny)  # the tiny world's version
+    data = label_records.read_label_split(tmp_path / "a", "train")  # the trainer's reader: hashes and settings agree
+    assert len(data.poses) == m["num_grasps"] and (data.outcome == data.success_code).all()
+    with pytest.raises(ValueError, match="source folder"):
+        ls.compact(root, root)
+    with pytest.raises(ValueError, match="max_successes"):
+        ls.compact(root, tmp_path / "c", max_successes=0)

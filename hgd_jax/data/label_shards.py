@@ -440,6 +440,57 @@ def merge(root, sources: Sequence = ()) -> dict:
                                 sources=[os.fspath(s) for s in sources], rejected=rejected)
 
 
+def compact_shard(shard: LabelShard, max_successes: int, settings_hash: str, seed: int = 0) -> LabelShard:
+    """``shard`` with only its successful grasps, at most ``max_successes`` per object (a uniform
+    subset without replacement from the object's own stream ``[seed, crc32(object_id)]``, kept
+    in the shard's order), stamped with ``settings_hash`` (the compact folder's)."""
+    ok = np.flatnonzero(shard.success)
+    keep = []
+    for i, oid in enumerate(shard.object_ids):
+        mine = ok[shard.grasp_object[ok] == i]
+        if len(mine) > max_successes:
+            rng = np.random.default_rng([int(seed), zlib.crc32(oid.encode())])
+            mine = np.sort(rng.choice(mine, max_successes, replace=False))
+        keep.append(mine)
+    keep = np.sort(np.concatenate(keep)) if keep else np.zeros(0, np.int64)
+    fields = dict(zip(LabelShard._fields, shard))  # (NamedTuple._replace checks len(), which is the grasp count here)
+    fields.update(grasp_object=shard.grasp_object[keep], position=shard.position[keep], quat=shard.quat[keep],
+                  outcome=shard.outcome[keep], settings_hash=settings_hash)
+    return LabelShard(**fields)
+
+
+def compact(src, dest, max_successes: int = 256, seed: int = 0) -> dict:
+    """A training copy of the label folder ``src`` in ``dest``: every shard of its
+    ``manifest.json`` with only successes, at most ``max_successes`` an object
+    (:func:`compact_shard`), under a manifest whose settings are ``src``'s plus
+    ``compact = {max_successes, seed, source_settings_hash}`` (so its own hash) and which names
+    the source manifest's sha256.  The score network trains on successes only, so this is what
+    it reads, in a fraction of the bytes (failures are for the discriminator: keep ``src``).
+    Shards are written atomically; a rerun rewrites them all (seconds)."""
+    if int(max_successes) < 1:
+        raise ValueError(f"max_successes must be >= 1, got {max_successes}")
+    src, dest = os.fspath(src), os.fspath(dest)
+    if os.path.realpath(src) == os.path.realpath(dest):
+        raise ValueError(f"compact: {dest} is the source folder; write the copy to another folder")
+    m = read_label_manifest(os.path.join(src, MANIFEST))
+    settings = {**m["settings"], "compact": {"max_successes": int(max_successes), "seed": int(seed),
+                                             "source_settings_hash": m["settings_hash"]}}
+    sh = config_hash(settings)
+    entries = []
+    for e in m["shards"]:
+        if not shard_ok(src, e):
+            raise files.FileFormatError(os.path.join(src, e["file"]), SHARD_WHAT,
+                                        "missing, or its file hash differs from the manifest's")
+        small = compact_shard(load_label_shard(os.path.join(src, e["file"])), int(max_successes), sh, seed)
+        out = os.path.join(dest, e["file"])
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        file_hash, content = save_label_shard(out, small)
+        entries.append({**e, "sha256": file_hash, "content_sha256": content, "num_grasps": len(small),
+                        "num_success": int(small.success.sum()), "bytes": os.path.getsize(out)})
+    return write_label_manifest(os.path.join(dest, MANIFEST), settings, entries,
+                                compacted_from={"folder": src, "manifest_sha256": file_sha256(os.path.join(src, MANIFEST))})
+
+
 def iter_label_shards(root, split: str | None = None, verify: bool = False):
     """Yield the :class:`LabelShard` of ``root/manifest.json`` (one split, or all) in order;
     ``verify`` checks every file's sha256 first (:class:`hgd_jax.files.FileFormatError` on a
