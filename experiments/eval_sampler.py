@@ -30,6 +30,11 @@ pairwise symmetric rotation angle [deg] among the successful grasps of an object
 per-category success, sampling time; a bar plot per category and a markdown table.
 The test split is never used for training or tuning.
 
+Mesh modes, ``--init antipodal [--t-max T]``: each of an object's chains starts at one
+antipodal candidate of its simulated object (the label shards' settings; an object with none is
+skipped and named) and the schedule runs from diffusion time T (``SamplerConfig(t_max=T)``);
+``--t-max 0`` checks the candidates themselves, the reference the DiT's refinement is held to.
+
 ``--backbones dit`` evaluates only the DiT (default ``dit,mlp``: both, the MLP from
 ``--params-mlp`` or the shipped one).
 
@@ -113,6 +118,12 @@ def parse_args(argv=None):
     units.add_argument("--scale", type=float, default=None, help="multiply file coordinates by S to get metres")
     units.add_argument("--units", choices=sorted(UNIT_SCALE), default=None,
                        help="the files' length unit (default: metres)")
+    m.add_argument("--init", choices=["prior", "antipodal"], default="prior",
+                   help="where the chains start: the noise prior (the paper), or each at one antipodal candidate "
+                        "of the simulated object (hgd_jax.objects.sample_antipodal), the schedule from --t-max")
+    m.add_argument("--t-max", type=float, default=1.0,
+                   help="with --init antipodal: the schedule's first diffusion time (0: no sampling, the "
+                        "candidates themselves are checked)")
     m.add_argument("--max-objects", type=int, default=None, help="evaluate the first K meshes (sorted by name)")
     m.add_argument("--strict", action="store_true",
                    help="exit with status 2 on an unreadable, unusable or wrongly sized mesh instead of skipping it")
@@ -126,7 +137,13 @@ def parse_args(argv=None):
     if not (np.isfinite(args.collision_gamma) and args.collision_gamma >= 0):
         p.error(f"--collision-gamma must be a finite number >= 0, got {args.collision_gamma}")
     mesh_mode = args.meshes is not None or args.real_val
+    if not 0 <= args.t_max <= 1:
+        p.error(f"--t-max must be in [0, 1], got {args.t_max}")
+    if args.t_max != 1.0 and args.init != "antipodal":
+        p.error("--t-max needs --init antipodal")
     if not mesh_mode:
+        if args.init != "prior":
+            p.error("--init needs --meshes or --real-val")
         for flag in ("scale", "units", "max_objects"):
             if getattr(args, flag) is not None:
                 p.error(f"--{flag.replace('_', '-')} needs --meshes or --real-val")
@@ -147,16 +164,19 @@ def parse_args(argv=None):
     return args
 
 
-def unguided_sampler(model_cfg, sampler_cfg, num_grasps: int, collision_gamma: float = 0.0):
+def unguided_sampler(model_cfg, sampler_cfg, num_grasps: int, collision_gamma: float = 0.0, init: str = "prior"):
     """(fn, knobs, guidance knobs, target) of demonstration-free sampling: the paper's unguided
     sampler, or with ``collision_gamma`` > 0 [1/m] the guided one whose only term is
-    ``collision_gamma * penetration`` (beta 0 and tau_direct pi zero the constraint loss)."""
+    ``collision_gamma * penetration`` (beta 0 and tau_direct pi zero the constraint loss).
+    ``init="pose"``: the chains start at the ``init_pose`` argument, one pose (4, 4) or one per
+    chain (num_grasps, 4, 4)."""
     kn, tgt = sampler_lib.default_knobs(), sampling.identity_target()
     if collision_gamma == 0:
-        return sampling.make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=False), kn, \
+        return sampling.make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=False, init=init), kn, \
             guidance.default_knobs(), tgt
     gk = guidance.default_knobs(beta=0.0, tau_direct=float(np.pi), gamma=collision_gamma)
-    return sampling.make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=True, collision=True), kn, gk, tgt
+    return sampling.make_grasp_sampler(model_cfg, sampler_cfg, num_grasps, guided=True, collision=True,
+                                       init=init), kn, gk, tgt
 
 
 def load_backbones(args):
@@ -472,18 +492,41 @@ def object_cloud(item: MeshItem, points: int, seed: int) -> np.ndarray:
     return sample_mesh_surface(item.mesh, points, seed=[seed, _stream(item.key)]).points
 
 
-def evaluate_object(item: MeshItem, sample_fn, params, check, points: int, seed: int) -> dict:
-    """One object's record: grasps sampled on its cloud, decomposed, checked; outcome counts and
-    percentages, the poses (G, 4, 4) and their outcome codes, seconds per stage."""
+class NoStart(ValueError):
+    """An object gives the chains no start (``--init antipodal``: no antipodal pair fits the opening)."""
+
+
+def antipodal_starts(obj, num: int, seed: int, key: str) -> np.ndarray:
+    """(num, 4, 4) antipodal candidates of the simulated object (the label shards' settings,
+    :func:`hgd_jax.objects.sample_antipodal`), cycled when it has fewer; :class:`NoStart` when none."""
+    from hgd_jax.data.label_shards import default_config
+    from hgd_jax.objects.antipodal import sample_antipodal
+    cands = sample_antipodal(obj, num, seed=np.random.default_rng([seed, _stream(key)]),
+                             config=default_config().antipodal)
+    if len(cands) == 0:
+        raise NoStart("no antipodal candidate within the gripper's opening")
+    return np.asarray(cands.poses)[np.arange(num) % len(cands)]
+
+
+def evaluate_object(item: MeshItem, sample_fn, params, check, points: int, seed: int, starts=None) -> dict:
+    """One object's record: decomposed, grasps sampled on its cloud, checked; outcome counts and
+    percentages, the poses (G, 4, 4) and their outcome codes, seconds per stage.  ``starts``:
+    ``fn(obj, key) -> (G, 4, 4)`` chain starts passed to ``sample_fn`` (``sample_fn`` None: the
+    starts themselves are checked)."""
     from hgd_jax import sim
     cloud = object_cloud(item, points, seed)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), _stream(item.key))
     t = time.perf_counter()
-    poses = np.asarray(jax.block_until_ready(sample_fn(params, jnp.asarray(cloud), key)), np.float64)
-    t_sample = time.perf_counter() - t
-    t = time.perf_counter()
     obj = item.make()
     t_decomp = time.perf_counter() - t
+    t = time.perf_counter()
+    if starts is None:
+        poses = sample_fn(params, jnp.asarray(cloud), key)
+    else:
+        init = starts(obj, item.key)
+        poses = init if sample_fn is None else sample_fn(params, jnp.asarray(cloud), key, jnp.asarray(init, jnp.float32))
+    poses = np.asarray(jax.block_until_ready(poses), np.float64)
+    t_sample = time.perf_counter() - t
     t = time.perf_counter()
     outcome = np.asarray(check(obj, poses), np.int64)
     t_check = time.perf_counter() - t
@@ -555,7 +598,8 @@ def run_meshes(args) -> int:
         raise SystemExit(f"error: no parameter file at {params_path}: pass --params PATH")
     params, model_cfg, meta = checkpoint.load_params(params_path)
     points = args.points or int(meta.get("sizes", {}).get("points", 1024))
-    sc = sampler_lib.SamplerConfig()  # the paper's schedule (the small model runs it fast on a CPU)
+    # the paper's schedule (the small model runs it fast on a CPU); --init antipodal: from --t-max
+    sc = sampler_lib.SamplerConfig(t_max=args.t_max) if 0 < args.t_max < 1 else sampler_lib.SamplerConfig()
     try:
         if args.real_val:
             items, problems, source = real_val_items(args.cache_dir), [], "real_val"
@@ -582,6 +626,8 @@ def run_meshes(args) -> int:
                 "units": args.units, "cache_dir": args.cache_dir, "mode": "real_val" if args.real_val else "meshes"}
     if args.collision_gamma:  # absent at 0, so the paper sampler's finished objects keep their folder
         settings["collision_gamma"] = args.collision_gamma
+    if args.init != "prior":  # likewise
+        settings.update(init=args.init, t_max=args.t_max)
     work = os.path.join(args.work_dir, config_hash(settings)[:16])
     rows, todo = {}, []
     for item in items:
@@ -594,13 +640,27 @@ def run_meshes(args) -> int:
     print(f"{len(items)} objects x {args.grasps} grasps, {points} points; labeller {labeller}; device {device}; "
           f"{len(rows)} finished earlier in {work}", file=sys.stderr)
 
-    fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma)
-    sample_fn = jax.jit(lambda p, cloud, key: fn(p, cloud, key, kn, tgt, gk, jnp.eye(4)))
+    starts = None
+    if args.init == "antipodal":
+        def starts(obj, key):
+            return antipodal_starts(obj, args.grasps, args.seed, key)
+    if args.init == "antipodal" and args.t_max == 0:
+        sample_fn = None  # the candidates themselves
+    elif args.init == "antipodal":
+        fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma, init="pose")
+        sample_fn = jax.jit(lambda p, cloud, key, init: fn(p, cloud, key, kn, tgt, gk, init))
+    else:
+        fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma)
+        sample_fn = jax.jit(lambda p, cloud, key: fn(p, cloud, key, kn, tgt, gk, jnp.eye(4)))
     bar = tqdm(todo, desc="eval meshes", unit="object", file=sys.stderr, disable=not todo)
     for item in bar:
         bar.set_postfix_str(item.key)
         try:
-            rec = evaluate_object(item, sample_fn, params, check, points, args.seed)
+            rec = evaluate_object(item, sample_fn, params, check, points, args.seed, starts)
+        except NoStart as e:
+            problems.append((item.key, str(e)))
+            print(f"warning: skipping {item.key}: {e}", file=sys.stderr)
+            continue
         except ValueError as e:  # the mesh cannot be decomposed (no volume, bad faces)
             problems.append((item.key, f"cannot simulate it: {e}"))
             print(f"{'error' if args.strict else 'warning: skipping'} {item.key}: {problems[-1][1]}", file=sys.stderr)

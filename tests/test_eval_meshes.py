@@ -160,3 +160,25 @@ def test_the_split_mode_evaluates_only_the_named_backbones(tmp_path):
     assert list(res["backbones"]) == ["dit"] and len(res["objects"]) == 2  # the --small split: mug, knife
     b = res["backbones"]["dit"]
     assert abs(sum(b["outcome_pct"].values()) - 100.0) < 1e-6 and 0 <= b["success_pct"] <= 100
+
+
+def test_antipodal_starts_are_checked_as_they_are_at_t_max_0_and_refined_otherwise(folder, tmp_path):
+    for argv in (["--t-max", "0.5"], ["--init", "antipodal"], ["--real-val", "--init", "antipodal", "--t-max", "2"]):
+        with pytest.raises(SystemExit):
+            eval_sampler.parse_args(argv)  # --t-max needs --init antipodal, --init a mesh mode, t_max in [0, 1]
+    box = tmp_path / "box"
+    box.mkdir()
+    (box / "box.stl").write_bytes((folder / "box.stl").read_bytes())
+    out = {}
+    for t_max in ("0", "0.05"):
+        tmp = tmp_path / t_max
+        assert eval_sampler.main(_argv(box, tmp, "--init", "antipodal", "--t-max", t_max)) == 0
+        res = json.loads((tmp / "res.json").read_text())
+        assert res["settings"]["init"] == "antipodal" and res["settings"]["t_max"] == float(t_max)
+        rec = json.loads(next((tmp / "work").rglob("*.json")).read_text())
+        out[t_max] = np.asarray(rec["poses"])
+    item = eval_sampler.folder_items(box, cache_dir=str(tmp_path / "0" / "decomp"))[0][0]
+    starts = eval_sampler.antipodal_starts(item.make(), 8, 0, item.key)
+    np.testing.assert_allclose(out["0"], starts, atol=1e-6)  # t_max 0: the candidates themselves are checked
+    moved = np.linalg.norm(out["0.05"][:, :3, 3] - starts[:, :3, 3], axis=-1)
+    assert moved.max() > 1e-3 and moved.max() < 0.25  # refined from their starts, not drawn from the prior
