@@ -510,9 +510,10 @@ def antipodal_starts(obj, num: int, seed: int, key: str) -> np.ndarray:
 
 def evaluate_object(item: MeshItem, sample_fn, params, check, points: int, seed: int, starts=None) -> dict:
     """One object's record: decomposed, grasps sampled on its cloud, checked; outcome counts and
-    percentages, the poses (G, 4, 4) and their outcome codes, seconds per stage.  ``starts``:
-    ``fn(obj, key) -> (G, 4, 4)`` chain starts passed to ``sample_fn`` (``sample_fn`` None: the
-    starts themselves are checked)."""
+    percentages, the poses (G, 4, 4) and their outcome codes, seconds per stage.
+    ``sample_fn(params, cloud, key, init)``; ``starts``: ``fn(obj, key) -> (G, 4, 4)``, the chains'
+    ``init`` (None: the identity, which a prior-initialised sampler ignores); ``sample_fn`` None:
+    the starts themselves are checked."""
     from hgd_jax import sim
     cloud = object_cloud(item, points, seed)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), _stream(item.key))
@@ -520,11 +521,8 @@ def evaluate_object(item: MeshItem, sample_fn, params, check, points: int, seed:
     obj = item.make()
     t_decomp = time.perf_counter() - t
     t = time.perf_counter()
-    if starts is None:
-        poses = sample_fn(params, jnp.asarray(cloud), key)
-    else:
-        init = starts(obj, item.key)
-        poses = init if sample_fn is None else sample_fn(params, jnp.asarray(cloud), key, jnp.asarray(init, jnp.float32))
+    init = np.eye(4) if starts is None else starts(obj, item.key)
+    poses = init if sample_fn is None else sample_fn(params, jnp.asarray(cloud), key, jnp.asarray(init, jnp.float32))
     poses = np.asarray(jax.block_until_ready(poses), np.float64)
     t_sample = time.perf_counter() - t
     t = time.perf_counter()
@@ -640,18 +638,13 @@ def run_meshes(args) -> int:
     print(f"{len(items)} objects x {args.grasps} grasps, {points} points; labeller {labeller}; device {device}; "
           f"{len(rows)} finished earlier in {work}", file=sys.stderr)
 
-    starts = None
-    if args.init == "antipodal":
-        def starts(obj, key):
-            return antipodal_starts(obj, args.grasps, args.seed, key)
-    if args.init == "antipodal" and args.t_max == 0:
+    antipodal = args.init == "antipodal"
+    starts = (lambda obj, key: antipodal_starts(obj, args.grasps, args.seed, key)) if antipodal else None
+    fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma,
+                                       init="pose" if antipodal else "prior")
+    sample_fn = jax.jit(lambda p, cloud, key, init: fn(p, cloud, key, kn, tgt, gk, init))
+    if antipodal and args.t_max == 0:
         sample_fn = None  # the candidates themselves
-    elif args.init == "antipodal":
-        fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma, init="pose")
-        sample_fn = jax.jit(lambda p, cloud, key, init: fn(p, cloud, key, kn, tgt, gk, init))
-    else:
-        fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma)
-        sample_fn = jax.jit(lambda p, cloud, key: fn(p, cloud, key, kn, tgt, gk, jnp.eye(4)))
     bar = tqdm(todo, desc="eval meshes", unit="object", file=sys.stderr, disable=not todo)
     for item in bar:
         bar.set_postfix_str(item.key)
