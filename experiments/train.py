@@ -30,7 +30,10 @@ from a parameter file of the run's architecture (the optimiser and the EMA start
 file, sha256 and the file's own step and data go into the run's ``init_params`` record).
 ``--partial-views P``: each batch object's cloud is, with probability P, the points a random
 camera sees (``hgd_jax.perception.partial_views``, back faces culled with the data's normals where
-it has them; recorded as ``TrainConfig.partial_views`` and in ``partial_views``); docs/camera.md::
+it has them; recorded as ``TrainConfig.partial_views`` and in ``partial_views``); docs/camera.md.
+``--local-k K`` (DiT): each gripper token also reads its K nearest cloud points
+(``ModelConfig.local_k``, hgd_jax.nn.score_network); ``--init-params`` may then name a model
+without them, whose run starts as that model (the new layers' last weights are zero)::
 
     python -m experiments.train --config paper --data data_cache/grasps_cpu8 --init-params shipped \
         --partial-views 0.5 --out runs/partial
@@ -122,6 +125,8 @@ def parse_args(argv=None):
     p.add_argument("--ema", type=float, default=None, help="EMA decay (small 0.99, paper 0.999)")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--local-k", type=int, default=0, metavar="K",
+                   help="DiT: each gripper token also reads its K nearest cloud points (0: the paper's network)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--partial-views", type=float, default=0.0, metavar="P",
                    help="probability per batch object of the single-view partial cloud a random camera sees "
@@ -175,9 +180,12 @@ def init_params(path: str, backbone: str, model_cfg: model_lib.ModelConfig):
     if os.path.abspath(file).startswith(os.getcwd() + os.sep):
         file = os.path.relpath(file)  # a path inside the working folder is recorded relative to it
     params, cfg, meta = checkpoint.load_params(file)
-    if dataclasses.replace(cfg, compute_dtype=model_cfg.compute_dtype) != model_cfg:
+    same = dataclasses.replace(cfg, compute_dtype=model_cfg.compute_dtype, local_k=model_cfg.local_k) == model_cfg
+    if not same or cfg.local_k not in (0, model_cfg.local_k):
         raise SystemExit(f"--init-params {file}: its model {cfg} is not this run's {model_cfg} (pick --config / "
-                         f"--backbone to match)")
+                         f"--backbone / --local-k to match)")
+    if cfg.local_k != model_cfg.local_k:  # a model without local geometry: fresh local layers, zero at the end
+        params = model_lib.init_from(jax.random.PRNGKey(0), params, model_cfg)
     with open(file, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()
     return params, {"file": file, "sha256": digest, "step": meta.get("step"), "data": meta.get("data"),
@@ -198,12 +206,12 @@ TINY_MODEL = dict(width=16, depth=1, num_heads=2, num_points=6, time_freq_dim=16
 VAL_FIELDS = ("val_loss", "val_success")  # log columns written by runs with validation
 
 
-def model_config(config: str, backbone: str, dtype: str) -> model_lib.ModelConfig:
+def model_config(config: str, backbone: str, dtype: str, local_k: int = 0) -> model_lib.ModelConfig:
     """The score network of a size config."""
     if config == "paper":
-        return model_lib.ModelConfig(backbone=backbone, compute_dtype=dtype)
+        return model_lib.ModelConfig(backbone=backbone, compute_dtype=dtype, local_k=local_k)
     extra = TINY_MODEL if config == "tiny" else {}
-    return model_lib.small_config(backbone=backbone, compute_dtype=dtype, **extra)
+    return model_lib.small_config(backbone=backbone, compute_dtype=dtype, local_k=local_k, **extra)
 
 
 def load_records(args):
@@ -524,7 +532,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"{out} holds a run ({', '.join(os.path.basename(f) for f in held)}): pass --resume to "
                          f"continue it or --overwrite to start afresh there")
 
-    model_cfg = model_config(args.config, args.backbone, args.dtype)
+    model_cfg = model_config(args.config, args.backbone, args.dtype, args.local_k)
     train_cfg = training.TrainConfig(learning_rate=sz["lr"], weight_decay=args.weight_decay, ema_decay=sz["ema"],
                                      warmup_steps=sz["warmup"], partial_views=args.partial_views)
     labels = None

@@ -17,6 +17,14 @@ Backbones (``ModelConfig.backbone``):
   fresh block is the identity and a fresh model outputs exactly zero.
 - ``"mlp"``: the "w/o DiT" ablation (SE(3)-DiffusionFields style): flattened gripper
   points concatenated with c, through an MLP.
+
+Local geometry (``ModelConfig.local_k = k > 0``, DiT only; not in the paper, whose network
+sees the object only through the one vector f_o): each gripper point's token also gets an
+MLP of its k nearest cloud points, as offsets from the gripper point (object frame, network
+units) and their lengths, so a token knows where the surface is next to it, as the SDF at the
+gripper points of SE(3)-DiffusionFields does.  The MLP's last layer starts at zero, so a model
+with it starts as the same model without it (``init_from``: fine-tune a ``local_k = 0``
+checkpoint).  :func:`encode_object` then returns ``{"feat": f_o, "cloud": (N, 3)}``.
 """
 from __future__ import annotations
 
@@ -47,6 +55,7 @@ class ModelConfig:
     trans_scale: float = 8.0  # metres -> network units
     compute_dtype: str = "float32"  # "bfloat16": token path in bf16 (params cast once)
     kernel: str = "xla"  # "pallas": DiT forward as one fused kernel (hgd_jax.nn.fused_dit; small batches on GPU)
+    local_k: int = 0  # nearest cloud points fed to each gripper token (0: the paper's network)
     vn: vn_pointnet.VNConfig = vn_pointnet.VNConfig()
 
     def __post_init__(self):
@@ -56,6 +65,12 @@ class ModelConfig:
             raise ValueError(f"kernel must be 'xla' or 'pallas', got {self.kernel!r}")
         if self.width % self.num_heads:
             raise ValueError(f"width {self.width} not divisible by num_heads {self.num_heads}")
+        if self.local_k < 0:
+            raise ValueError(f"local_k must be >= 0, got {self.local_k}")
+        if self.local_k and self.backbone != "dit":
+            raise ValueError("local_k (local cloud geometry per token) needs backbone='dit'")
+        if self.local_k and self.kernel == "pallas":
+            raise ValueError("local_k is not in the fused Pallas kernel: use kernel='xla'")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -115,6 +130,8 @@ def init(key: jax.Array, cfg: ModelConfig) -> Params:
     if cfg.backbone == "dit":
         p["token"] = layers.mlp_init(ks[3], [3, d, d])
         p["pos"] = 0.02 * jax.random.normal(ks[4], (cfg.num_points, d), jnp.float32)
+        if cfg.local_k:
+            p["local"] = layers.mlp_init(ks[7], [4 * cfg.local_k, d, d], zero_last=True)
         p["blocks"] = {f"b{i}": _dit_block_init(ks[8 + i], d, cfg.mlp_ratio) for i in range(cfg.depth)}
         p["final"] = {
             "ada": layers.dense_init(ks[5], d, 2 * d, zero=True),
@@ -126,11 +143,26 @@ def init(key: jax.Array, cfg: ModelConfig) -> Params:
     return p
 
 
-def encode_object(p: Params, cloud: jax.Array, cfg: ModelConfig) -> jax.Array:
-    """Object feature f_o (D,) from a centred cloud (N, 3) in network units."""
+def encode_object(p: Params, cloud: jax.Array, cfg: ModelConfig):
+    """Object feature f_o (D,) from a centred cloud (N, 3) in network units; with
+    ``cfg.local_k`` the dict ``{"feat": f_o, "cloud": cloud}`` (the tokens read the cloud)."""
     f = vn_pointnet.apply(p["encoder"], cloud, cfg.vn)
     x = jnp.concatenate([f["equivariant"].reshape(-1), f["invariant"]])  # (2 * 3L,)
-    return layers.mlp(p["obj_proj"], x, act=jax.nn.silu)  # (D,)
+    feat = layers.mlp(p["obj_proj"], x, act=jax.nn.silu)  # (D,)
+    return {"feat": feat, "cloud": cloud} if cfg.local_k else feat
+
+
+def local_geometry(cloud: jax.Array, xg: jax.Array, k: int) -> jax.Array:
+    """Per gripper point, its k nearest cloud points: offsets (3k) then distances (k), nearest
+    first -> (B, G, 4k).  cloud (N, 3) or (B, N, 3), xg (B, G, 3), network units."""
+    cloud = cloud if cloud.ndim == 3 else cloud[None]  # (B or 1, N, 3)
+    d2 = (jnp.sum(xg * xg, -1)[..., None] - 2.0 * jnp.matmul(xg, jnp.swapaxes(cloud, -1, -2))
+          + jnp.sum(cloud * cloud, -1)[:, None, :])  # (B, G, N)
+    _, idx = jax.lax.top_k(-d2, k)  # (B, G, k)
+    near = jax.vmap(lambda c, i: c[i])(jnp.broadcast_to(cloud, (xg.shape[0],) + cloud.shape[1:]), idx)  # (B, G, k, 3)
+    rel = near - xg[..., None, :]  # (B, G, k, 3)
+    dist = jnp.sqrt(jnp.sum(rel * rel, -1) + 1e-12)  # (B, G, k)
+    return jnp.concatenate([rel.reshape(rel.shape[:2] + (3 * k,)), dist], -1)  # (B, G, 4k)
 
 
 def embed_time(p: Params, t: jax.Array, cfg: ModelConfig) -> jax.Array:
@@ -143,12 +175,16 @@ def condition(p: Params, obj_feat: jax.Array, t: jax.Array, cfg: ModelConfig) ->
     """Everything that depends only on (object, noise level): c = f_o + f_t and, for the
     DiT, every block's adaLN modulation.  Leaves have t's leading shape.  The sampler
     computes this once per noise level, outside its loop."""
-    c = obj_feat + embed_time(p, t, cfg)  # (..., D)
+    feat, cloud = (obj_feat["feat"], obj_feat["cloud"]) if isinstance(obj_feat, dict) else (obj_feat, None)
+    c = feat + embed_time(p, t, cfg)  # (..., D)
     if cfg.backbone == "mlp":
         return {"c": c}
     sc = jax.nn.silu(c)
-    return {"mods": {f"b{i}": layers.dense(p["blocks"][f"b{i}"]["ada"], sc) for i in range(cfg.depth)},  # (..., 6D)
-            "final": layers.dense(p["final"]["ada"], sc)}  # (..., 2D)
+    out = {"mods": {f"b{i}": layers.dense(p["blocks"][f"b{i}"]["ada"], sc) for i in range(cfg.depth)},  # (..., 6D)
+           "final": layers.dense(p["final"]["ada"], sc)}  # (..., 2D)
+    if cfg.local_k:
+        out["cloud"] = jnp.broadcast_to(cloud, jnp.shape(t) + cloud.shape)  # (..., N, 3)
+    return out
 
 
 def apply_conditioned(p: Params, cond: dict, rot: jax.Array, trans: jax.Array, cfg: ModelConfig) -> jax.Array:
@@ -164,6 +200,9 @@ def apply_conditioned(p: Params, cond: dict, rot: jax.Array, trans: jax.Array, c
         x = jnp.concatenate([xg.reshape(xg.shape[0], -1), c], -1).astype(dt)  # (B, 3G + D)
         return layers.mlp(p["mlp"], x, act=jax.nn.silu).astype(jnp.float32)  # (B, 6)
     x = layers.mlp(p["token"], xg.astype(dt), act=jax.nn.silu) + p["pos"]  # (B, G, D)
+    if cfg.local_k:
+        loc = local_geometry(cond["cloud"].astype(xg.dtype), xg, cfg.local_k)  # (B, G, 4k)
+        x = x + layers.mlp(p["local"], loc.astype(dt), act=jax.nn.silu)  # (B, G, D)
     for i in range(cfg.depth):
         x = dit_block_modulated(p["blocks"][f"b{i}"], x, cond["mods"][f"b{i}"].astype(dt), cfg.num_heads)
     sh, sc = jnp.split(cond["final"].astype(dt), 2, -1)  # (B, D) x2
@@ -186,6 +225,16 @@ def apply(p: Params, obj_feat: jax.Array, rot: jax.Array, trans: jax.Array, t: j
     """
     cond = condition(p, obj_feat, jnp.broadcast_to(t, trans.shape[:1]), cfg)
     return apply_conditioned(cast_params(p, cfg), cond, rot, trans, cfg)
+
+
+def init_from(key: jax.Array, base: Params, cfg: ModelConfig) -> Params:
+    """Parameters of ``cfg`` from those of the same model without local geometry (``base``,
+    ``local_k = 0``): ``base`` with fresh local layers, whose zero last layer makes the new
+    model compute exactly what ``base`` computes until training moves it."""
+    fresh = init(key, cfg)
+    if set(base) != set(fresh) - {"local"}:
+        raise ValueError(f"init_from: base parameters {sorted(base)} are not those of {cfg} less 'local'")
+    return {**base, "local": fresh["local"]} if cfg.local_k else dict(base)
 
 
 def num_params(p: Params) -> int:
