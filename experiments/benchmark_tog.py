@@ -17,6 +17,8 @@ Methods (ids for ``--methods``, :mod:`experiments.tog_methods`):
   mlp_1                   guided sampling with the MLP backbone (ablation, needs --params-mlp)
   hgdt_N                  N guided chains ranked by the loss + the pads' distance to the demonstrated
                           contacts (hgd_jax.selection)
+  hgdg_N                  hgdt_N + the open hand's clearance (its penetration of the cloud, a pad
+                          that closes on nothing)
   hgdd_N                  the same + the grasp discriminator (--params-disc)
   hgdv_N                  hgdd_N, then the best --verify-top candidates checked by MJX inside the
                           same jitted call, the best verified one returned
@@ -85,7 +87,7 @@ def knobs_from_args(args) -> api.Knobs:
 
 
 def select_knobs_from_args(args) -> selection.SelectKnobs:
-    """Selection knobs of the hgdt / hgdd / hgdv methods: defaults with every --select-knob NAME=VALUE."""
+    """Selection knobs of the hgdt / hgdg / hgdd / hgdv methods: defaults with every --select-knob NAME=VALUE."""
     over = {}
     for kv in getattr(args, "select_knob", None) or ():
         name, sep, value = kv.partition("=")
@@ -244,7 +246,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP,
                     help="hgdv_*: candidates checked by MJX inside the jitted call (at most N)")
     ap.add_argument("--select-knob", action="append", default=[], metavar="NAME=VALUE",
-                    help="a knob of hgd_jax.selection.default_knobs for hgdt/hgdd/hgdv, e.g. contact_weight=0 (repeatable)")
+                    help="a knob of hgd_jax.selection.default_knobs for hgdt/hgdg/hgdd/hgdv, e.g. contact_weight=0 (repeatable)")
     cli.add_cloud_and_seed_arguments(ap)
     cli.add_output_arguments(ap, "benchmark_tog.json", report_help="markdown report path")
     ap.add_argument("--plots", default=None, help="directory for the PNG plots")

@@ -35,6 +35,12 @@ antipodal candidate of its simulated object (the label shards' settings; an obje
 skipped and named) and the schedule runs from diffusion time T (``SamplerConfig(t_max=T)``);
 ``--t-max 0`` checks the candidates themselves, the reference the DiT's refinement is held to.
 
+Mesh modes, ``--candidates K``: K unguided grasps are sampled per object and the ``--grasps``
+of them whose open hand is clearest of the cloud are checked (:func:`keep_clearest`: the
+score ``clear_weight * penetration + empty_weight * empty`` of
+:func:`hgd_jax.selection.clearance_terms` with :func:`hgd_jax.selection.default_knobs`'
+weights, lowest first): what a user who keeps the best of K gets without a demonstration.
+
 ``--backbones dit`` evaluates only the DiT (default ``dit,mlp``: both, the MLP from
 ``--params-mlp`` or the shipped one).
 
@@ -124,6 +130,9 @@ def parse_args(argv=None):
     m.add_argument("--t-max", type=float, default=1.0,
                    help="with --init antipodal: the schedule's first diffusion time (0: no sampling, the "
                         "candidates themselves are checked)")
+    m.add_argument("--candidates", type=int, default=None, metavar="K",
+                   help="sample K grasps per object and check the --grasps clearest of the cloud (open-hand "
+                        "penetration, a pad closing on nothing; hgd_jax.selection.clearance_terms)")
     m.add_argument("--max-objects", type=int, default=None, help="evaluate the first K meshes (sorted by name)")
     m.add_argument("--strict", action="store_true",
                    help="exit with status 2 on an unreadable, unusable or wrongly sized mesh instead of skipping it")
@@ -141,6 +150,13 @@ def parse_args(argv=None):
         p.error(f"--t-max must be in [0, 1], got {args.t_max}")
     if args.t_max != 1.0 and args.init != "antipodal":
         p.error("--t-max needs --init antipodal")
+    if args.candidates is not None:
+        if not mesh_mode:
+            p.error("--candidates needs --meshes or --real-val")
+        if args.init != "prior":
+            p.error("--candidates samples from the prior: drop --init antipodal")
+        if args.candidates < args.grasps:
+            p.error(f"--candidates ({args.candidates}) must be >= --grasps ({args.grasps})")
     if not mesh_mode:
         if args.init != "prior":
             p.error("--init needs --meshes or --real-val")
@@ -481,6 +497,17 @@ def make_object_check(labeller: str, cfg):
     return check, "mjx"
 
 
+def keep_clearest(poses: jax.Array, cloud: jax.Array, keep: int) -> jax.Array:
+    """The ``keep`` of poses (K, 4, 4) whose open hand is clearest of cloud (N, 3), clearest first
+    (stable: ties keep sampling order): score ``clear_weight * penetration + empty_weight * empty``
+    (:func:`hgd_jax.selection.clearance_terms`, weights of :func:`hgd_jax.selection.default_knobs`)."""
+    from hgd_jax import selection
+    kn = selection.default_knobs()
+    pen, empty = selection.clearance_terms(poses, cloud, kn.contact_margin)
+    order = jnp.argsort(kn.clear_weight * pen + kn.empty_weight * empty, stable=True)
+    return poses[order[:keep]]  # (keep, 4, 4)
+
+
 def _stream(key: str) -> int:
     """The per-object random stream: results do not depend on the folder's order or size."""
     return zlib.crc32(key.encode())
@@ -626,6 +653,8 @@ def run_meshes(args) -> int:
         settings["collision_gamma"] = args.collision_gamma
     if args.init != "prior":  # likewise
         settings.update(init=args.init, t_max=args.t_max)
+    if args.candidates is not None:  # likewise
+        settings["candidates"] = args.candidates
     work = os.path.join(args.work_dir, config_hash(settings)[:16])
     rows, todo = {}, []
     for item in items:
@@ -640,9 +669,13 @@ def run_meshes(args) -> int:
 
     antipodal = args.init == "antipodal"
     starts = (lambda obj, key: antipodal_starts(obj, args.grasps, args.seed, key)) if antipodal else None
-    fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.grasps, args.collision_gamma,
+    fn, kn, gk, tgt = unguided_sampler(model_cfg, sc, args.candidates or args.grasps, args.collision_gamma,
                                        init="pose" if antipodal else "prior")
-    sample_fn = jax.jit(lambda p, cloud, key, init: fn(p, cloud, key, kn, tgt, gk, init))
+    if args.candidates is None:
+        sample_fn = jax.jit(lambda p, cloud, key, init: fn(p, cloud, key, kn, tgt, gk, init))
+    else:
+        sample_fn = jax.jit(lambda p, cloud, key, init: keep_clearest(fn(p, cloud, key, kn, tgt, gk, init), cloud,
+                                                                       args.grasps))
     if antipodal and args.t_max == 0:
         sample_fn = None  # the candidates themselves
     bar = tqdm(todo, desc="eval meshes", unit="object", file=sys.stderr, disable=not todo)
@@ -688,8 +721,9 @@ def write_mesh_report(res: dict, path: str) -> None:
     st = res["settings"]
     units = "" if res["mode"] == "real_val" else (
         f", units {st['units']}" if st["units"] else (f", scale {st['scale']:g}" if st["scale"] else ", metres"))
+    kept = f" (the clearest of {st['candidates']} sampled)" if st.get("candidates") else ""
     lines = [f"Unguided grasps on {src}{units}: {res['summary']['objects']} objects x {res['grasps_per_object']} "
-             f"grasps, {res['points']}-point clouds on the mesh surface, DiT `{res['params']}` "
+             f"grasps{kept}, {res['points']}-point clouds on the mesh surface, DiT `{res['params']}` "
              f"(step {res['params_meta'].get('step', '?')}), schedule {' x '.join(map(str, res['schedule'][:2]))} + "
              f"{res['schedule'][2]}, labeller {res['labeller']}, {res['device']}, {res['date']}.", "",
              f"**Summary**: {summary_line(res)}.", "",

@@ -9,6 +9,9 @@ Method ids (``family_N``, N samples or chains):
                           not in the paper
   hgdt_N                  N guided chains ranked by the guidance loss + the pads' distance to the
                           demonstrated contacts (:mod:`hgd_jax.selection`); not in the paper
+  hgdg_N                  hgdt_N's ranking plus the open hand's clearance: its penetration of the
+                          cloud and a pad that closes on nothing (``SelectConfig.clearance``);
+                          not in the paper
   hgdd_N                  the same ranking plus the grasp discriminator's -log p(hold)
                           (:mod:`hgd_jax.nn.discriminator`); not in the paper
   hgdv_N                  hgdd_N, then the best ``verify_top`` candidates checked by the MJX check
@@ -59,7 +62,7 @@ LABELS = {"demograsp": "DemoGrasp", "rta_sv": "Two-stage antipodal, 1 view (RTAG
           "rta_mv": "Two-stage antipodal, 4 views (RTAGrasp-MV stand-in)", "mlp_1": "HGDiffuser w/o DiT (MLP), 1"}
 GUIDED_DIT_FAMILIES = ("hgd", "hgd_hand", "hgdc", "hgdp")  # guided sampling with the DiT checkpoint
 SAMPLER_FAMILIES = GUIDED_DIT_FAMILIES + ("ts", "mlp")  # methods run by hgd_jax.api
-SELECT_FAMILIES = ("hgdt", "hgdd", "hgdv")  # guided candidates ranked by hgd_jax.selection
+SELECT_FAMILIES = ("hgdt", "hgdg", "hgdd", "hgdv")  # guided candidates ranked by hgd_jax.selection
 DISCRIMINATOR_FAMILIES = ("hgdd", "hgdv")
 SINGLE_METHODS = ("demograsp", "rta_sv", "rta_mv")  # methods without a sample count
 
@@ -73,13 +76,14 @@ def label(m: str) -> str:
             "hgdc": f"HGDiffuser + collision term, {n} sample(s)",
             "hgdp": f"HGDiffuser + pad-contact term, {n} sample(s)",
             "hgdt": f"HGDiffuser, {n} ranked by loss + pad contacts",
+            "hgdg": f"HGDiffuser, {n} ranked by loss + pad contacts + clearance",
             "hgdd": f"HGDiffuser, {n} ranked by discriminator + loss + pad contacts",
             "hgdv": f"HGDiffuser, {n} ranked, best MJX-verified",
             "ts": f"Ours-TS, {n} samples + filter"}[kind]
 
 
 def parse_method(m: str) -> tuple[str, int]:
-    """-> (family, n): family in hgd, hgd_hand, hgdc, hgdp, hgdt, hgdd, hgdv, ts, mlp, demograsp,
+    """-> (family, n): family in hgd, hgd_hand, hgdc, hgdp, hgdt, hgdg, hgdd, hgdv, ts, mlp, demograsp,
     rta_sv, rta_mv; ValueError for an unknown id."""
     if m in SINGLE_METHODS:
         return m, 1
@@ -154,7 +158,7 @@ def build_methods(methods, params, cfg, params_mlp, cfg_mlp, sampler_cfg, hand_m
 
 def _select_method(fam, n, params, cfg, sampler_cfg, hand_model, knobs, disc_params, disc_cfg, select_knobs,
                    verify_top, check, object_index):
-    """fn(case, key, kn=None) of an hgdt / hgdd / hgdv method: N guided chains (prior init), the
+    """fn(case, key, kn=None) of an hgdt / hgdg / hgdd / hgdv method: N guided chains (prior init), the
     demonstration's contact mask, then :func:`hgd_jax.selection.make_selector` -- one jitted call."""
     use_disc = fam in DISCRIMINATOR_FAMILIES
     if use_disc and (disc_params is None or disc_cfg is None):
@@ -164,7 +168,8 @@ def _select_method(fam, n, params, cfg, sampler_cfg, hand_model, knobs, disc_par
         raise ValueError(f"{fam}_{n} needs an MJX check over the cases' objects")
     sc = api.SampleConfig(model=cfg, sampler=sampler_cfg, init="prior", guided=True, select="none")
     sample = api.make_sample_fn(sc, n, None)
-    sel_cfg = selection.SelectConfig(discriminator=use_disc, pads=True, verify_top=m, num_keep=1,
+    sel_cfg = selection.SelectConfig(discriminator=use_disc, pads=True, clearance=fam == "hgdg", verify_top=m,
+                                     num_keep=1,
                                      disc=disc_cfg if use_disc else selection.SelectConfig().disc)
     select = selection.make_selector(sel_cfg, check if m else None)
 

@@ -5,6 +5,8 @@ Score of candidate i (lower is better)::
     s_i = disc_weight * softplus(-logit_i)        # -log p(hold), the discriminator (hgd_jax.nn.discriminator)
         + loss_weight * loss_i                    # the guidance loss the sampler returns
         + contact_weight * pad_distance_i         # [1/m] x [m], the pads' distance to the demonstrated contacts
+        + clear_weight * penetration_i            # [1/m] x [m], the deepest cloud point inside the open hand
+        + empty_weight * empty_i                  # 1 when a closing pad meets no cloud point, else 0
 
 ``pad_distance`` (:func:`pad_contact_distance`) is the larger of the two pads' distances from
 where each pad first meets the cloud while closing to the nearest cloud point the
@@ -28,6 +30,8 @@ So a verified selection never returns a candidate the check failed while a check
 Everything is a pure function of arrays of one object (the fields of
 :class:`hgd_jax.api.SampleResult`: grasps (K, 4, 4), loss (K,), the target's D_direct, plus
 the cloud and the demonstration's contact mask); jit and vmap over objects at the caller.
+The last two terms (``SelectConfig.clearance``) need nothing but the cloud: what a grasp's
+open hand would hit, and whether both pads would close on something.
 Knobs are traced (:class:`SelectKnobs`), the config is static (:class:`SelectConfig`).
 Units: metres, radians, object frame.
 
@@ -46,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hgd_jax import se3
+from hgd_jax.diffusion import guidance
 from hgd_jax.nn import discriminator as disc_lib
 
 SUCCESS = 0  # hgd_jax.sim.SUCCESS (kept here so that this module imports no simulator)
@@ -61,7 +66,8 @@ class SelectKnobs(NamedTuple):
     contact_weight [1/m]: weight of the pads' distance to the demonstrated contacts;
     contact_empty [m]: the distance of a pad that closes on nothing; contact_margin [m]: how
     far outside the pad's face a cloud point still counts as met; compliant_angle [rad],
-    contact_tolerance [m]: the compliance stand-in of verified tier 0."""
+    contact_tolerance [m]: the compliance stand-in of verified tier 0; clear_weight [1/m]: weight
+    of the open hand's penetration; empty_weight: weight of a pad that closes on nothing."""
 
     disc_weight: jax.Array
     loss_weight: jax.Array
@@ -70,26 +76,33 @@ class SelectKnobs(NamedTuple):
     contact_margin: jax.Array
     compliant_angle: jax.Array
     contact_tolerance: jax.Array
+    clear_weight: jax.Array
+    empty_weight: jax.Array
 
 
 def default_knobs(disc_weight: float = 1.0, loss_weight: float = 1.0, contact_weight: float = 30.0,
                   contact_empty: float = 0.1, contact_margin: float = 0.002,
-                  compliant_angle: float = float(np.pi / 4), contact_tolerance: float = 0.015) -> SelectKnobs:
+                  compliant_angle: float = float(np.pi / 4), contact_tolerance: float = 0.015,
+                  clear_weight: float = 300.0, empty_weight: float = 1.0) -> SelectKnobs:
     """contact_weight = 30 /m makes 1 cm of pad distance weigh 0.3, like 0.3 rad of orientation
-    loss or a drop of p(hold) from 1 to 0.74."""
+    loss or a drop of p(hold) from 1 to 0.74; clear_weight = 300 /m makes 1 mm of penetration
+    weigh as much, and a pad that closes on nothing (empty_weight 1) more than 3 mm."""
     return SelectKnobs(*(jnp.float32(v) for v in (disc_weight, loss_weight, contact_weight, contact_empty,
-                                                  contact_margin, compliant_angle, contact_tolerance)))
+                                                  contact_margin, compliant_angle, contact_tolerance,
+                                                  clear_weight, empty_weight)))
 
 
 @dataclasses.dataclass(frozen=True)
 class SelectConfig:
     """Static selection settings.  discriminator: score with the discriminator (needs its
-    params); pads: add the pad-contact term (needs the contact mask); verify_top: check the m
+    params); pads: add the pad-contact term (needs the contact mask); clearance: add the
+    open-hand penetration and empty-pad terms (the cloud only); verify_top: check the m
     best-scored candidates (0: no check; needs ``check``); num_keep: grasps returned.
     disc: the discriminator's config."""
 
     discriminator: bool = True
     pads: bool = True
+    clearance: bool = False
     verify_top: int = 0
     num_keep: int = 1
     disc: disc_lib.DiscriminatorConfig = disc_lib.DiscriminatorConfig()
@@ -160,14 +173,27 @@ def approach_angle(poses: jax.Array, target_rot: jax.Array) -> jax.Array:
     return jnp.arccos(jnp.clip(c, -1.0, 1.0))
 
 
+def clearance_terms(poses: jax.Array, cloud: jax.Array, margin=0.002) -> tuple[jax.Array, jax.Array]:
+    """(penetration (K,) m, the deepest cloud point inside the open hand
+    (:func:`hgd_jax.diffusion.guidance.penetration`); empty (K,) float, 1 where a closing pad
+    meets no cloud point (:func:`pad_contact_points`)) for poses (K, 4, 4), cloud (N, 3)."""
+    pen = guidance.penetration(se3.pose_rot(poses), se3.pose_trans(poses), cloud)
+    _, hit = pad_contact_points(poses, cloud, margin)
+    return pen, (~jnp.all(hit, -1)).astype(poses.dtype)
+
+
 def selection_score(loss: jax.Array, knobs: SelectKnobs, logit: jax.Array | None = None,
-                    pad_distance: jax.Array | None = None) -> jax.Array:
-    """(K,) the ranking score (module doc; lower is better); a term whose input is None is off."""
+                    pad_distance: jax.Array | None = None,
+                    clearance: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+    """(K,) the ranking score (module doc; lower is better); a term whose input is None is off.
+    clearance: (penetration, empty) of :func:`clearance_terms`."""
     s = knobs.loss_weight * loss
     if logit is not None:
         s = s + knobs.disc_weight * jax.nn.softplus(-logit)
     if pad_distance is not None:
         s = s + knobs.contact_weight * pad_distance
+    if clearance is not None:
+        s = s + knobs.clear_weight * clearance[0] + knobs.empty_weight * clearance[1]
     return s
 
 
@@ -212,7 +238,8 @@ def make_selector(config: SelectConfig = SelectConfig(),
         logit = disc_lib.apply(disc_params, cloud, grasps, config.disc) if config.discriminator else None
         pad_d = (pad_contact_distance(grasps, cloud, contact_mask, knobs.contact_empty, knobs.contact_margin)
                  if config.pads else jnp.zeros((k,), grasps.dtype))
-        score = selection_score(loss, knobs, logit, pad_d if config.pads else None)
+        clear = clearance_terms(grasps, cloud, knobs.contact_margin) if config.clearance else None
+        score = selection_score(loss, knobs, logit, pad_d if config.pads else None, clear)
         angle = approach_angle(grasps, target_rot)
         order = rank(score)
         if config.verify_top:
@@ -232,6 +259,7 @@ def make_selector(config: SelectConfig = SelectConfig(),
     return select
 
 
-__all__ = ["SelectConfig", "SelectKnobs", "Selection", "approach_angle", "contact_distance", "default_knobs",
+__all__ = ["SelectConfig", "SelectKnobs", "Selection", "approach_angle", "clearance_terms", "contact_distance",
+           "default_knobs",
            "make_selector", "pad_contact_distance", "pad_contact_points", "rank", "selection_score",
            "verified_tiers"]

@@ -182,3 +182,35 @@ def test_antipodal_starts_are_checked_as_they_are_at_t_max_0_and_refined_otherwi
     np.testing.assert_allclose(out["0"], starts, atol=1e-6)  # t_max 0: the candidates themselves are checked
     moved = np.linalg.norm(out["0.05"][:, :3, 3] - starts[:, :3, 3], axis=-1)
     assert moved.max() > 1e-3 and moved.max() < 0.25  # refined from their starts, not drawn from the prior
+
+
+def test_candidates_keep_the_grasps_clearest_of_the_cloud(folder, tmp_path):
+    """--candidates K: the checked grasps are the --grasps of K sampled ones with the lowest
+    clearance score, clearest first; the flag is validated and goes into the settings."""
+    import jax.numpy as jnp
+
+    from hgd_jax import selection
+    for argv in (["--candidates", "8"], ["--real-val", "--grasps", "8", "--candidates", "4"],
+                 ["--real-val", "--candidates", "64", "--init", "antipodal"]):
+        with pytest.raises(SystemExit):
+            eval_sampler.parse_args(argv)  # needs a mesh mode, K >= --grasps, the prior
+    box = tmp_path / "box"
+    box.mkdir()
+    (box / "box.stl").write_bytes((folder / "box.stl").read_bytes())
+    tmp = tmp_path / "run"
+    assert eval_sampler.main(_argv(box, tmp, "--grasps", "4", "--candidates", "12")) == 0
+    res = json.loads((tmp / "res.json").read_text())
+    assert res["settings"]["candidates"] == 12 and res["objects"][0]["grasps"] == 4
+    assert "the clearest of 12 sampled" in (tmp / "res.md").read_text()
+    # keep_clearest itself: the kept poses are the lowest scores, in order
+    rng = np.random.default_rng(0)
+    cloud = jnp.asarray(rng.uniform(-0.02, 0.02, (300, 3)), jnp.float32)
+    poses = np.tile(np.eye(4), (10, 1, 1))
+    poses[:, :3, 3] = rng.uniform(-0.12, 0.02, (10, 3)) - np.array([0.0, 0.0, 0.08])  # some in, some off the cloud
+    poses = jnp.asarray(poses, jnp.float32)
+    kn = selection.default_knobs()
+    pen, empty = selection.clearance_terms(poses, cloud, kn.contact_margin)
+    score = np.asarray(kn.clear_weight * pen + kn.empty_weight * empty)
+    kept = np.asarray(eval_sampler.keep_clearest(poses, cloud, 3))
+    np.testing.assert_allclose(kept, np.asarray(poses)[np.argsort(score, kind="stable")[:3]])
+    assert len(set(np.round(score, 6))) > 1  # the scores differ, so the order is a real choice

@@ -175,3 +175,63 @@ def test_precomputed_conditioning_and_bf16_match_float32(backbone):
     assert low.dtype == jnp.float32
     rel = float(jnp.linalg.norm(low - direct) / jnp.linalg.norm(direct))
     assert 0 < rel < 3e-2, rel
+
+
+# --------------------------------------------------------------------------- local geometry (local_k)
+
+
+def _jittered(p, key, scale=0.05):
+    """Parameters with every leaf moved off its init (zero-init layers included)."""
+    leaves, tree = jax.tree_util.tree_flatten(p)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [a + scale * jax.random.normal(k, a.shape) for a, k in zip(leaves, keys)])
+
+
+def test_local_geometry_is_the_k_nearest_cloud_points():
+    cloud = _cloud(jax.random.PRNGKey(1), 200)
+    xg = 0.3 * jax.random.normal(jax.random.PRNGKey(2), (4, 5, 3))
+    f = jax.jit(lambda c, x: model.local_geometry(c, x, 3))(cloud, xg)
+    chex.assert_shape(f, (4, 5, 12))
+    c, x = np.asarray(cloud), np.asarray(xg)
+    d = np.linalg.norm(c[None, None] - x[:, :, None], axis=-1)  # (4, 5, 200)
+    near = np.argsort(d, -1)[..., :3]
+    np.testing.assert_allclose(np.asarray(f[..., 9:]), np.take_along_axis(d, near, -1), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(f[..., :9]).reshape(4, 5, 3, 3), c[near] - x[:, :, None], atol=1e-5)
+    # one cloud per grasp gives the same as the shared cloud
+    fb = model.local_geometry(jnp.broadcast_to(cloud, (4, 200, 3)), xg, 3)
+    np.testing.assert_allclose(np.asarray(fb), np.asarray(f), atol=1e-6)
+
+
+def test_local_model_starts_as_its_base_and_reads_the_surface_near_the_gripper():
+    base_cfg, cfg = model.small_config(), model.small_config(local_k=4)
+    base = _jittered(model.init(jax.random.PRNGKey(0), base_cfg), jax.random.PRNGKey(9))
+    p = model.init_from(jax.random.PRNGKey(1), base, cfg)
+    cloud = _cloud(jax.random.PRNGKey(3))
+    rot = se3.random_rotation(jax.random.PRNGKey(4), (3,))
+    trans = 0.2 * jax.random.normal(jax.random.PRNGKey(5), (3, 3))
+    t = jnp.full((3,), 0.3)
+    run = lambda pp, c, k: jax.jit(lambda cl: model.apply(pp, model.encode_object(pp, cl, k), rot, trans, t, k))(c)
+    np.testing.assert_allclose(np.asarray(run(p, cloud, cfg)), np.asarray(run(base, cloud, base_cfg)), atol=1e-6)
+    # with trained (non-zero) local layers the output follows the points next to the gripper
+    p = {**p, "local": _jittered(p["local"], jax.random.PRNGKey(6), 0.3)}
+    xg = jnp.einsum("bij,gj->bgi", rot, jnp.asarray(gripper.gripper_points(cfg.num_points) * cfg.trans_scale,
+                                                     jnp.float32)) + trans[:, None]
+    d = jnp.min(jnp.linalg.norm(cloud[:, None, None] - xg[None], axis=-1), axis=(1, 2))  # (N,) to the nearest gripper point
+    code = model.encode_object(p, cloud, cfg)
+    with_cloud = jax.jit(lambda c: model.apply(p, {**code, "cloud": c}, rot, trans, t, cfg))  # f_o held fixed
+    out = with_cloud(cloud)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(run(p, cloud, cfg)), atol=1e-6)
+    assert not np.allclose(np.asarray(out), np.asarray(run(base, cloud, base_cfg)), atol=1e-4)
+    shift = jnp.array([0.05, -0.05, 0.05])
+    # a point next to a gripper point changes the output; the farthest point (no gripper point's neighbour) does not
+    assert float(jnp.max(jnp.abs(with_cloud(cloud.at[jnp.argmin(d)].add(shift)) - out))) > 1e-4
+    np.testing.assert_allclose(np.asarray(with_cloud(cloud.at[jnp.argmax(d)].add(shift))), np.asarray(out), atol=1e-6)
+
+
+def test_local_k_config_errors():
+    with pytest.raises(ValueError, match="backbone='dit'"):
+        model.small_config(backbone="mlp", local_k=4)
+    with pytest.raises(ValueError, match="Pallas"):
+        model.small_config(local_k=4, kernel="pallas")
+    with pytest.raises(ValueError, match="local_k must be"):
+        model.small_config(local_k=-1)

@@ -211,3 +211,33 @@ def test_train_cli_partial_views_and_init_params(tmp_path):
     checkpoint.save_params(init, _random_params(small), small)
     with pytest.raises(SystemExit, match="is not this run's"):
         train.main(common + ["--steps", "0", "--overwrite"])
+
+
+def test_train_cli_local_k_from_a_model_without_it(tmp_path):
+    """--local-k with --init-params of the same network without local geometry: the run starts
+    as that network (same outputs), its new layers exported; a local model of another k is refused."""
+    from experiments import train
+    from hgd_jax.nn import score_network as model_lib
+    data = str(tmp_path / "data")
+    w = DatasetWriter(data, {"source": "test"})
+    for r in _sphere_records():
+        w.add(r)
+    init = str(tmp_path / "init.npz")
+    base_cfg = train.model_config("tiny", "dit", "float32")
+    base = _random_params(base_cfg)
+    checkpoint.save_params(init, base, base_cfg)
+    out = str(tmp_path / "run")
+    common = ["--config", "tiny", "--data", data, "--no-plot", "--init-params", init, "--out", out]
+    assert train.main(common + ["--steps", "0", "--local-k", "3"]) == 0
+    got, cfg, _ = checkpoint.load_params(os.path.join(out, "params.npz"))
+    assert cfg.local_k == 3 and "local" in got
+    chex.assert_trees_all_equal({k: v for k, v in got.items() if k != "local"}, base)
+    cloud = jnp.asarray(np.random.default_rng(0).normal(size=(64, 3)) * 0.3, jnp.float32)
+    rot, trans, t = jnp.broadcast_to(jnp.eye(3), (2, 3, 3)), jnp.array([[0.1, 0.0, 0.2], [0.0, -0.3, 0.1]]), 0.4
+    out_local = model_lib.apply(got, model_lib.encode_object(got, cloud, cfg), rot, trans, t, cfg)
+    out_base = model_lib.apply(base, model_lib.encode_object(base, cloud, base_cfg), rot, trans, t, base_cfg)
+    np.testing.assert_allclose(np.asarray(out_local), np.asarray(out_base), atol=1e-6)
+    assert float(jnp.max(jnp.abs(out_base))) > 0  # the comparison is not of two zero outputs
+    checkpoint.save_params(init, got, cfg)  # local_k 3 into a local_k 2 run
+    with pytest.raises(SystemExit, match="local-k"):
+        train.main(common + ["--steps", "0", "--local-k", "2", "--overwrite"])

@@ -178,3 +178,28 @@ def test_discriminator_term_and_bad_config(objects):
         selection.make_selector(selection.SelectConfig(verify_top=4))
     with pytest.raises(ValueError):
         selection.SelectConfig(num_keep=0)
+
+
+def test_clearance_ranks_a_held_grasp_above_collisions_and_empty_air(objects):
+    """With the clearance terms and no other cue (pads off, a loss that knows nothing), the kept
+    grasp of every object holds under the stand-in check whenever one of its candidates does;
+    without them the random loss picks failures."""
+    knobs = selection.default_knobs(contact_weight=0.0)
+    on = selection.SelectConfig(discriminator=False, pads=False, clearance=True, num_keep=1)
+    out, every = run_selector(objects, on, knobs)
+    kept = every[np.arange(len(every)), out.index[:, 0]]
+    assert np.all((every == SUCCESS).any(1))  # the fixture gives every object a holding candidate
+    assert np.all(kept == SUCCESS)
+    off, _ = run_selector(objects, selection.SelectConfig(discriminator=False, pads=False, num_keep=1), knobs)
+    assert np.any(every[np.arange(len(every)), off.index[:, 0]] != SUCCESS)
+
+
+def test_clearance_terms_of_a_box():
+    rng = np.random.default_rng(3)
+    cloud = jnp.asarray(box_cloud(rng, np.zeros(3), np.array([0.015, 0.015, 0.03]), 600))
+    poses = jnp.asarray(np.stack([side_grasp([0.0, 0.0, 0.0]),            # across the box: clear, both pads meet it
+                                  side_grasp([0.0, 0.045, 0.0]),          # 4.5 cm deeper: the hand in it, the pads past it
+                                  side_grasp([0.2, 0.0, 0.0])]), jnp.float32)  # 20 cm off: empty air
+    pen, empty = jax.jit(selection.clearance_terms)(poses, cloud)
+    assert float(pen[0]) < 1e-3 and float(pen[1]) > 5e-3 and float(pen[2]) == 0.0
+    np.testing.assert_array_equal(np.asarray(empty), [0.0, 1.0, 1.0])
