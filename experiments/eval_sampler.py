@@ -588,13 +588,29 @@ def _finished(path: str, item: MeshItem) -> dict | None:
     return rec if ok else None
 
 
+OUTSIDE_M = 0.015  # a grasp centre this far outside the object closes its pads around empty space
+
+
+def centre_distance(poses: np.ndarray, obj) -> np.ndarray:
+    """(G,) m: the signed distance of each grasp centre (the point between the pads,
+    ``gripper.GRASP_CENTER`` in the gripper frame) to the simulated object ``obj`` (a
+    CompoundObject; :class:`hgd_jax.objects.geometry.ObjectSDF`, negative inside; outside a convex
+    hull the largest of its face-plane distances, a lower bound); poses (G, 4, 4), object frame."""
+    from hgd_jax import gripper
+    from hgd_jax.objects.geometry import ObjectSDF
+    poses = np.asarray(poses, np.float64)
+    centre = poses[:, :3, :3] @ np.asarray(gripper.GRASP_CENTER, np.float64) + poses[:, :3, 3]  # (G, 3)
+    return ObjectSDF(obj)(centre)
+
+
 def summarise(rows: list[dict]) -> dict:
     """Pooled outcome rates over every grasp and the spread of per-object success."""
     from hgd_jax import sim
     counts = {n: sum(r["outcome_counts"][n] for r in rows) for n in sim.OUTCOME_NAMES}
     total = sum(counts.values())
     per = np.array([r["success_pct"] for r in rows], float)
-    return {"objects": len(rows), "grasps": total,
+    outside = sum(r.get("outside_pct", 0.0) * r["grasps"] for r in rows) / max(total, 1)
+    return {"objects": len(rows), "grasps": total, "outside_pct": outside,
             "success_pct": 100.0 * counts["success"] / max(total, 1),
             "outcome_pct": {n: 100.0 * c / max(total, 1) for n, c in counts.items()},
             "mean_object_success_pct": float(per.mean()) if len(per) else float("nan"),
@@ -609,7 +625,8 @@ def summary_line(res: dict) -> str:
             f"{s['success_pct']:.1f} % (collision {o['collision']:.1f}, no contact {o['no_contact']:.1f}, "
             f"slipped {o['slipped']:.1f}, unstable {o['unstable']:.1f} %); per object median "
             f"{s['median_object_success_pct']:.0f} %, {s['objects_at_zero']} at 0 % "
-            f"({s['objects_at_zero_pct']:.0f} %); {len(res['skipped'])} skipped")
+            f"({s['objects_at_zero_pct']:.0f} %); grasp centre > {OUTSIDE_M * 100:.1f} cm outside the object "
+            f"{s.get('outside_pct', float('nan')):.1f} %; {len(res['skipped'])} skipped")
 
 
 def run_meshes(args) -> int:
@@ -700,6 +717,10 @@ def run_meshes(args) -> int:
     ordered = [rows[i.key] for i in items if i.key in rows]
     if not ordered:
         raise SystemExit(f"error: no mesh of {source} could be evaluated ({len(problems)} skipped)")
+    by_key = {i.key: i for i in items}
+    for r in ordered:  # against the simulated object (its decomposition is cached)
+        gap = centre_distance(np.asarray(r["poses"]), by_key[r["object"]].make())
+        r["outside_pct"] = float(100.0 * np.mean(gap > OUTSIDE_M))
     res = {"mode": settings["mode"], "source": source, "date": datetime.date.today().isoformat(), "device": device,
            "labeller": labeller, "params": _shown(params_path), "params_meta": meta, "settings": settings,
            "grasps_per_object": args.grasps, "points": points, "schedule": settings["schedule"],
@@ -728,13 +749,13 @@ def write_mesh_report(res: dict, path: str) -> None:
              f"{res['schedule'][2]}, labeller {res['labeller']}, {res['device']}, {res['date']}.", "",
              f"**Summary**: {summary_line(res)}.", "",
              "| object | longest side cm | thinnest side cm | hulls | success % | collision % | no contact % | "
-             "slipped % | unstable % |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"slipped % | unstable % | centre > {OUTSIDE_M * 100:.1f} cm outside % |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["objects"]:
         o = r["outcome_pct"]
         lines.append(f"| {r['object']} | {r['longest_m'] * 100:.1f} | {r['thinnest_m'] * 100:.1f} | {r['hulls']} | "
                      f"{o['success']:.0f} | {o['collision']:.0f} | {o['no_contact']:.0f} | {o['slipped']:.0f} | "
-                     f"{o['unstable']:.0f} |")
+                     f"{o['unstable']:.0f} | {r.get('outside_pct', float('nan')):.0f} |")
     if res["skipped"]:
         lines += ["", "Skipped:", ""] + [f"- {s['object']}: {s['reason']}" for s in res["skipped"]]
     atomic_write_text(path, "\n".join(lines) + "\n")

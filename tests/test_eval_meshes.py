@@ -214,3 +214,18 @@ def test_candidates_keep_the_grasps_clearest_of_the_cloud(folder, tmp_path):
     kept = np.asarray(eval_sampler.keep_clearest(poses, cloud, 3))
     np.testing.assert_allclose(kept, np.asarray(poses)[np.argsort(score, kind="stable")[:3]])
     assert len(set(np.round(score, 6))) > 1  # the scores differ, so the order is a real choice
+
+
+def test_centre_distance_is_the_grasp_centres_signed_distance_to_the_object(run):
+    from hgd_jax import gripper
+    from hgd_jax.shapes import CompoundObject, Primitive
+    box = CompoundObject("box", "test", (Primitive("box", (0.02, 0.02, 0.02)),))
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, 2, 3] = -gripper.GRASP_CENTER[2]  # grasp centre at the origin, 2 cm inside every face
+    poses[1, 0, 3], poses[2, 1, 3] = 0.07, -0.03  # 5 cm and 1 cm outside
+    np.testing.assert_allclose(eval_sampler.centre_distance(poses, box), [-0.02, 0.05, 0.01], atol=1e-9)
+    _, res = run
+    for r in res["objects"]:
+        assert 0.0 <= r["outside_pct"] <= 100.0
+    s = res["summary"]
+    assert s["outside_pct"] == pytest.approx(sum(r["outside_pct"] * r["grasps"] for r in res["objects"]) / s["grasps"])
