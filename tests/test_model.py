@@ -210,18 +210,21 @@ def test_local_model_starts_as_its_base_and_reads_the_surface_near_the_gripper()
     rot = se3.random_rotation(jax.random.PRNGKey(4), (3,))
     trans = 0.2 * jax.random.normal(jax.random.PRNGKey(5), (3, 3))
     t = jnp.full((3,), 0.3)
-    run = lambda pp, c, k: jax.jit(lambda cl: model.apply(pp, model.encode_object(pp, cl, k), rot, trans, t, k))(c)
-    np.testing.assert_allclose(np.asarray(run(p, cloud, cfg)), np.asarray(run(base, cloud, base_cfg)), atol=1e-6)
+    encode = {c: jax.jit(lambda pp, cl, c=c: model.encode_object(pp, cl, c)) for c in (base_cfg, cfg)}
+    apply = {c: jax.jit(lambda pp, code, c=c: model.apply(pp, code, rot, trans, t, c)) for c in (base_cfg, cfg)}
+    run = lambda pp, cl, c: apply[c](pp, encode[c](pp, cl))  # noqa: E731
+    out_base = run(base, cloud, base_cfg)
+    np.testing.assert_allclose(np.asarray(run(p, cloud, cfg)), np.asarray(out_base), atol=1e-6)
     # with trained (non-zero) local layers the output follows the points next to the gripper
     p = {**p, "local": _jittered(p["local"], jax.random.PRNGKey(6), 0.3)}
     xg = jnp.einsum("bij,gj->bgi", rot, jnp.asarray(gripper.gripper_points(cfg.num_points) * cfg.trans_scale,
                                                      jnp.float32)) + trans[:, None]
     d = jnp.min(jnp.linalg.norm(cloud[:, None, None] - xg[None], axis=-1), axis=(1, 2))  # (N,) to the nearest gripper point
-    code = model.encode_object(p, cloud, cfg)
-    with_cloud = jax.jit(lambda c: model.apply(p, {**code, "cloud": c}, rot, trans, t, cfg))  # f_o held fixed
+    code = encode[cfg](p, cloud)
+    with_cloud = lambda c: apply[cfg](p, {**code, "cloud": c})  # noqa: E731  f_o held fixed
     out = with_cloud(cloud)
     np.testing.assert_allclose(np.asarray(out), np.asarray(run(p, cloud, cfg)), atol=1e-6)
-    assert not np.allclose(np.asarray(out), np.asarray(run(base, cloud, base_cfg)), atol=1e-4)
+    assert not np.allclose(np.asarray(out), np.asarray(out_base), atol=1e-4)
     shift = jnp.array([0.05, -0.05, 0.05])
     # a point next to a gripper point changes the output; the farthest point (no gripper point's neighbour) does not
     assert float(jnp.max(jnp.abs(with_cloud(cloud.at[jnp.argmin(d)].add(shift)) - out))) > 1e-4

@@ -184,12 +184,18 @@ def _random_params(cfg, seed=0):
     return jax.tree_util.tree_map(lambda s: (0.1 * rng.normal(size=s.shape)).astype(s.dtype), shapes)
 
 
-def test_train_cli_partial_views_and_init_params(tmp_path):
-    from experiments import train
+def _sphere_dataset(tmp_path) -> str:
+    """The sphere records written as a dataset folder under tmp_path; its path."""
     data = str(tmp_path / "data")
     w = DatasetWriter(data, {"source": "test"})
     for r in _sphere_records():
         w.add(r)
+    return data
+
+
+def test_train_cli_partial_views_and_init_params(tmp_path):
+    from experiments import train
+    data = _sphere_dataset(tmp_path)
     init = str(tmp_path / "init.npz")
     cfg = train.model_config("tiny", "dit", "float32")
     params = _random_params(cfg)
@@ -218,10 +224,7 @@ def test_train_cli_local_k_from_a_model_without_it(tmp_path):
     as that network (same outputs), its new layers exported; a local model of another k is refused."""
     from experiments import train
     from hgd_jax.nn import score_network as model_lib
-    data = str(tmp_path / "data")
-    w = DatasetWriter(data, {"source": "test"})
-    for r in _sphere_records():
-        w.add(r)
+    data = _sphere_dataset(tmp_path)
     init = str(tmp_path / "init.npz")
     base_cfg = train.model_config("tiny", "dit", "float32")
     base = _random_params(base_cfg)
