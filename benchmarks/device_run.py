@@ -20,8 +20,10 @@ process group, each killed at the stage's deadline; its JSON lands in the work f
 rewritten, ``results.tgz`` (the folder without ``*.npz`` / ``*.tgz``) is refreshed, and these
 two with the top-level ``*.tgz`` archives and the training states are copied to ``--deliver``
 (default ``$OUT``; :func:`deliver`), so a call cut short loses nothing that finished and at
-most 8 files come back.  A stage whose timeout does
-not fit the budget left is skipped and recorded so.  ``summary.json`` per stage: status
+most 8 files come back.  A stage whose timeout does not fit the budget left runs with the
+budget left as its timeout when that is at least :data:`SHORTEN_MIN_FRACTION` of it (recorded
+as ``shortened_from_s``; the train stage's ``--time-limit`` follows its deadline), and is
+skipped and recorded so otherwise.  ``summary.json`` per stage: status
 (ok / failed / timeout / skipped; "running" while it runs), seconds, output files, return
 code, commands with their logs, the card, the JAX version and the date.  Options:
 ``--set STAGE.KEY=VALUE`` (keys per stage in ``--list``; ``STAGE.timeout`` for every stage).
@@ -70,6 +72,7 @@ PACK_SKIP_SUFFIXES = (".npz", ".tgz")
 CMDBUF_FLAGS = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
                 "--xla_gpu_graph_min_graph_size=1")
 STATUSES = ("ok", "failed", "timeout", "skipped")
+SHORTEN_MIN_FRACTION = 0.8  # a stage given at least this share of its timeout runs shortened instead of skipped
 
 
 class StageError(Exception):
@@ -982,6 +985,11 @@ def run_stages(names, registry: Mapping, budget_s: float, out_dir: Path, device:
             if len(group) > 1:
                 rec["group"] = "+".join(group)
             summary["stages"].append(rec)
+            if timeout > left >= SHORTEN_MIN_FRACTION * timeout:  # nearly fits: run in what is left
+                rec.update(shortened_from_s=timeout, timeout_s=float(int(left)))
+                _log(f"[{time.monotonic() - t0:4.0f} s] {name}: its {timeout:g} s shortened to the "
+                     f"{int(left)} s of the budget left")
+                timeout = float(int(left))
             if timeout > left:
                 rec.update(status="skipped", seconds=0.0, files=[], returncode=None,
                            reason=f"needs {timeout:g} s, {max(left, 0):.0f} s of the budget left")

@@ -107,6 +107,10 @@ def test_a_stage_over_the_budget_is_skipped_and_the_next_one_still_runs(tmp_path
     # a --set timeout that fits brings it back
     summary = run(tmp_path, reg, ["big"], budget_s=100, options={"big": {"timeout": "20"}})
     assert by_stage(summary)["big"]["status"] == "ok" and by_stage(summary)["big"]["timeout_s"] == 20
+    # one that nearly fits (at least SHORTEN_MIN_FRACTION of its timeout left) runs in what is left
+    summary = run(tmp_path, reg, ["big"], budget_s=100, options={"big": {"timeout": "110"}})
+    rec = by_stage(summary)["big"]
+    assert rec["status"] == "ok" and rec["shortened_from_s"] == 110 and 0.8 * 110 <= rec["timeout_s"] <= 100
 
 
 def test_failed_raising_and_timed_out_stages_are_recorded_and_later_stages_run(tmp_path):
