@@ -68,7 +68,7 @@ from hgd_jax.hand.targets import SOURCE_FALLBACK, demo_to_target
 
 INIT_MODES = ("prior", "hand")
 SCHEDULES = ("paper", "flow")  # names of SampleConfig.schedule
-SELECT_MODES = ("none", "best")
+SELECT_MODES = ("none", "best", "clear")
 DEFAULT_GRASPS_PER_CHUNK = 1024  # SampleConfig.grasps_per_chunk: the most grasps sampled at once
 
 
@@ -95,8 +95,11 @@ class SampleConfig:
       paper, no part labels) and sort by it; off: ``pad_weight`` is ignored.
     mano_path: MANO ``.pkl`` (or its folder); None = ``$HGD_MANO_PATH`` if set, else the
       built-in hand.  side: ``"right"`` | ``"left"`` (left needs a MANO file).
-    select: ``"none"`` (sampling order) or ``"best"`` (sorted by constraint loss, lowest
-      first; with ``num_keep`` the lowest-loss ones only).
+    select: ``"none"`` (sampling order), ``"best"`` (sorted by constraint loss, lowest
+      first; with ``num_keep`` the lowest-loss ones only) or ``"clear"`` (sorted by the loss
+      plus the open hand's clearance of the cloud, :func:`hgd_jax.selection.clearance_terms`:
+      ``300 /m x penetration + 1 x [a closing pad meets no cloud point]``, the weights of
+      :func:`hgd_jax.selection.default_knobs`; with ``num_keep`` the lowest ones only).
     prior_trans_std: std of the prior's translations, network units (1 unit = 1/8 m).
     grasps_per_chunk: the most grasps sampled at once.  A request of more runs inside the one
       jitted call as ``ceil(num_grasps / grasps_per_chunk)`` equal chunks, one after another
@@ -253,8 +256,19 @@ def _order_best(loss: jax.Array) -> jax.Array:
     return jnp.argsort(loss, stable=True).astype(jnp.int32)
 
 
+def clearance_score(poses: jax.Array, cloud: jax.Array, loss: jax.Array) -> jax.Array:
+    """(B,) the ``select="clear"`` score of poses (B, 4, 4) on cloud (N, 3): ``loss`` plus
+    ``clear_weight * penetration + empty_weight * empty`` (:mod:`hgd_jax.selection`, its
+    default weights), lower is better."""
+    from hgd_jax import selection  # the selection module loads the discriminator's layers
+    kn = selection.default_knobs()
+    pen, empty = selection.clearance_terms(poses, cloud, kn.contact_margin)
+    return loss + kn.clear_weight * pen + kn.empty_weight * empty
+
+
 # SampleConfig.select -> fn(loss (B,)) -> order (B,) int32 of the num_grasps grasps; num_keep keeps the first
-_ORDERS = {"none": _order_none, "best": _order_best}
+# ("clear" orders _order_best by clearance_score instead of the loss)
+_ORDERS = {"none": _order_none, "best": _order_best, "clear": _order_best}
 
 
 def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None = None):
@@ -310,7 +324,7 @@ def make_sample_fn(config: SampleConfig, num_grasps: int, num_keep: int | None =
                                   jax.random.split(key, chunks))  # leaves (C, c, ...)
             per_grasp = jax.tree_util.tree_map(lambda x: x.reshape(-1, *x.shape[2:])[:num_grasps], stacked)
         poses, dist, angle, loss, pen = per_grasp
-        index = order(loss)
+        index = order(clearance_score(poses, cloud, loss) if config.select == "clear" else loss)
         if num_keep is not None:
             index = index[:num_keep]
         finite = jnp.all(jnp.isfinite(poses), axis=(-2, -1)) & jnp.isfinite(loss)

@@ -364,3 +364,29 @@ def test_a_small_cloud_far_from_the_origin_is_told_its_offset(params):
     assert "spans" not in str(e.value)
     with pytest.raises(ValueError, match=r"spans \d+(\.\d+)? m.*metres"):
         api.sample(params, cloud * 1000.0, p, num_grasps=NG, config=CFG)
+
+
+def test_select_clear_sorts_by_loss_and_clearance(params, unguided):
+    """select="clear" reorders the same chains by loss + the open hand's clearance of the cloud;
+    with num_keep the lowest of those scores are kept."""
+    cloud, p, allr = unguided
+    key = jax.random.PRNGKey(3)
+    clear = api.sample(params, cloud, p, key=key, num_grasps=NG, config=dataclasses.replace(FULL_U, select="clear"))
+    score = np.asarray(api.clearance_score(jnp.asarray(allr.grasps), jnp.asarray(cloud), jnp.asarray(allr.loss)))
+    order = np.argsort(score, kind="stable")
+    np.testing.assert_array_equal(clear.index, order)
+    np.testing.assert_allclose(clear.grasps, np.asarray(allr.grasps)[order], atol=1e-5)
+    # the score itself: at equal loss a grasp across a box beats one in it and one in empty air
+    rng = np.random.default_rng(0)
+    box = rng.uniform(-1, 1, (600, 3)) * np.array([0.015, 0.015, 0.03])
+    face = rng.integers(0, 3, 600)
+    box[np.arange(600), face] = np.sign(box[np.arange(600), face]) * np.array([0.015, 0.015, 0.03])[face]
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, 2, 3] = -gripper.GRASP_CENTER[2]  # centred on the box, approach +z, closing along x
+    poses[1, 2, 3] += 0.03  # 3 cm deeper: the hand in the box
+    poses[2, 0, 3] += 0.2  # 20 cm off: nothing between the pads
+    sc = np.asarray(api.clearance_score(jnp.asarray(poses, jnp.float32), jnp.asarray(box, jnp.float32), jnp.zeros(3)))
+    assert sc[0] < sc[1] and sc[0] < sc[2] and sc[0] < 1e-3
+    kept = api.sample(params, cloud, p, key=key, num_grasps=NG, num_keep=2,
+                      config=dataclasses.replace(FULL_U, select="clear"))
+    np.testing.assert_array_equal(kept.index, order[:2])
