@@ -120,6 +120,10 @@ def parse_args(argv=None):
                      help=f"evaluate every mesh file of DIR ({', '.join(MESH_SUFFIXES)})")
     which.add_argument("--real-val", action="store_true",
                      help="evaluate the real-mesh validation set (the world's split 'real_val')")
+    which.add_argument("--world-split", default=None, metavar="SPLIT",
+                     help="evaluate the objects of a split of the training world (hgd_jax.objects.world: train, val, "
+                          "test, val_families, test_families), each as the world builds it; --world-stride N takes "
+                          "every N-th (the splits are ordered by family), --max-objects the first K of those")
     units = m.add_mutually_exclusive_group()
     units.add_argument("--scale", type=float, default=None, help="multiply file coordinates by S to get metres")
     units.add_argument("--units", choices=sorted(UNIT_SCALE), default=None,
@@ -130,6 +134,7 @@ def parse_args(argv=None):
     m.add_argument("--t-max", type=float, default=1.0,
                    help="with --init antipodal: the schedule's first diffusion time (0: no sampling, the "
                         "candidates themselves are checked)")
+    m.add_argument("--world-stride", type=int, default=1, metavar="N", help="with --world-split: every N-th object")
     m.add_argument("--candidates", type=int, default=None, metavar="K",
                    help="sample K grasps per object and check the --grasps clearest of the cloud (open-hand "
                         "penetration, a pad closing on nothing; hgd_jax.selection.clearance_terms)")
@@ -145,11 +150,13 @@ def parse_args(argv=None):
         p.error(f"--backbones must name dit and/or mlp, got {','.join(args.backbones) or 'nothing'}")
     if not (np.isfinite(args.collision_gamma) and args.collision_gamma >= 0):
         p.error(f"--collision-gamma must be a finite number >= 0, got {args.collision_gamma}")
-    mesh_mode = args.meshes is not None or args.real_val
+    mesh_mode = args.meshes is not None or args.real_val or args.world_split is not None
     if not 0 <= args.t_max <= 1:
         p.error(f"--t-max must be in [0, 1], got {args.t_max}")
     if args.t_max != 1.0 and args.init != "antipodal":
         p.error("--t-max needs --init antipodal")
+    if args.world_stride < 1 or (args.world_stride != 1 and args.world_split is None):
+        p.error("--world-stride must be >= 1 and needs --world-split")
     if args.candidates is not None:
         if not mesh_mode:
             p.error("--candidates needs --meshes or --real-val")
@@ -168,8 +175,8 @@ def parse_args(argv=None):
         args.points = 1024 if args.points is None else args.points
         args.out = args.out or "experiments/results/eval_sampler.json"
     else:
-        if args.real_val and (args.scale is not None or args.units is not None):
-            p.error("--scale / --units apply to --meshes; the real meshes are in metres already")
+        if (args.real_val or args.world_split) and (args.scale is not None or args.units is not None):
+            p.error("--scale / --units apply to --meshes; the world's objects are in metres already")
         if args.scale is not None and not (np.isfinite(args.scale) and args.scale > 0):
             p.error(f"--scale must be a finite number > 0, got {args.scale}")
         if args.max_objects is not None and args.max_objects < 1:
@@ -254,7 +261,7 @@ def make_check(objs, labeller: str, cfg=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.meshes is not None or args.real_val:
+    if args.meshes is not None or args.real_val or args.world_split is not None:
         return run_meshes(args)
     from hgd_jax import sim
     if args.small:
@@ -477,6 +484,33 @@ def real_val_items(cache_dir: str | None = None) -> list[MeshItem]:
     return items
 
 
+def world_items(split: str, cache_dir: str | None = None, max_objects: int | None = None,
+                stride: int = 1) -> list[MeshItem]:
+    """Every ``stride``-th object (the first ``max_objects`` of those) of a split of the training
+    world (:func:`hgd_jax.objects.world.object_specs`, ordered by family),
+    each as the world builds it (:func:`hgd_jax.objects.world.make`); its mesh is the outer
+    surface of the object's primitives (:func:`hgd_jax.objects.geometry.to_trimesh`), on which
+    the cloud is sampled, as the trainer's clouds are.  sha256: of the object id and the world's
+    version (objects are deterministic from them)."""
+    import hashlib
+
+    from hgd_jax.objects import world
+    from hgd_jax.objects.geometry import to_trimesh
+
+    if split not in world.WORLD_SPLITS or split == "real_val":
+        raise ValueError(f"--world-split must be one of {[s for s in world.WORLD_SPLITS if s != 'real_val']} "
+                         f"(the real meshes: --real-val), got {split!r}")
+    cfg = world.default_config(cache_dir=cache_dir)
+
+    items = []
+    for spec in world.object_specs(split, cfg)[::stride][:max_objects]:
+        make = functools.partial(world.make, spec, cfg)
+        mesh = to_trimesh(make())
+        sha = hashlib.sha256(f"{spec.object_id}@{world.WORLD_VERSION}".encode()).hexdigest()
+        items.append(MeshItem(spec.object_id, mesh, sha, make, _mesh_info(mesh, spec.object_id, 1.0)))
+    return items
+
+
 def make_object_check(labeller: str, cfg):
     """(check(obj, poses (G, 4, 4)) -> outcome codes (G,), labeller name): MJX with every object
     padded to one layout and every call of one batch shape (one compile for all meshes), or the
@@ -645,6 +679,9 @@ def run_meshes(args) -> int:
     try:
         if args.real_val:
             items, problems, source = real_val_items(args.cache_dir), [], "real_val"
+        elif args.world_split is not None:
+            items, problems = world_items(args.world_split, args.cache_dir, args.max_objects, args.world_stride), []
+            source = f"world:{args.world_split}"
         else:
             items, problems = folder_items(args.meshes, args.scale, args.units, args.cache_dir)
             source = os.path.abspath(args.meshes)
@@ -662,16 +699,19 @@ def run_meshes(args) -> int:
 
     sim_cfg = sim.default_config(**cpu_deadlock.with_safe_chunk(args.sim_set))
     check, labeller = make_object_check(args.labeller, sim_cfg)
+    mode = "real_val" if args.real_val else ("world" if args.world_split is not None else "meshes")
     settings = {"format": 1, "params_sha256": file_sha256(params_path), "grasps": args.grasps, "points": points,
                 "seed": args.seed, "schedule": [sc.num_levels, sc.steps_per_level, sc.refine_steps],
                 "labeller": labeller, "sim_config": sim_config_record(sim_cfg), "scale": args.scale,
-                "units": args.units, "cache_dir": args.cache_dir, "mode": "real_val" if args.real_val else "meshes"}
+                "units": args.units, "cache_dir": args.cache_dir, "mode": mode}
     if args.collision_gamma:  # absent at 0, so the paper sampler's finished objects keep their folder
         settings["collision_gamma"] = args.collision_gamma
     if args.init != "prior":  # likewise
         settings.update(init=args.init, t_max=args.t_max)
     if args.candidates is not None:  # likewise
         settings["candidates"] = args.candidates
+    if args.world_split is not None:
+        settings.update(world_split=args.world_split, world_stride=args.world_stride)
     work = os.path.join(args.work_dir, config_hash(settings)[:16])
     rows, todo = {}, []
     for item in items:
@@ -738,9 +778,11 @@ def run_meshes(args) -> int:
 
 def write_mesh_report(res: dict, path: str) -> None:
     """The per-object markdown table of a mesh run, with its summary line and skipped files."""
-    src = "the real-mesh validation set" if res["mode"] == "real_val" else f"mesh folder `{res['source']}`"
+    src = {"real_val": "the real-mesh validation set",
+           "world": f"the training world's split `{res['source'].split(':', 1)[-1]}`"}.get(
+        res["mode"], f"mesh folder `{res['source']}`")
     st = res["settings"]
-    units = "" if res["mode"] == "real_val" else (
+    units = "" if res["mode"] in ("real_val", "world") else (
         f", units {st['units']}" if st["units"] else (f", scale {st['scale']:g}" if st["scale"] else ", metres"))
     kept = f" (the clearest of {st['candidates']} sampled)" if st.get("candidates") else ""
     lines = [f"Unguided grasps on {src}{units}: {res['summary']['objects']} objects x {res['grasps_per_object']} "

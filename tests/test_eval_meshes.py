@@ -229,3 +229,25 @@ def test_centre_distance_is_the_grasp_centres_signed_distance_to_the_object(run)
         assert 0.0 <= r["outside_pct"] <= 100.0
     s = res["summary"]
     assert s["outside_pct"] == pytest.approx(sum(r["outside_pct"] * r["grasps"] for r in res["objects"]) / s["grasps"])
+
+
+def test_world_split_mode_evaluates_every_nth_world_object(tmp_path):
+    """--world-split S --world-stride N: every N-th object of the world's split, built as the
+    world builds it, named by its object id; the flags are validated."""
+    from hgd_jax.objects import world
+    for argv in (["--world-stride", "2"], ["--world-split", "val", "--world-stride", "0"],
+                 ["--world-split", "val", "--real-val"], ["--world-split", "val", "--units", "mm"]):
+        with pytest.raises(SystemExit):
+            eval_sampler.parse_args(argv)
+    with pytest.raises(ValueError, match="real-val"):
+        eval_sampler.world_items("real_val")
+    out = tmp_path / "res.json"
+    argv = ["--world-split", "val_families", "--world-stride", "50", "--max-objects", "2", "--small", "--grasps", "2",
+            "--labeller", "mujoco", "--out", str(out), "--work-dir", str(tmp_path / "work"),
+            "--cache-dir", str(tmp_path / "decomp")]
+    assert eval_sampler.main(argv) == 0
+    res = json.loads(out.read_text())
+    want = [s.object_id for s in world.object_specs("val_families")[::50][:2]]
+    assert res["mode"] == "world" and [r["object"] for r in res["objects"]] == want
+    assert res["settings"]["world_split"] == "val_families" and res["settings"]["world_stride"] == 50
+    assert "the training world's split `val_families`" in (tmp_path / "res.md").read_text()
