@@ -534,11 +534,9 @@ def make_object_check(labeller: str, cfg):
 def keep_clearest(poses: jax.Array, cloud: jax.Array, keep: int) -> jax.Array:
     """The ``keep`` of poses (K, 4, 4) whose open hand is clearest of cloud (N, 3), clearest first
     (stable: ties keep sampling order): score ``clear_weight * penetration + empty_weight * empty``
-    (:func:`hgd_jax.selection.clearance_terms`, weights of :func:`hgd_jax.selection.default_knobs`)."""
+    (:func:`hgd_jax.selection.clearance_score`, weights of :func:`hgd_jax.selection.default_knobs`)."""
     from hgd_jax import selection
-    kn = selection.default_knobs()
-    pen, empty = selection.clearance_terms(poses, cloud, kn.contact_margin)
-    order = jnp.argsort(kn.clear_weight * pen + kn.empty_weight * empty, stable=True)
+    order = jnp.argsort(selection.clearance_score(poses, cloud), stable=True)
     return poses[order[:keep]]  # (keep, 4, 4)
 
 

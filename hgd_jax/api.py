@@ -261,9 +261,7 @@ def clearance_score(poses: jax.Array, cloud: jax.Array, loss: jax.Array) -> jax.
     ``clear_weight * penetration + empty_weight * empty`` (:mod:`hgd_jax.selection`, its
     default weights), lower is better."""
     from hgd_jax import selection  # the selection module loads the discriminator's layers
-    kn = selection.default_knobs()
-    pen, empty = selection.clearance_terms(poses, cloud, kn.contact_margin)
-    return loss + kn.clear_weight * pen + kn.empty_weight * empty
+    return loss + selection.clearance_score(poses, cloud)
 
 
 # SampleConfig.select -> fn(loss (B,)) -> order (B,) int32 of the num_grasps grasps; num_keep keeps the first

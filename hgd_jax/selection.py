@@ -182,18 +182,26 @@ def clearance_terms(poses: jax.Array, cloud: jax.Array, margin=0.002) -> tuple[j
     return pen, (~jnp.all(hit, -1)).astype(poses.dtype)
 
 
+def clearance_score(poses: jax.Array, cloud: jax.Array, knobs: SelectKnobs | None = None) -> jax.Array:
+    """(K,) ``clear_weight * penetration + empty_weight * empty`` (:func:`clearance_terms`) of
+    poses (K, 4, 4) on cloud (N, 3), ``knobs`` default :func:`default_knobs`; lower is clearer."""
+    knobs = default_knobs() if knobs is None else knobs
+    pen, empty = clearance_terms(poses, cloud, knobs.contact_margin)
+    return knobs.clear_weight * pen + knobs.empty_weight * empty
+
+
 def selection_score(loss: jax.Array, knobs: SelectKnobs, logit: jax.Array | None = None,
                     pad_distance: jax.Array | None = None,
-                    clearance: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+                    clearance: jax.Array | None = None) -> jax.Array:
     """(K,) the ranking score (module doc; lower is better); a term whose input is None is off.
-    clearance: (penetration, empty) of :func:`clearance_terms`."""
+    clearance: :func:`clearance_score` (its weights already applied)."""
     s = knobs.loss_weight * loss
     if logit is not None:
         s = s + knobs.disc_weight * jax.nn.softplus(-logit)
     if pad_distance is not None:
         s = s + knobs.contact_weight * pad_distance
     if clearance is not None:
-        s = s + knobs.clear_weight * clearance[0] + knobs.empty_weight * clearance[1]
+        s = s + clearance
     return s
 
 
@@ -238,7 +246,7 @@ def make_selector(config: SelectConfig = SelectConfig(),
         logit = disc_lib.apply(disc_params, cloud, grasps, config.disc) if config.discriminator else None
         pad_d = (pad_contact_distance(grasps, cloud, contact_mask, knobs.contact_empty, knobs.contact_margin)
                  if config.pads else jnp.zeros((k,), grasps.dtype))
-        clear = clearance_terms(grasps, cloud, knobs.contact_margin) if config.clearance else None
+        clear = clearance_score(grasps, cloud, knobs) if config.clearance else None
         score = selection_score(loss, knobs, logit, pad_d if config.pads else None, clear)
         angle = approach_angle(grasps, target_rot)
         order = rank(score)
@@ -259,7 +267,6 @@ def make_selector(config: SelectConfig = SelectConfig(),
     return select
 
 
-__all__ = ["SelectConfig", "SelectKnobs", "Selection", "approach_angle", "clearance_terms", "contact_distance",
-           "default_knobs",
-           "make_selector", "pad_contact_distance", "pad_contact_points", "rank", "selection_score",
+__all__ = ["SelectConfig", "SelectKnobs", "Selection", "approach_angle", "clearance_score", "clearance_terms",
+           "contact_distance", "default_knobs", "make_selector", "pad_contact_distance", "pad_contact_points", "rank", "selection_score",
            "verified_tiers"]
